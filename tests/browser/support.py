@@ -1,0 +1,378 @@
+"""What the browser tests share: the server under test, waiting, screenshots, the
+watch on each page's JavaScript errors, and the console's recurring gestures."""
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from playwright.sync_api import BrowserContext, Page, Playwright, expect
+
+TOKEN = "browser-test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+ROOT = Path(__file__).resolve().parents[2]
+SCREENSHOTS = ROOT / "artifacts" / "screenshots"
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-quic",
+]
+VIEWPORT = {"width": 1366, "height": 768}
+VIEWER_VIEWPORT = {"width": 1100, "height": 620}
+# As the server tests' (tests/app/conftest.py): the watchdog is about the loop, these
+# tests are about the console; a stall longer still is walked through (see `stalled`).
+TEST_WATCHDOG_MS = 100.0
+# API answers the console turns into words (the tests check the words); Chromium still
+# logs each as a failed resource load.
+EXPECTED_API_STATUS = re.compile(r"status of (401|404|409|422) ")
+
+
+def wait_until(predicate: Callable[[], Any], timeout_s: float = 10.0, what: str = "") -> Any:
+    """Poll ``predicate`` until it returns something truthy; fail after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        result = predicate()
+        if result:
+            return result
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s:g} s waiting for {what or predicate}")
+        time.sleep(0.05)
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+class Server:
+    """``exoworlds serve`` on free ports of 127.0.0.1, with the viewer, in ``data_dir``."""
+
+    def __init__(self, data_dir: Path):
+        self.port = free_port()
+        self.viewer_port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.log = data_dir.parent / f"server-{self.port}.log"
+        command = [
+            sys.executable, "-m", "app.cli", "serve",
+            "--port", str(self.port),
+            "--viewer-port", str(self.viewer_port),
+            "--data-dir", str(data_dir),
+            "--token", TOKEN,
+        ]  # fmt: skip
+        data_dir.parent.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(TEST_WATCHDOG_MS)}
+        with self.log.open("wb") as out:
+            self.process = subprocess.Popen(
+                command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env
+            )
+        keep_off_browser_cpu(self.process.pid)
+        self.api = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
+        wait_until(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
+
+    def _up(self) -> bool:
+        if self.process.poll() is not None:
+            pytest.fail(f"server exited with {self.process.returncode}:\n{self.log.read_text()}")
+        try:
+            return httpx.get(f"{self.base}/api/health", timeout=1.0).is_success
+        except httpx.TransportError:
+            return False
+
+    def get(self, path: str) -> Any:
+        response = self.api.get(path)
+        assert response.is_success, f"GET {path}: {response.status_code} {response.text}"
+        return response.json()
+
+    def safety_state(self) -> str:
+        return self.get("/api/health")["safety"]["state"]
+
+    def make_idle(self) -> None:
+        """Repair the simulated robot and leave any fault or e-stop (a reset is refused
+        until the torque has ramped down, so it is retried until it is accepted)."""
+        self.api.delete("/api/sim/faults")
+        self.api.post("/api/session/stop")
+
+        def idle() -> bool:
+            if self.safety_state() in ("fault", "estop"):
+                self.api.post("/api/estop/reset")
+            return self.safety_state() == "idle"
+
+        wait_until(idle, what="the rig to be idle")
+
+    def start_walking(self) -> None:
+        """Start walking over the API, past a watchdog fault the machine may cause
+        (see :func:`stalled`)."""
+        for _ in range(3):
+            self.make_idle()
+            if self.api.post("/api/session/start").status_code == 200:
+                return
+        pytest.fail("the rig did not start walking in three attempts")
+
+    def stop(self) -> None:
+        self.api.close()
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(15.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(10.0)
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            found.append(int(entry.name))
+    return found
+
+
+def _cpus() -> list[int]:
+    return sorted(os.sched_getaffinity(0))
+
+
+def keep_off_browser_cpu(pid: int) -> None:
+    """The server's threads stay off the CPU the browser is pinned to (see below)."""
+    cpus = _cpus()
+    if len(cpus) >= 2:
+        os.sched_setaffinity(pid, cpus[:-1])
+
+
+def pin_playwright_driver() -> None:
+    """Keep the browser on the last CPU, so the server keeps the others.
+
+    On a 2-core machine SwiftShader's software WebGL takes every core it can: measured
+    here, a plain process sleeping 1 ms then misses its wake-up by 100-300 ms, and the
+    server's 1 kHz loop trips its 20 ms watchdog. In a clinic the console's browser runs
+    on its own machine (with a GPU); pinning it to one core stands in for that. Chromium
+    is started by Playwright's driver, and every process it starts inherits the pinning.
+    """
+    cpus = _cpus()
+    if len(cpus) < 2:
+        return
+    for pid in _children(os.getpid()):
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+        if b"playwright" in cmdline and b"run-driver" in cmdline:
+            os.sched_setaffinity(pid, {cpus[-1]})
+
+
+def launch(driver: Playwright, profile: Path) -> BrowserContext:
+    """Debian's Chromium, headless, with a fresh profile."""
+    return driver.chromium.launch_persistent_context(
+        str(profile),
+        executable_path=CHROMIUM,
+        args=CHROMIUM_ARGS,
+        headless=True,
+        viewport=VIEWPORT,
+    )
+
+
+class WatchedPage:
+    """A page and the JavaScript errors it (or any frame in it) reported."""
+
+    def __init__(self, page: Page):
+        self.page = page
+        self.errors: list[str] = []
+        page.on("pageerror", lambda error: self.errors.append(f"uncaught: {error}"))
+        page.on("console", self._console)
+
+    def _console(self, message) -> None:
+        if message.type != "error":
+            return
+        url = message.location.get("url", "")
+        if "/api/" in url and EXPECTED_API_STATUS.search(message.text):
+            return
+        self.errors.append(f"console error at {url}: {message.text}")
+
+
+def screenshot(page: Page, name: str) -> Path:
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    path = SCREENSHOTS / f"{name}.png"
+    page.screenshot(path=str(path))
+    return path
+
+
+# -- the console's recurring gestures ------------------------------------------------
+
+
+def open_console(page: Page, server: Server) -> Page:
+    """Open the console with the URL that ``serve`` prints; wait until it is live."""
+    page.goto(f"{server.base}/?token={TOKEN}")
+    expect(page.locator("#main")).to_be_visible()
+    expect(page.locator("#st-rate")).to_have_text(re.compile(r"^\d+ Hz$"))
+    return page
+
+
+def safety_chip(page: Page):
+    return page.locator("#st-safety")
+
+
+def reset_until_idle(page: Page, timeout_s: float = 15.0) -> None:
+    """Press Reset until the rig is idle: the server refuses while the torque still
+    ramps down after a stop, and the console then shows its reason."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        page.click("#reset")
+        try:
+            expect(safety_chip(page)).to_have_text("idle", timeout=1500)
+            return
+        except AssertionError:
+            if time.monotonic() > deadline:
+                raise
+
+
+def stalled(server: Server) -> str | None:
+    """The cause, if the rig is in a watchdog fault (a late tick) rather than any other.
+
+    The tests run on a 2-vCPU virtual machine that now and then stops for 100 ms or
+    more: measured here, a process pinned to an idle core missed its 1 ms wake-up by up
+    to 1.1 s while Chromium was allocating memory. The watchdog (100 ms here) rightly
+    faults then; that says nothing about the console, so a test walks on, as a therapist
+    would: Reset, then Start walking.
+    """
+    safety = server.get("/api/health")["safety"]
+    cause = safety["cause"] or ""
+    return cause if safety["state"] == "fault" and cause.startswith("tick overrun") else None
+
+
+def through_stalls(
+    server: Server,
+    act: Callable[[], None],
+    check: Callable[[], None],
+    recover: Callable[[], None],
+    attempts: int = 5,
+) -> None:
+    """``act``, then ``check`` (an ``expect``); if the check fails because the machine
+    stalled the loop into its watchdog (see :func:`stalled`), ``recover`` and try again.
+    Any other failure fails the test."""
+    for attempt in range(attempts):
+        act()
+        try:
+            check()
+            return
+        except AssertionError:
+            cause = stalled(server)
+            if cause is None or attempt == attempts - 1:
+                raise
+            warnings.warn(f"the machine stalled the control loop ({cause})", stacklevel=3)
+            recover()
+
+
+def start_walking(page: Page, server: Server) -> None:
+    """Start walking from the console; the chip must turn active."""
+
+    def walking() -> None:
+        expect(safety_chip(page)).to_have_text("active")
+        expect(page.locator("#st-walking")).to_have_text("walking")
+
+    def click() -> None:
+        page.click("#walk-start")
+
+    through_stalls(server, click, walking, lambda: reset_until_idle(page))
+
+
+def walk_on(page: Page, server: Server) -> None:
+    """Reset and walk again, as a therapist does after a fault."""
+    reset_until_idle(page)
+    start_walking(page, server)
+
+
+def viewer_nodes(server: Server) -> dict[str, dict]:
+    """The viewer's scene as viser holds it (read back from its handles by the server)."""
+    return {node["name"]: node for node in server.get("/api/viewer")["nodes"]}
+
+
+def open_viewer(page: Page, server: Server) -> Page:
+    """The viewer in a tab of its own, connected, with viser's software-WebGL notice closed.
+
+    In the console the viewer is an iframe of the same site, so Chromium runs both in
+    one renderer process; on SwiftShader viser's rendering then slows the console's
+    clicks to seconds. A tab of its own gets its own process (a GPU makes this moot).
+    """
+    # Smaller than the console: software WebGL's cost grows with the pixels drawn.
+    page.set_viewport_size(VIEWER_VIEWPORT)
+    page.goto(f"http://127.0.0.1:{server.viewer_port}/")
+    dismiss_software_webgl_notice(page)
+    return page
+
+
+def dismiss_software_webgl_notice(page: Page) -> None:
+    """viser warns once that WebGL runs in software (SwiftShader here; a clinic's PC
+    has a GPU and never sees it); close it so screenshots show the scene."""
+    scope = page.frame_locator("#viewer") if page.locator("#viewer").count() else page
+    expect(scope.get_by_text("Connected", exact=True)).to_be_visible(timeout=60000)
+    notice = scope.locator(".mantine-Notification-root", has_text="Software WebGL")
+    if notice.count():
+        # A dispatched click: a real one waits for the button to hold still over two
+        # animation frames, which software WebGL delivers a few times a second.
+        notice.locator("button").dispatch_event("click")
+        expect(notice).to_have_count(0)
+
+
+class ViserProbe:
+    """A viser client in Python: it receives what a browser receives and stamps, per
+    scene node, each pose update with the server's send time (each frame carries it).
+    Counting by the server's clock, a probe that reads late, starved of CPU by the
+    browsers, still counts what was sent. Wire format: two 8-byte lengths, then
+    zstd-compressed msgpack."""
+
+    def __init__(self, port: int):
+        import msgspec
+        import viser
+        import zstandard
+        from websockets.sync.client import connect
+
+        self._decode = msgspec.msgpack.decode
+        self._zstd = zstandard.ZstdDecompressor()
+        self._socket = connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+        )
+        self.updates: dict[str, list[float]] = {}
+
+    def receive_for(self, seconds: float) -> None:
+        """Read frames until one was sent ``seconds`` after the first one read."""
+        first = None
+        deadline = time.monotonic() + 3 * seconds + 10
+        while time.monotonic() < deadline:
+            raw = self._socket.recv(timeout=max(0.1, deadline - time.monotonic()))
+            size, packed = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+            body = self._decode(self._zstd.decompress(raw[16 : 16 + packed], max_output_size=size))
+            sent = body["timestampSec"]
+            first = sent if first is None else first
+            if sent - first > seconds:
+                return
+            for message in body["messages"]:
+                if message["type"] in ("SetOrientationMessage", "SetPositionMessage"):
+                    self.updates.setdefault(message["name"], []).append(sent)
+        pytest.fail(f"the viewer sent less than {seconds:g} s of frames in {3 * seconds + 10:g} s")
+
+    def rate_hz(self, name: str) -> float:
+        """Updates of ``name`` per second of the server's clock."""
+        stamps = self.updates.get(name, [])
+        if len(stamps) < 2:
+            return 0.0
+        return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+
+    def close(self) -> None:
+        self._socket.close()

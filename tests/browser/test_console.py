@@ -1,0 +1,199 @@
+"""The therapist's console in Chromium: sign-in, status bar, worlds, e-stop, forms, faults,
+subjects and recordings, against a real server."""
+
+import re
+
+from playwright.sync_api import expect
+
+from app.viewer_looks import look_for
+from exo_core.environments import PRESETS
+from tests.browser.support import (
+    TOKEN,
+    dismiss_software_webgl_notice,
+    open_console,
+    open_viewer,
+    reset_until_idle,
+    safety_chip,
+    screenshot,
+    start_walking,
+    viewer_nodes,
+    wait_until,
+)
+
+
+def test_sign_in_with_the_token_then_kept_for_the_tab(server, pages):
+    page = pages()
+    page.goto(f"{server.base}/")
+    expect(page.locator("#login")).to_be_visible()
+    page.fill("#login-token", "not-the-token-0123456789")
+    page.click("#login-form button[type=submit]")
+    expect(page.locator("#login-err")).to_contain_text("missing or wrong token")
+    expect(page.locator("#main")).to_be_hidden()
+    screenshot(page, "console-sign-in")
+
+    page.fill("#login-token", TOKEN)
+    page.press("#login-token", "Enter")
+    expect(page.locator("#main")).to_be_visible()
+    expect(page.locator("#st-rate")).to_have_text(re.compile(r"^\d+ Hz$"))
+    assert page.evaluate("sessionStorage.getItem('exoworlds.token')") == TOKEN
+    page.reload()
+    expect(page.locator("#main")).to_be_visible()
+    expect(page.locator("#login")).to_be_hidden()
+
+    # The URL that `serve` prints signs in too, and the token leaves the address bar.
+    printed = pages()
+    open_console(printed, server)
+    assert "token" not in printed.url
+
+
+def test_switching_worlds_updates_the_status_and_the_viewer(server, pages):
+    server.make_idle()
+    page = open_console(pages(), server)
+    viewer = open_viewer(pages(), server)
+    for slug in ("water", "olive_oil", "moon"):
+        env = PRESETS[slug]
+        look = look_for(env, blinded=False)
+        page.click(f'.world-card[data-slug="{slug}"]')
+        expect(page.locator("#st-world")).to_have_text(env.name)
+        expect(page.locator(f'.world-card[data-slug="{slug}"]')).to_have_attribute(
+            "aria-pressed", "true"
+        )
+
+        def viewer_follows(env=env, look=look):
+            nodes = viewer_nodes(server)
+            fluid, ground = nodes["/world/fluid"], nodes["/world/ground"]
+            if nodes["/world/label"]["text"] != env.name or ground["color"] != list(look.ground):
+                return False
+            if look.fluid is None:
+                return not fluid["visible"]
+            return fluid["visible"] and fluid["color"] == list(look.fluid)
+
+        wait_until(viewer_follows, what=f"the viewer to draw {env.name}")
+        expect(viewer.get_by_text(f"World: {env.name}")).to_be_visible(timeout=20000)
+        if slug == "olive_oil":
+            screenshot(viewer, "viewer-olive-oil")
+    fluids = {look_for(PRESETS[slug], blinded=False).fluid for slug in ("water", "olive_oil")}
+    assert len(fluids) == 2  # the two fluids really are drawn in different colours
+    viewer.close()
+
+    # The console as a therapist sees it, the viewer embedded.
+    embedded = open_console(pages(viewer=True), server)
+    dismiss_software_webgl_notice(embedded)
+    expect(embedded.frame_locator("#viewer").get_by_text("World: Moon")).to_be_visible()
+    screenshot(embedded, "console-with-viewer")
+
+
+def test_estop_by_button_and_by_escape_then_reset(server, pages):
+    server.make_idle()
+    page = open_console(pages(), server)
+    start_walking(page, server)
+    page.click("#estop")
+    expect(safety_chip(page)).to_have_text("estop")
+    expect(page.locator("#st-extra")).to_contain_text("E-stop: operator: console e-stop button")
+
+    # While stopped, an action the server refuses is explained in its own words.
+    page.click("#walk-start")
+    expect(page.locator(".message").first).to_contain_text("failed (HTTP 409): activate refused")
+    expect(page.locator("#reset")).to_have_class(re.compile("attention"))
+    screenshot(page, "console-estop")
+    reset_until_idle(page)
+
+    start_walking(page, server)
+    page.focus("#set-speed")  # Escape works while typing, too
+    page.keyboard.press("Escape")
+    expect(safety_chip(page)).to_have_text("estop")
+    causes = [event["cause"] for event in server.get("/api/safety-events")]
+    assert "operator: Escape key" in causes
+    reset_until_idle(page)
+
+
+def test_custom_world_form_shows_the_apis_validation_messages(server, pages):
+    server.make_idle()
+    page = open_console(pages(), server)
+    form = page.locator("#world-form")
+    form.locator("#w-name").fill("Syrup")
+    form.locator("#w-g").fill("80")
+    form.locator("#w-rho").fill("1400")
+    form.locator("#w-mu").fill("thick")
+    form.locator("button[type=submit]").click()
+    # Types are checked first: the viscosity is not a number.
+    expect(page.locator("#w-mu-err")).to_contain_text("valid number")
+    expect(page.locator("#w-mu")).to_have_attribute("aria-invalid", "true")
+
+    form.locator("#w-mu").fill("2")
+    form.locator("button[type=submit]").click()
+    refused = server.api.post(
+        "/api/environments", json={"name": "Syrup", "g": 80, "rho": 1400, "mu": 2}
+    )
+    assert refused.status_code == 422
+    expect(page.locator("#w-g-err")).to_have_text(refused.json()["detail"].split(": ", 1)[1])
+    expect(page.locator("#w-g")).to_have_attribute("aria-invalid", "true")
+    expect(page.locator("#w-mu")).not_to_have_attribute("aria-invalid", "true")
+    screenshot(page, "console-custom-world-error")
+
+    form.locator("#w-g").fill("12")
+    form.locator("button[type=submit]").click()
+    card = page.locator('.world-card[data-slug="syrup"]')
+    expect(card).to_contain_text("12.00 m/s²")
+    expect(page.locator("#w-g-err")).to_be_empty()
+    page.get_by_role("button", name="Delete Syrup").click()
+    expect(card).to_have_count(0)
+
+
+def test_injected_fault_shows_in_the_safety_panel_and_the_status_bar(server, pages):
+    server.make_idle()
+    page = open_console(pages(), server)
+    start_walking(page, server)
+    injected = server.api.post("/api/sim/faults", json={"type": "encoder_frozen", "joint": "knee"})
+    assert injected.status_code == 200, injected.text
+    expect(safety_chip(page)).to_have_text("fault")
+    expect(page.locator("#st-extra")).to_contain_text("Fault:")
+    expect(page.locator("#safety-badge")).to_be_visible()
+
+    page.click("#tab-safety")
+    expect(page.locator("#safety-state")).to_have_text("fault")
+    rows = page.locator("#events-table tbody tr")
+    injected_row = rows.filter(has_text="injected by the operator: encoder_frozen")
+    expect(injected_row.first).to_contain_text("knee")
+    expect(rows.filter(has_text="active → fault").first).to_be_visible()
+    screenshot(page, "console-safety-fault")
+
+    page.get_by_text("Simulator: inject a fault").click()
+    page.click("#fault-clear")
+    expect(page.locator(".message").first).to_contain_text("Simulated faults repaired")
+    reset_until_idle(page)
+    expect(page.locator("#safety-badge")).to_be_hidden()
+
+
+def test_subjects_and_recordings(server, pages):
+    server.make_idle()
+    page = open_console(pages(), server)
+    page.click("#tab-subjects")
+    page.fill("#s-code", "S01")
+    page.fill("#s-mass", "400")
+    page.fill("#s-height", "1.75")
+    page.click("#subject-form button[type=submit]")
+    expect(page.locator("#s-mass-err")).to_contain_text("must be a number in [20, 250] kg")
+    page.fill("#s-mass", "71.5")
+    page.click("#subject-form button[type=submit]")
+    expect(page.locator("#subjects-table tbody")).to_contain_text("S01")
+    expect(page.locator("#subjects-table tbody")).to_contain_text("71.5")
+
+    page.click("#tab-recordings")
+    page.fill("#r-label", "walk in earth")
+    page.click("#rec-start")
+    expect(page.locator("#rec-state")).to_have_text(re.compile(r"Recording #\d+ is running"))
+    expect(page.locator("#st-extra")).to_contain_text("Recording #")
+    page.click("#rec-stop")
+    expect(page.locator("#rec-state")).to_have_text("Not recording.")
+    row = page.locator("#rec-table tbody tr", has_text="walk in earth")
+    samples = row.locator("td").nth(4)
+    expect(samples).to_have_text(re.compile(r"^\d+$"))  # a count, no longer "running"
+    assert int(samples.text_content()) > 10
+    with page.expect_download() as download:
+        row.get_by_role("button", name=re.compile("Download")).click()
+    lines = download.value.path().read_text().splitlines()
+    columns = next(line for line in lines if line.startswith("t_s,")).split(",")
+    assert {"theta_hip_rad", "tau_int_knee_nm", "ankle_target_x_m"} <= set(columns)
+    assert len(lines) > 10  # samples, not just the header
+    screenshot(page, "console-recordings")
