@@ -127,8 +127,8 @@ def bench_tick() -> dict:
 def bench_campaign() -> dict:
     """Closed-loop subject-steps per second of the batch rig, beside MuJoCo's rollout.
 
-    Batch sizes 256, 1024 and 4096 are tried and the fastest is reported; MuJoCo's
-    ``rollout`` steps as many copies of the same two-link leg, on every core.
+    Batch sizes 256 to 16384 are tried and the fastest is reported; MuJoCo's ``rollout``
+    steps as many copies of the same two-link leg, on every core, as the batch rig uses.
     """
     import os
 
@@ -139,7 +139,7 @@ def bench_campaign() -> dict:
     from exo_core.environments import PRESET_ORDER
 
     best = (0.0, 0)
-    for size in (256, 1024, 4096):
+    for size in (256, 1024, 4096, 16384):
         worlds = [PRESETS[PRESET_ORDER[i % len(PRESET_ORDER)]] for i in range(size)]
         rig = BatchRig([PAPER_SUBJECT] * size, worlds)
         for _ in range(50):
@@ -157,7 +157,7 @@ def bench_campaign() -> dict:
     state = np.zeros((size, mujoco.mj_stateSize(model, full)))
     mujoco.mj_getState(model, data, state[0], full)
     state[:] = state[0]
-    steps = 1000
+    steps = max(100, 4_096_000 // size)  # about 8 s of MuJoCo at any size
     controls = np.zeros((size, steps, model.nu))
     workers = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
     rollout.rollout([model] * size, workers, state, controls[:, :10], nstep=10)  # warm-up

@@ -1,134 +1,466 @@
-"""The closed loop for many subjects at once: numpy over a batch axis.
+"""The closed loop for many subjects at once: one compiled kernel over a batch axis.
 
 The throughput path of the blind-test campaign. Each batch element is one subject
 walking in one world on its own simulated exoskeleton; the physics, the subject, the
 controller and the safety shaping are those of the scalar rig (:mod:`exo_core.plant`,
-:mod:`exo_core.subject`, :mod:`exo_core.controller`, :mod:`exo_core.safety`), written
-over arrays of shape (batch,). With the sensor noise off a batch of one follows the
-scalar rig to round-off (a test holds them together). What the campaign does not need
-is left out: fault injection, world changes after the start, e-stop (a batch is never
-worn), and the event log.
+:mod:`exo_core.subject`, :mod:`exo_core.controller`, :mod:`exo_core.safety`), run for
+every element by one numba-compiled loop. With the sensor noise off a batch of one
+follows the scalar rig to round-off (a test holds them together). What the campaign
+does not need is left out: fault injection, world changes after the start, e-stop (a
+batch is never worn), and the event log.
 
-The equations of motion reuse :mod:`exo_core.dynamics`' array functions, whose leg
-and world may hold arrays: :class:`LegArrays` and :class:`WorldArrays` carry one value
-per batch element under the same attribute names as :class:`LegModel` and
-:class:`Environment`.
+The kernel calls the scalar rig's own leaf functions (gravity, strip integrals, forward
+dynamics, soft limit, stance profile, GRF torques), compiled from the same source;
+legs are numpy records whose field names are :class:`LegModel`'s, so those functions
+read them as they read a leg. Learning, once a stride, stays in numpy. numba is
+imported here only, so the server's 1 kHz path does not pay for it.
 """
 
+import itertools
+import math
+import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor
+from functools import cache
+from typing import NamedTuple
 
+import numba
 import numpy as np
 
-from exo_core import dynamics, grf
+from exo_core import dynamics, grf, plant
 from exo_core.body import LegModel
-from exo_core.controller import smoothstep
+from exo_core.controller import smoothstep, soft_limit
 from exo_core.environments import PRESETS, Environment
 from exo_core.gait import normal_gait
 from exo_core.rig import RigConfig, _mismatched
 from exo_core.subject import LEARNING_LEAD_S, PHASE_BINS, SMOOTHING_BINS
 
-_LEG_FIELDS = (
-    "thigh_length_m",
-    "shank_length_m",
-    "x1",
-    "y1",
-    "x2",
-    "y2",
-    "j1",
-    "j2",
-    "r1",
-    "r2",
-    "body_mass_kg",
+# The scalar rig's leaf functions, compiled. Cached kernels are keyed on this file only:
+# after changing one of these functions elsewhere, delete exo_core/__pycache__/*.nb[ic]
+# (test_batch then fails, the scalar rig and the stale kernel disagreeing).
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+_leaf = numba.njit(inline="always", **_JIT)
+_gravity = _leaf(dynamics.gravity_scalar)
+_strip_integrals = _leaf(dynamics._strip_integrals)
+_accelerations = _leaf(plant._accelerations)
+_soft_limit = _leaf(soft_limit)
+_grf_torques = _leaf(grf.grf_joint_torques)
+
+LEG_DTYPE = np.dtype(
+    [
+        (name, np.float64)
+        for name in (
+            "thigh_length_m",
+            "shank_length_m",
+            "x1",
+            "y1",
+            "x2",
+            "y2",
+            "j1",
+            "j2",
+            "r1",
+            "r2",
+            "body_mass_kg",
+        )
+    ]
+)
+WORLD_DTYPE = np.dtype([("weight", np.float64), ("drag_factor", np.float64)])
+# grf.vertical_grf_fraction tabulated finely: a lookup costs a tenth of its sine series
+# and differs from it by under 1e-5 of body weight.
+_STANCE_STEPS = 20000
+_STANCE_TABLE = np.array(
+    [grf.vertical_grf_fraction(p / _STANCE_STEPS) for p in range(_STANCE_STEPS + 1)]
 )
 
 
-@dataclass(frozen=True)
-class LegArrays:
-    """Leg parameters, one per batch element (shape (batch,)), named as in LegModel."""
+@numba.njit(inline="always", **_JIT)
+def _stance_fraction(phase):
+    x = phase * _STANCE_STEPS
+    b = min(int(x), _STANCE_STEPS - 1)
+    return _STANCE_TABLE[b] + (x - b) * (_STANCE_TABLE[b + 1] - _STANCE_TABLE[b])
 
-    thigh_length_m: np.ndarray
-    shank_length_m: np.ndarray
-    x1: np.ndarray
-    y1: np.ndarray
-    x2: np.ndarray
-    y2: np.ndarray
-    j1: np.ndarray
-    j2: np.ndarray
-    r1: np.ndarray
-    r2: np.ndarray
-    body_mass_kg: np.ndarray
+
+# Below this many elements a tick costs less than handing it to threads.
+THREADED_MIN_ELEMENTS = 512
+
+
+@cache
+def _workers() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max(1, (os.cpu_count() or 1) - 1), thread_name_prefix="batch-rig")
+
+
+def _leg_records(legs: Sequence) -> np.ndarray:
+    return np.array([tuple(getattr(leg, f) for f in LEG_DTYPE.names) for leg in legs], LEG_DTYPE)
+
+
+def _link_records(legs: Sequence[LegModel], exo, scale_x1: float, scale_x2: float) -> np.ndarray:
+    """The frames' links in LegModel's names (no cylinders, no body), mass moments scaled."""
+    records = np.zeros(len(legs), LEG_DTYPE)
+    for k, leg in enumerate(legs):
+        link = exo.links(leg.thigh_length_m, leg.shank_length_m)
+        records[k] = (
+            link.thigh_length_m,
+            leg.shank_length_m,
+            link.x1 * scale_x1,
+            link.y1,
+            link.x2 * scale_x2,
+            link.y2,
+            link.j1,
+            link.j2,
+            0.0,
+            0.0,
+            0.0,
+        )
+    return records
+
+
+def _world_records(envs: Sequence[Environment]) -> np.ndarray:
+    """Each world's G + B + D as weight * G(g=1) + drag_factor * D(rho C_D = 1)."""
+    return np.array(
+        [(e.g_m_s2 * (1.0 - e.buoyancy_ratio), e.drag_factor) for e in envs], WORLD_DTYPE
+    )
+
+
+class Constants(NamedTuple):
+    """Every scalar the kernel needs, from the rig's configuration (SI units)."""
+
+    dt: float
+    # controller
+    est_cuff_k: tuple[float, float]
+    render_limit: tuple[float, float]
+    a_grf: float
+    a_acc: float
+    a_lead: float
+    inertia_compensation: float
+    est_coulomb: tuple[float, float]
+    est_viscous: tuple[float, float]
+    lead_time_s: float
+    torque_kp: float
+    torque_kd_s: float
+    # safety (the supervisor's ACTIVE shaping)
+    torque_max: tuple[float, float]
+    angle_min: tuple[float, float]
+    angle_max: tuple[float, float]
+    velocity_max: tuple[float, float]
+    torque_step: tuple[float, float]
+    # subject
+    stiffness: tuple[float, float]
+    damping: tuple[float, float]
+    reflex_kp: tuple[float, float]
+    reflex_kd: tuple[float, float]
+    strength: tuple[float, float]
+    earth_weight: float
+    # plant and sensors
+    saturation: tuple[float, float]
+    a_motor: float
+    cuff_k: tuple[float, float]
+    cuff_c: tuple[float, float]
+    coulomb: tuple[float, float]
+    viscous: tuple[float, float]
+    a_velocity: float
+    encoder_step: float
+    bias: tuple[float, float]
+    support: float
+    air: tuple[float, float]  # (weight, drag_factor) of the air the subject walks in
 
     @classmethod
-    def of(cls, legs: Sequence) -> "LegArrays":
-        return cls(**{f: np.array([getattr(leg, f) for leg in legs], float) for f in _LEG_FIELDS})
+    def of(cls, config: RigConfig) -> "Constants":
+        c, lim, p, exo, dt = (
+            config.controller,
+            config.limits,
+            config.subject,
+            config.exo,
+            config.dt_s,
+        )
+        earth = PRESETS["earth"]
+
+        def lag(hz: float) -> float:
+            return 1.0 - math.exp(-2.0 * math.pi * hz * dt)
+
+        return cls(
+            dt=dt,
+            est_cuff_k=(c.cuff_stiffness_hip_nm_rad, c.cuff_stiffness_knee_nm_rad),
+            render_limit=(c.render_limit_hip_nm, c.render_limit_knee_nm),
+            a_grf=lag(c.grf_filter_hz),
+            a_acc=lag(c.acceleration_filter_hz),
+            a_lead=lag(c.lead_filter_hz),
+            inertia_compensation=c.inertia_compensation,
+            est_coulomb=(c.coulomb_hip_nm, c.coulomb_knee_nm),
+            est_viscous=(c.viscous_hip_nm_s_rad, c.viscous_knee_nm_s_rad),
+            lead_time_s=1.0 / (2.0 * math.pi * c.actuator_bandwidth_hz),
+            torque_kp=c.torque_kp,
+            torque_kd_s=c.torque_kd_s,
+            torque_max=(lim.hip_torque_max_nm, lim.knee_torque_max_nm),
+            angle_min=(lim.hip_angle_min_rad, lim.knee_angle_min_rad),
+            angle_max=(lim.hip_angle_max_rad, lim.knee_angle_max_rad),
+            velocity_max=(lim.hip_velocity_max_rad_s, lim.knee_velocity_max_rad_s),
+            torque_step=(lim.hip_torque_rate_max_nm_s * dt, lim.knee_torque_rate_max_nm_s * dt),
+            stiffness=(p.stiffness_hip, p.stiffness_knee),
+            damping=(p.damping_hip, p.damping_knee),
+            reflex_kp=(p.reflex_kp_hip, p.reflex_kp_knee),
+            reflex_kd=(p.reflex_kd_hip, p.reflex_kd_knee),
+            strength=(p.strength_hip_nm, p.strength_knee_nm),
+            earth_weight=earth.g_m_s2 * (1.0 - earth.buoyancy_ratio),
+            saturation=(exo.saturation_hip_nm, exo.saturation_knee_nm),
+            a_motor=lag(exo.actuator_bandwidth_hz),
+            cuff_k=(exo.cuff_stiffness_hip_nm_rad, exo.cuff_stiffness_knee_nm_rad),
+            cuff_c=(exo.cuff_damping_hip_nm_s_rad, exo.cuff_damping_knee_nm_s_rad),
+            coulomb=(exo.coulomb_hip_nm, exo.coulomb_knee_nm),
+            viscous=(exo.viscous_hip_nm_s_rad, exo.viscous_knee_nm_s_rad),
+            a_velocity=lag(exo.velocity_filter_hz),
+            encoder_step=2.0 * math.pi / exo.encoder_counts_per_rev,
+            bias=(exo.loadcell_bias_hip_nm, exo.loadcell_bias_knee_nm),
+            support=config.body_weight_support,
+            air=(earth.g_m_s2 * (1.0 - earth.buoyancy_ratio), earth.drag_factor),
+        )
 
 
-@dataclass(frozen=True)
-class WorldArrays:
-    """World parameters, one per batch element, named as in Environment."""
+class State(NamedTuple):
+    """Per-element state and outputs, each of shape (batch, ...); the kernel writes in place."""
 
-    g_m_s2: np.ndarray
-    rho_kg_m3: np.ndarray
-    buoyancy_ratio: np.ndarray
-    drag_factor: np.ndarray
+    h: np.ndarray  # the leg: theta1, theta2, omega1, omega2
+    r: np.ndarray  # the frame, the same
+    motor: np.ndarray
+    enc: np.ndarray
+    vel: np.ndarray
+    tau_int: np.ndarray
+    insole: np.ndarray
+    grf: np.ndarray  # the controller's filtered insole force
+    alpha: np.ndarray  # its filtered acceleration estimate
+    lead: np.ndarray
+    err_rate: np.ndarray
+    prev_omega: np.ndarray
+    prev_ref: np.ndarray
+    prev_err: np.ndarray
+    out: np.ndarray  # the command after the safety shaping
+    tau_ref: np.ndarray
+    target: np.ndarray
+    tau_muscle: np.ndarray
+    alpha_h: np.ndarray
+    tau_cuff: np.ndarray
+    phase: np.ndarray
+    rate: np.ndarray  # cadence / stride time, 1/s
 
-    @classmethod
-    def of(cls, envs: Sequence[Environment]) -> "WorldArrays":
-        fields = ("g_m_s2", "rho_kg_m3", "buoyancy_ratio", "drag_factor")
-        return cls(**{f: np.array([getattr(e, f) for e in envs], float) for f in fields})
+
+@numba.njit(inline="always", **_JIT)
+def _unit_loads(leg, th1, th2, om1, om2):
+    """Gravity at g = 1 and passive drag at rho C_D = 1 (dynamics.drag_scalar's form).
+
+    Every world's G + B + D is then weight * G1 + drag_factor * D1 (Eqs. 9-11 and the
+    passive drag are linear in g and in rho_F C_D), so one evaluation serves all.
+    """
+    g1, g2 = _gravity(leg, th1, th2, 1.0)
+    l1 = leg.thigh_length_m
+    cos2 = math.cos(th2)
+    i0, i1 = _strip_integrals(l1 * om1 * cos2, om1 + om2, leg.shank_length_m)
+    thigh = leg.r1 * l1 * l1 * l1 * l1 * 0.25 * om1 * abs(om1)
+    return g1, g2, thigh + leg.r2 * (l1 * cos2 * i0 + i1), leg.r2 * i1
 
 
-def _accelerations(links, th2, om1, om2, tau1, tau2):
-    """M^-1 (tau - V) for two-link chains, vectorized (see plant._accelerations)."""
-    s2, c2 = np.sin(th2), np.cos(th2)
+@numba.njit(inline="always", **_JIT)
+def _shape(u, prev, theta, omega, j, k):
+    """The supervisor's ACTIVE shaping of joint ``j`` (see safety._shape_active)."""
+    out = min(max(u, -k.torque_max[j]), k.torque_max[j])
+    if (theta > k.angle_max[j] and out > 0.0) or (theta < k.angle_min[j] and out < 0.0):
+        out = 0.0
+    if abs(omega) > k.velocity_max[j] and out * omega > 0.0:
+        out = 0.0
+    return min(max(out, prev - k.torque_step[j]), prev + k.torque_step[j])
+
+
+@numba.njit(inline="always", **_JIT)
+def _controller(i, k, s, engage, first, est, links_est, world, st):
+    """Eqs. 5-6 and the torque loop for element ``i`` (see controller.WorldController);
+    returns the command before the safety shaping."""
+    enc = (st.enc[i, 0], st.enc[i, 1])
+    vel = (st.vel[i, 0], st.vel[i, 1])
+    tau_int = (st.tau_int[i, 0], st.tau_int[i, 1])
+    # The leg's angles: the encoders less the cuffs' deflection.
+    th1 = enc[0] - tau_int[0] / k.est_cuff_k[0]
+    th2 = enc[1] - tau_int[1] / k.est_cuff_k[1]
+    ug1, ug2, ud1, ud2 = _unit_loads(est[i], th1, th2, vel[0], vel[1])
+    air1 = k.air[0] * ug1 + k.air[1] * ud1
+    air2 = k.air[0] * ug2 + k.air[1] * ud2
+    w, d = world[i].weight, world[i].drag_factor
+    world1 = s * (w * ug1 + d * ud1) + (1.0 - s) * air1
+    world2 = s * (w * ug2 + d * ud2) + (1.0 - s) * air2
+    st.grf[i] += k.a_grf * (st.insole[i] - st.grf[i])
+    leg = est[i]
+    grf1, grf2 = _grf_torques(leg.thigh_length_m, leg.shank_length_m, th1, th2, st.grf[i])
+    ref = (
+        _soft_limit(air1 - world1 - grf1, k.render_limit[0]),
+        _soft_limit(air2 - world2 - grf2, k.render_limit[1]),
+    )
+    for j in range(2):
+        if not first:
+            st.alpha[i, j] += k.a_acc * ((vel[j] - st.prev_omega[i, j]) / k.dt - st.alpha[i, j])
+            st.lead[i, j] += k.a_lead * ((ref[j] - st.prev_ref[i, j]) / k.dt - st.lead[i, j])
+        st.prev_omega[i, j] = vel[j]
+        st.prev_ref[i, j] = ref[j]
+        st.tau_ref[i, j] = ref[j]
+
+    links = links_est[i]
+    w1, w2 = vel[0], vel[1]
+    s2, c2 = math.sin(enc[1]), math.cos(enc[1])
     l1 = links.thigh_length_m
     coupling = l1 * (links.x2 * c2 - links.y2 * s2)
-    h = l1 * (links.x2 * s2 + links.y2 * c2)
+    hv = l1 * (links.x2 * s2 + links.y2 * c2)
     m11 = links.j1 + links.j2 + 2.0 * coupling
     m12 = links.j2 + coupling
-    r1 = tau1 + h * (om2 * om2 + 2.0 * om1 * om2)
-    r2 = tau2 - h * om1 * om1
-    det = m11 * links.j2 - m12 * m12
-    return (links.j2 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+    al1 = k.inertia_compensation * st.alpha[i, 0]
+    al2 = k.inertia_compensation * st.alpha[i, 1]
+    gr1, gr2 = _gravity(links, enc[0], enc[1], 9.81)
+    comp1 = (
+        m11 * al1
+        + m12 * al2
+        - hv * (w2 * w2 + 2.0 * w1 * w2)
+        + gr1
+        + k.est_coulomb[0] * math.tanh(w1 / 0.05)
+        + k.est_viscous[0] * w1
+    )
+    comp2 = (
+        m12 * al1
+        + links.j2 * al2
+        + hv * w1 * w1
+        + gr2
+        + k.est_coulomb[1] * math.tanh(w2 / 0.05)
+        + k.est_viscous[1] * w2
+    )
+    return (
+        engage * _torque_loop(i, 0, k, comp1, ref[0], tau_int[0], st),
+        engage * _torque_loop(i, 1, k, comp2, ref[1], tau_int[1], st),
+    )
 
 
-_UNIT_FLUID = WorldArrays(g_m_s2=1.0, rho_kg_m3=1.0, buoyancy_ratio=1.0, drag_factor=1.0)
+@numba.njit(inline="always", **_JIT)
+def _torque_loop(i, j, k, comp, ref, tau_int, st):
+    """Fig. 3's PD loop on tau_ref - tau_int, with the compensation and the lead."""
+    err = ref - tau_int
+    st.err_rate[i, j] += k.a_lead * ((err - st.prev_err[i, j]) / k.dt - st.err_rate[i, j])
+    st.prev_err[i, j] = err
+    return (
+        comp
+        + ref
+        + k.lead_time_s * st.lead[i, j]
+        + k.torque_kp * err
+        + k.torque_kd_s * st.err_rate[i, j]
+    )
 
 
-def _unit_loads(leg, th, om) -> tuple[np.ndarray, np.ndarray]:
-    """Gravity at g = 1 and drag at rho * C_D = 1, shape (batch, 2) each.
+@numba.njit(inline="always", **_JIT)
+def _subject(i, k, cadence, learning, leg, gait, table, fb_sum, fb_count, history, slots, st):
+    """Element ``i``'s muscle torque (see subject.VirtualSubject): feedforward from its
+    table, intrinsic feedback now and reflexes ``slots[1]`` ticks back."""
+    now, then = slots
+    x = st.phase[i] * PHASE_BINS
+    b = min(int(x), PHASE_BINS - 1)
+    f = x - b
+    for j in range(2):
+        theta = gait[0, b, j] + f * (gait[0, b + 1, j] - gait[0, b, j])
+        omega = st.rate[i] * (gait[1, b, j] + f * (gait[1, b + 1, j] - gait[1, b, j]))
+        st.target[i, j] = theta
+        history[now, i, j] = theta - st.h[i, j]
+        history[now, i, 2 + j] = omega - st.h[i, 2 + j]
+    # Starting and stopping, the feedforward fades from standing's static load.
+    static = _gravity(leg[i], st.target[i, 0], st.target[i, 1], k.earth_weight)
+    for j in range(2):
+        fb = (
+            k.stiffness[j] * history[now, i, j]
+            + k.damping[j] * history[now, i, 2 + j]
+            + k.reflex_kp[j] * history[then, i, j]
+            + k.reflex_kd[j] * history[then, i, 2 + j]
+        )
+        ff = table[i, b, j] + f * (table[i, b + 1, j] - table[i, b, j])
+        if learning:
+            fb_sum[i, b, j] += fb
+        else:
+            ff = static[j] + cadence * cadence * (ff - static[j])
+        st.tau_muscle[i, j] = min(max(ff + fb, -k.strength[j]), k.strength[j])
+    if learning:
+        fb_count[i, b] += 1.0
 
-    Every world's G + B + D is then g (1 - rho_F / rho_H) G1 + rho_F C_D D1 (Eqs. 9-11
-    and the passive drag are linear in g and in rho_F C_D), so one evaluation serves all.
-    """
-    return dynamics.gravity(leg, th, 1.0), dynamics.drag(leg, th, om, _UNIT_FLUID)
+
+@numba.njit(inline="always", **_JIT)
+def _plant(i, k, leg, links, command, noise_tau, noise_insole, st):
+    """One step of element ``i``'s leg and frame (semi-implicit Euler), then its sensors."""
+    h, r, motor = st.h[i], st.r[i], st.motor[i]
+    body, frame = leg[i], links[i]
+    force = _stance_fraction(st.phase[i]) * body.body_mass_kg * 9.81 * (1.0 - k.support)
+    ug1, ug2, ud1, ud2 = _unit_loads(body, h[0], h[1], h[2], h[3])
+    air = (k.air[0] * ug1 + k.air[1] * ud1, k.air[0] * ug2 + k.air[1] * ud2)
+    grf_torque = _grf_torques(body.thigh_length_m, body.shank_length_m, h[0], h[1], force)
+    frame_gravity = _gravity(frame, r[0], r[1], 9.81)
+    for j in range(2):
+        u = min(max(command[j], -k.saturation[j]), k.saturation[j])
+        motor[j] += k.a_motor * (u - motor[j])
+        st.tau_cuff[i, j] = k.cuff_k[j] * (r[j] - h[j]) + k.cuff_c[j] * (r[2 + j] - h[2 + j])
+    cuff1, cuff2 = st.tau_cuff[i, 0], st.tau_cuff[i, 1]
+    a1, a2 = _accelerations(
+        body,
+        h[1],
+        h[2],
+        h[3],
+        st.tau_muscle[i, 0] + cuff1 + grf_torque[0] - air[0],
+        st.tau_muscle[i, 1] + cuff2 + grf_torque[1] - air[1],
+    )
+    friction1 = k.coulomb[0] * math.tanh(r[2] / 0.05) + k.viscous[0] * r[2]
+    friction2 = k.coulomb[1] * math.tanh(r[3] / 0.05) + k.viscous[1] * r[3]
+    b1, b2 = _accelerations(
+        frame,
+        r[1],
+        r[2],
+        r[3],
+        motor[0] - friction1 - cuff1 - frame_gravity[0],
+        motor[1] - friction2 - cuff2 - frame_gravity[1],
+    )
+    h[2] += a1 * k.dt
+    h[3] += a2 * k.dt
+    h[0] += h[2] * k.dt
+    h[1] += h[3] * k.dt
+    r[2] += b1 * k.dt
+    r[3] += b2 * k.dt
+    r[0] += r[2] * k.dt
+    r[1] += r[3] * k.dt
+    st.alpha_h[i, 0] = a1
+    st.alpha_h[i, 1] = a2
+    for j in range(2):
+        reading = round(r[j] / k.encoder_step) * k.encoder_step
+        st.vel[i, j] += k.a_velocity * ((reading - st.enc[i, j]) / k.dt - st.vel[i, j])
+        st.enc[i, j] = reading
+        st.tau_int[i, j] = st.tau_cuff[i, j] + k.bias[j] + noise_tau[i, j]
+    st.insole[i] = max(force + noise_insole[i], 0.0) if force > 0.0 else 0.0
 
 
-def _loads(env, unit_g, unit_d) -> np.ndarray:
-    """(G + B + D) of ``env`` from the unit loads."""
-    weight = (env.g_m_s2 * (1.0 - env.buoyancy_ratio))[:, None]
-    return weight * unit_g + env.drag_factor[:, None] * unit_d
-
-
-def _soft_limit(x: np.ndarray, limit: np.ndarray) -> np.ndarray:
-    knee = 0.8 * limit
-    span = limit - knee
-    bent = np.sign(x) * (knee + span * np.tanh((np.abs(x) - knee) / span))
-    return np.where(np.abs(x) <= knee, x, bent)
-
-
-def _shape(tau, prev, theta, omega, tmax, amin, amax, vmax, step):
-    """The supervisor's ACTIVE shaping (see safety._shape_active), per joint column."""
-    out = np.clip(tau, -tmax, tmax)
-    pushes_out = ((theta > amax) & (out > 0)) | ((theta < amin) & (out < 0))
-    too_fast = (np.abs(omega) > vmax) & (out * omega > 0)
-    out = np.where(pushes_out | too_fast, 0.0, out)
-    return np.clip(out, prev - step, prev + step)
+@numba.njit(**_JIT)
+def _step(k, phase_inputs, leg, est, links, links_est, world, subject_tables, noise, st, rows):
+    """One tick of elements ``rows[0]`` to ``rows[1] - 1``: controller, safety shaping,
+    subject, plant. It holds no GIL, so threads may run disjoint rows at once."""
+    s, engage, first, cadence, learning, slots = phase_inputs
+    gait, table, fb_sum, fb_count, history = subject_tables
+    noise_tau, noise_insole = noise
+    for i in range(rows[0], rows[1]):
+        u1, u2 = _controller(i, k, s, engage, first, est, links_est, world, st)
+        out1 = _shape(u1, st.out[i, 0], st.enc[i, 0], st.vel[i, 0], 0, k)
+        out2 = _shape(u2, st.out[i, 1], st.enc[i, 1], st.vel[i, 1], 1, k)
+        # A non-finite command or reading stops that element's drives, as a FAULT would.
+        finite = (
+            math.isfinite(u1)
+            and math.isfinite(u2)
+            and math.isfinite(st.tau_int[i, 0])
+            and math.isfinite(st.tau_int[i, 1])
+        )
+        st.out[i, 0] = out1 if finite else 0.0
+        st.out[i, 1] = out2 if finite else 0.0
+        _subject(i, k, cadence, learning, leg, gait, table, fb_sum, fb_count, history, slots, st)
+        _plant(i, k, leg, links, (st.out[i, 0], st.out[i, 1]), noise_tau, noise_insole, st)
 
 
 class BatchRig:
-    """``len(legs)`` subjects, each in its own world, walking from heel strike at rest."""
+    """``len(legs)`` subjects, each in its own world, walking from heel strike at rest.
+
+    The per-element arrays of :class:`State` read as attributes (``rig.h``,
+    ``rig.tau_muscle``, ...); the kernel updates them in place.
+    """
 
     def __init__(
         self,
@@ -147,28 +479,19 @@ class BatchRig:
         self.rng = np.random.default_rng(seed)
         self.noise = noise
         self.legs = list(legs)
-        self.leg = LegArrays.of(legs)
-        self.est = LegArrays.of([_mismatched(leg, config.parameter_mismatch) for leg in legs])
-        exo = config.exo
-        links = [exo.links(leg.thigh_length_m, leg.shank_length_m) for leg in legs]
-        self.links = LegArrays.of(
-            [_LinkLeg(link, leg.shank_length_m) for link, leg in zip(links, legs, strict=True)]
-        )
+        self._constants = Constants.of(config)
         m = config.parameter_mismatch
-        self.links_est = LegArrays.of(
-            [
-                _LinkLeg(link, leg.shank_length_m, 1 - m, 1 + m)
-                for link, leg in zip(links, legs, strict=True)
-            ]
-        )
-        self.world = WorldArrays.of(worlds)
-        self.air = WorldArrays.of([PRESETS["earth"]] * n)
+        self._leg = _leg_records(legs)
+        self._est = _leg_records([_mismatched(leg, m) for leg in legs])
+        self._links = _link_records(legs, config.exo, 1.0, 1.0)
+        self._links_est = _link_records(legs, config.exo, 1.0 - m, 1.0 + m)
+        self._world = _world_records(worlds)
 
         gait = normal_gait(config.walking_speed_m_s)
         self.stride_time_s = np.full(n, gait.stride_time_s)
         phase = np.arange(PHASE_BINS + 1) / PHASE_BINS
         unit_theta, unit_omega, unit_alpha = gait.with_stride_time(1.0).evaluate(phase)
-        self._ref = (unit_theta, unit_omega, unit_alpha)
+        self._gait = np.ascontiguousarray(np.stack([unit_theta, unit_omega]))
         t = gait.stride_time_s
         self._model = np.stack(
             [
@@ -182,88 +505,95 @@ class BatchRig:
         self._table = self._model.copy()  # model + learned, refreshed after each stride
         self._fb_sum = np.zeros((n, PHASE_BINS, 2))
         self._fb_count = np.zeros((n, PHASE_BINS))
-        p = config.subject
-        self._delay = round(p.feedback_delay_s / self.dt_s)
+        self._delay = round(config.subject.feedback_delay_s / self.dt_s)
         self._history = np.zeros((self._delay + 1, n, 4))
         self._history_filled = 0
         self._slot = 0
-        self.phase = np.zeros(n)
         self.cadence = 0.0
         self.strides = np.zeros(n, dtype=int)
-        self._rows = np.arange(n)
-
-        th0 = np.tile(unit_theta[0], (n, 1))
-        self.h = np.concatenate([th0, np.zeros((n, 2))], axis=1)  # theta1, theta2, omega1, omega2
-        self.r = self.h.copy()
-        self.motor = np.zeros((n, 2))
-        self.command = np.zeros((n, 2))
-        self.enc = self._quantise(th0)
-        self.vel = np.zeros((n, 2))
-        self.tau_int = np.zeros((n, 2))
-        self.insole = np.zeros(n)
         self.t_s = 0.0
-        # controller state
-        self._alpha = np.zeros((n, 2))
-        self._lead = np.zeros((n, 2))
-        self._err_rate = np.zeros((n, 2))
-        self._prev_omega = None
-        self._prev_ref = np.zeros((n, 2))
-        self._prev_err = np.zeros((n, 2))
-        self._grf = np.zeros(n)
-        self.out = np.zeros((n, 2))
-        # outputs of the last step
-        self.tau_muscle = np.zeros((n, 2))
-        self.alpha_h = np.zeros((n, 2))
+        self._first = True
+        self._quiet = (np.zeros((n, 2)), np.zeros(n))
+        threads = (os.cpu_count() or 1) if n >= THREADED_MIN_ELEMENTS else 1
+        bounds = np.linspace(0, n, threads + 1).astype(int)
+        self._rows = [(int(lo), int(hi)) for lo, hi in itertools.pairwise(bounds)]
 
-    def _quantise(self, angle):
-        step = 2.0 * np.pi / self.config.exo.encoder_counts_per_rev
-        return np.round(angle / step) * step
+        pairs = {name: np.zeros((n, 2)) for name in State._fields}
+        start = np.concatenate([np.tile(unit_theta[0], (n, 1)), np.zeros((n, 2))], axis=1)
+        step = self._constants.encoder_step
+        self.state = State(
+            **{
+                **pairs,
+                "h": start,
+                "r": start.copy(),
+                "enc": np.round(start[:, :2] / step) * step,
+                "insole": np.zeros(n),
+                "grf": np.zeros(n),
+                "phase": np.zeros(n),
+                "rate": np.zeros(n),
+            }
+        )
 
-    # -- subject -------------------------------------------------------------------
+    def __getattr__(self, name: str):
+        # Only reached for names the instance lacks: the state's arrays.
+        state = self.__dict__.get("state")
+        if state is not None and name in State._fields:
+            return getattr(state, name)
+        raise AttributeError(name)
 
-    def _subject(self) -> np.ndarray:
-        p, dt = self.config.subject, self.dt_s
-        self.cadence = min(1.0, self.cadence + dt / p.start_stop_time_s)
-        self.phase += self.cadence * dt / self.stride_time_s
-        wrapped = self.phase >= 1.0
+    def step(self) -> None:
+        """Controller, safety shaping, subject and plant, for every element."""
+        config, dt, st = self.config, self.dt_s, self.state
+        c = config.controller
+        self.cadence = min(1.0, self.cadence + dt / config.subject.start_stop_time_s)
+        st.phase[:] += self.cadence * dt / self.stride_time_s
+        wrapped = st.phase >= 1.0
         if wrapped.any():
-            self.phase[wrapped] -= 1.0
+            st.phase[wrapped] -= 1.0
             self._learn(wrapped)
-        x = self.phase * PHASE_BINS
-        i = np.minimum(x.astype(int), PHASE_BINS - 1)
-        f = (x - i)[:, None]
-        theta_u, omega_u, _ = self._ref
-        rate = (self.cadence / self.stride_time_s)[:, None]
-        ref_theta = theta_u[i] + f * (theta_u[i + 1] - theta_u[i])
-        ref_omega = rate * (omega_u[i] + f * (omega_u[i + 1] - omega_u[i]))
-        self.target = ref_theta
-        error = np.concatenate([ref_theta - self.h[:, :2], ref_omega - self.h[:, 2:]], axis=1)
-        self._history[self._slot] = error
+        st.rate[:] = self.cadence / self.stride_time_s
+        now = self._slot
         self._slot = (self._slot + 1) % (self._delay + 1)
         self._history_filled = min(self._history_filled + 1, self._delay + 1)
-        oldest = self._slot if self._history_filled == self._delay + 1 else 0
-        delayed = self._history[oldest]
-        stiff = np.array([p.stiffness_hip, p.stiffness_knee])
-        damp = np.array([p.damping_hip, p.damping_knee])
-        kp = np.array([p.reflex_kp_hip, p.reflex_kp_knee])
-        kd = np.array([p.reflex_kd_hip, p.reflex_kd_knee])
-        fb = stiff * error[:, :2] + damp * error[:, 2:] + kp * delayed[:, :2] + kd * delayed[:, 2:]
-        rows = self._rows
-        lo, hi = self._table[rows, i], self._table[rows, i + 1]
-        ff = lo + f * (hi - lo)
-        if self.cadence < 1.0:
-            static = (1.0 - PRESETS["earth"].buoyancy_ratio) * dynamics.gravity(
-                self.leg, ref_theta, PRESETS["earth"].g_m_s2
+        then = self._slot if self._history_filled == self._delay + 1 else 0
+        phase_inputs = (
+            smoothstep(self.t_s / c.blend_time_s),  # every trial blends in from Earth
+            smoothstep(self.t_s / c.engage_time_s),
+            self._first,
+            self.cadence,
+            self.cadence >= 1.0,
+            (now, then),
+        )
+        if self.noise:
+            exo = config.exo
+            noise = (
+                self.rng.normal(0.0, exo.loadcell_noise_nm, (self.n, 2)),
+                self.rng.normal(0.0, exo.insole_noise_n, self.n),
             )
-            c = self.cadence * self.cadence
-            ff = static + c * (ff - static)
         else:
-            self._fb_sum[rows, i] += fb
-            self._fb_count[rows, i] += 1
-        strength = np.array([p.strength_hip_nm, p.strength_knee_nm])
-        return np.clip(ff + fb, -strength, strength)
+            noise = self._quiet
+        args = (
+            self._constants,
+            phase_inputs,
+            self._leg,
+            self._est,
+            self._links,
+            self._links_est,
+            self._world,
+            (self._gait, self._table, self._fb_sum, self._fb_count, self._history),
+            noise,
+            st,
+        )
+        # The other threads take the other rows; this one takes the first.
+        others = [_workers().submit(_step, *args, rows) for rows in self._rows[1:]]
+        _step(*args, self._rows[0])
+        for done in others:
+            done.result()
+        self._first = False
+        self.t_s += dt
 
     def _learn(self, which: np.ndarray) -> None:
+        """After a stride: the feedforward moves toward the mean feedback (subject._learn)."""
         counts = self._fb_count[which]
         ready = counts.min(axis=1) > 0
         idx = np.flatnonzero(which)[ready]
@@ -286,198 +616,3 @@ class BatchRig:
             self.strides[idx] += 1
         self._fb_sum[which] = 0.0
         self._fb_count[which] = 0.0
-
-    # -- one tick ------------------------------------------------------------------
-
-    def step(self) -> None:
-        """Controller, safety shaping, then the plant, for every element."""
-        self.out = self._safety(self._controller())
-        self._plant(self.out)
-
-    def _controller(self) -> np.ndarray:
-        c, dt, est = self.config.controller, self.dt_s, self.est
-        k = np.array([c.cuff_stiffness_hip_nm_rad, c.cuff_stiffness_knee_nm_rad])
-        th = self.enc - self.tau_int / k
-        om = self.vel
-        unit_g, unit_d = _unit_loads(est, th, om)
-        air = _loads(self.air, unit_g, unit_d)
-        s = smoothstep(self.t_s / c.blend_time_s)  # every trial blends in from Earth
-        world = s * _loads(self.world, unit_g, unit_d) + (1.0 - s) * air
-        self._grf += (1.0 - np.exp(-2.0 * np.pi * c.grf_filter_hz * dt)) * (self.insole - self._grf)
-        grf_torque = self._grf[:, None] * _grf_arms(est, th)
-        raw = air - world - grf_torque
-        ref = _soft_limit(raw, np.array([c.render_limit_hip_nm, c.render_limit_knee_nm]))
-        self.tau_ref = ref
-
-        th, om = self.enc, self.vel
-        a_acc = 1.0 - np.exp(-2.0 * np.pi * c.acceleration_filter_hz * dt)
-        a_lead = 1.0 - np.exp(-2.0 * np.pi * c.lead_filter_hz * dt)
-        if self._prev_omega is not None:
-            self._alpha += a_acc * ((om - self._prev_omega) / dt - self._alpha)
-            self._lead += a_lead * ((ref - self._prev_ref) / dt - self._lead)
-        self._prev_omega = om.copy()
-        self._prev_ref = ref
-
-        links = self.links_est
-        s2, c2 = np.sin(th[:, 1]), np.cos(th[:, 1])
-        l1 = links.thigh_length_m
-        coupling = l1 * (links.x2 * c2 - links.y2 * s2)
-        hv = l1 * (links.x2 * s2 + links.y2 * c2)
-        m11 = links.j1 + links.j2 + 2.0 * coupling
-        m12 = links.j2 + coupling
-        al = c.inertia_compensation * self._alpha
-        gr = dynamics.gravity(links, th, 9.81)
-        w1, w2 = om[:, 0], om[:, 1]
-        comp = np.stack(
-            [
-                m11 * al[:, 0]
-                + m12 * al[:, 1]
-                - hv * (w2 * w2 + 2.0 * w1 * w2)
-                + gr[:, 0]
-                + c.coulomb_hip_nm * np.tanh(w1 / 0.05)
-                + c.viscous_hip_nm_s_rad * w1,
-                m12 * al[:, 0]
-                + links.j2 * al[:, 1]
-                + hv * w1 * w1
-                + gr[:, 1]
-                + c.coulomb_knee_nm * np.tanh(w2 / 0.05)
-                + c.viscous_knee_nm_s_rad * w2,
-            ],
-            axis=1,
-        )
-        err = ref - self.tau_int
-        self._err_rate += a_lead * ((err - self._prev_err) / dt - self._err_rate)
-        self._prev_err = err
-        tc = 1.0 / (2.0 * np.pi * c.actuator_bandwidth_hz)
-        u = comp + ref + tc * self._lead + c.torque_kp * err + c.torque_kd_s * self._err_rate
-        return u * smoothstep(self.t_s / c.engage_time_s)
-
-    def _safety(self, u: np.ndarray) -> np.ndarray:
-        lim, dt = self.config.limits, self.dt_s
-        out = np.empty_like(u)
-        for j, (tmax, amin, amax, vmax, rate) in enumerate(
-            (
-                (
-                    lim.hip_torque_max_nm,
-                    lim.hip_angle_min_rad,
-                    lim.hip_angle_max_rad,
-                    lim.hip_velocity_max_rad_s,
-                    lim.hip_torque_rate_max_nm_s,
-                ),
-                (
-                    lim.knee_torque_max_nm,
-                    lim.knee_angle_min_rad,
-                    lim.knee_angle_max_rad,
-                    lim.knee_velocity_max_rad_s,
-                    lim.knee_torque_rate_max_nm_s,
-                ),
-            )
-        ):
-            out[:, j] = _shape(
-                u[:, j],
-                self.out[:, j],
-                self.enc[:, j],
-                self.vel[:, j],
-                tmax,
-                amin,
-                amax,
-                vmax,
-                rate * dt,
-            )
-        # A non-finite command or reading stops that element's drives, as a FAULT would.
-        broken = ~np.isfinite(u).all(axis=1) | ~np.isfinite(self.tau_int).all(axis=1)
-        out[broken] = 0.0
-        return out
-
-    def _plant(self, command: np.ndarray) -> None:
-        exo, leg, links, dt = self.config.exo, self.leg, self.links, self.dt_s
-        tau_m = self._subject()
-        force = (
-            _stance_fraction(self.phase)
-            * leg.body_mass_kg
-            * 9.81
-            * (1.0 - self.config.body_weight_support)
-        )
-        h, r = self.h, self.r
-        unit_g, unit_d = _unit_loads(leg, h[:, :2], h[:, 2:])
-        sat = np.array([exo.saturation_hip_nm, exo.saturation_knee_nm])
-        cmd = np.clip(command, -sat, sat)
-        lag = 1.0 - np.exp(-2.0 * np.pi * exo.actuator_bandwidth_hz * dt)
-        self.motor += lag * (cmd - self.motor)
-        k = np.array([exo.cuff_stiffness_hip_nm_rad, exo.cuff_stiffness_knee_nm_rad])
-        c = np.array([exo.cuff_damping_hip_nm_s_rad, exo.cuff_damping_knee_nm_s_rad])
-        cuff = k * (r[:, :2] - h[:, :2]) + c * (r[:, 2:] - h[:, 2:])
-        air = _loads(self.air, unit_g, unit_d)
-        f_grf = force[:, None] * _grf_arms(leg, h[:, :2])
-        tau_h = tau_m + cuff + f_grf - air
-        a1, a2 = _accelerations(leg, h[:, 1], h[:, 2], h[:, 3], tau_h[:, 0], tau_h[:, 1])
-        g_r = dynamics.gravity(links, r[:, :2], 9.81)
-        friction = np.stack(
-            [
-                exo.coulomb_hip_nm * np.tanh(r[:, 2] / 0.05) + exo.viscous_hip_nm_s_rad * r[:, 2],
-                exo.coulomb_knee_nm * np.tanh(r[:, 3] / 0.05) + exo.viscous_knee_nm_s_rad * r[:, 3],
-            ],
-            axis=1,
-        )
-        tau_r = self.motor - friction - cuff - g_r
-        b1, b2 = _accelerations(links, r[:, 1], r[:, 2], r[:, 3], tau_r[:, 0], tau_r[:, 1])
-        h[:, 2] += a1 * dt
-        h[:, 3] += a2 * dt
-        h[:, :2] += h[:, 2:] * dt
-        r[:, 2] += b1 * dt
-        r[:, 3] += b2 * dt
-        r[:, :2] += r[:, 2:] * dt
-        self.t_s += dt
-        self.tau_muscle = tau_m
-        self.alpha_h = np.stack([a1, a2], axis=1)
-        self.tau_cuff = cuff
-        self._measure(cuff, force)
-
-    def _measure(self, cuff: np.ndarray, force: np.ndarray) -> None:
-        exo, dt, n = self.config.exo, self.dt_s, self.n
-        alpha = 1.0 - np.exp(-2.0 * np.pi * exo.velocity_filter_hz * dt)
-        reading = self._quantise(self.r[:, :2])
-        self.vel += alpha * ((reading - self.enc) / dt - self.vel)
-        self.enc = reading
-        bias = np.array([exo.loadcell_bias_hip_nm, exo.loadcell_bias_knee_nm])
-        self.tau_int = cuff + bias
-        self.insole = force.copy()
-        if self.noise:
-            self.tau_int += self.rng.normal(0.0, exo.loadcell_noise_nm, (n, 2))
-            noisy = force + self.rng.normal(0.0, exo.insole_noise_n, n)
-            self.insole = np.where(force > 0, np.maximum(noisy, 0.0), 0.0)
-
-
-@dataclass(frozen=True)
-class _LinkLeg:
-    """A frame's link parameters in LegModel's names (mass moments scaled for estimates)."""
-
-    link: object
-    shank: float
-    x1_scale: float = 1.0
-    x2_scale: float = 1.0
-
-    def __getattr__(self, name):
-        if name == "shank_length_m":
-            return self.shank
-        if name in ("r1", "r2", "body_mass_kg"):
-            return 0.0
-        value = getattr(self.link, name)
-        return value * {"x1": self.x1_scale, "x2": self.x2_scale}.get(name, 1.0)
-
-
-# grf.vertical_grf_fraction tabulated finely: interpolating it is cheaper than summing
-# its sine series for every element, and differs from it by under 1e-5 of body weight.
-_STANCE_GRID = np.linspace(0.0, 1.0, 20001)
-_STANCE_TABLE = np.array([grf.vertical_grf_fraction(p) for p in _STANCE_GRID])
-
-
-def _stance_fraction(phase: np.ndarray) -> np.ndarray:
-    """grf.vertical_grf_fraction over arrays of phase."""
-    return np.interp(phase, _STANCE_GRID, _STANCE_TABLE)
-
-
-def _grf_arms(leg, theta: np.ndarray) -> np.ndarray:
-    """J^T of a unit upward force at the ankle (grf.grf_joint_torques over arrays), (n, 2)."""
-    shank = leg.shank_length_m * np.sin(theta[:, 0] + theta[:, 1])
-    return np.stack([leg.thigh_length_m * np.sin(theta[:, 0]) + shank, shank], axis=1)

@@ -58,3 +58,24 @@ def test_every_element_stays_within_the_safety_limits():
 def test_one_world_per_leg():
     with pytest.raises(ValueError, match="one world per leg"):
         BatchRig([PAPER_SUBJECT], [PRESETS["water"], PRESETS["honey"]])
+
+
+def test_threads_split_the_rows_without_changing_a_number(monkeypatch):
+    """Above THREADED_MIN_ELEMENTS the rows go to several threads; the noise is drawn
+    before the split, so the result is the same on any number of cores."""
+    from exo_core import batch
+
+    size = batch.THREADED_MIN_ELEMENTS
+    legs = [PAPER_SUBJECT, LegModel.from_anthropometry(80.0, 1.85)] * (size // 2)
+    worlds = [PRESETS[s] for s in ("water", "moon")] * (size // 2)
+    split = BatchRig(legs, worlds, seed=5)
+    monkeypatch.setattr(batch.os, "cpu_count", lambda: 1)
+    whole = BatchRig(legs, worlds, seed=5)
+    monkeypatch.setattr(batch.os, "cpu_count", lambda: 3)
+    three = BatchRig(legs, worlds, seed=5)
+    assert len(whole._rows) == 1 and len(three._rows) == 3
+    for _ in range(300):
+        for rig in (split, whole, three):
+            rig.step()
+    assert np.array_equal(split.h, whole.h) and np.array_equal(three.h, whole.h)
+    assert np.array_equal(split.tau_muscle, whole.tau_muscle)
