@@ -14,8 +14,9 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from exo_core.batch import BatchRig
 from exo_core.campaign import walk
-from exo_core.environments import Environment
+from exo_core.environments import PRESETS, Environment
 from exo_core.perception import Perceiver
 from exo_core.rig import RigConfig, Snapshot
 from exo_core.subject import PHASE_BINS
@@ -47,6 +48,9 @@ class VirtualGuesser:
             max_workers=1, mp_context=context, initializer=os.nice, initargs=(19,)
         )
         self._pool.submit(int).result()  # the worker is up and importable
+        # Compiling (or loading) the batch rig's kernel takes seconds: done now, not
+        # in the first session's "next trial" request. Not waited for.
+        self._pool.submit(_warm_up, self.config)
 
     def stop(self) -> None:
         if self._pool is not None:
@@ -84,6 +88,10 @@ class VirtualGuesser:
             return None
         profile = self._sum / self._count[:, None]
         return self._perceiver.judge_labels(profile[None])[0]
+
+
+def _warm_up(config: RigConfig) -> None:
+    BatchRig([config.leg], [PRESETS["earth"]], config).step()
 
 
 def _familiar_profiles(config: RigConfig, worlds: list[Environment], seed: int) -> np.ndarray:

@@ -10,10 +10,10 @@ does not need is left out: fault injection, world changes after the start, e-sto
 batch is never worn), and the event log.
 
 The kernel calls the scalar rig's own leaf functions (gravity, strip integrals, forward
-dynamics, soft limit, stance profile, GRF torques), compiled from the same source;
-legs are numpy records whose field names are :class:`LegModel`'s, so those functions
-read them as they read a leg. Learning, once a stride, stays in numpy. numba is
-imported here only, so the server's 1 kHz path does not pay for it.
+dynamics, soft limit, GRF torques), compiled from the same source; legs are numpy
+records whose field names are :class:`LegModel`'s, so those functions read them as they
+read a leg. The stance profile is tabulated. Learning, once a stride, stays in numpy.
+Only this module uses numba; the 1 kHz tick never calls it.
 """
 
 import itertools
