@@ -442,15 +442,16 @@ def _step(k, phase_inputs, leg, est, links, links_est, world, subject_tables, no
         u1, u2 = _controller(i, k, s, engage, first, est, links_est, world, st)
         out1 = _shape(u1, st.out[i, 0], st.enc[i, 0], st.vel[i, 0], 0, k)
         out2 = _shape(u2, st.out[i, 1], st.enc[i, 1], st.vel[i, 1], 1, k)
-        # A non-finite command or reading stops that element's drives, as a FAULT would.
+        # A non-finite command or reading ramps that element's drives to zero within the
+        # rate limit, as a FAULT does.
         finite = (
             math.isfinite(u1)
             and math.isfinite(u2)
             and math.isfinite(st.tau_int[i, 0])
             and math.isfinite(st.tau_int[i, 1])
         )
-        st.out[i, 0] = out1 if finite else 0.0
-        st.out[i, 1] = out2 if finite else 0.0
+        st.out[i, 0] = out1 if finite else _shape(0.0, st.out[i, 0], 0.0, 0.0, 0, k)
+        st.out[i, 1] = out2 if finite else _shape(0.0, st.out[i, 1], 0.0, 0.0, 1, k)
         _subject(i, k, cadence, learning, leg, gait, table, fb_sum, fb_count, history, slots, st)
         _plant(i, k, leg, links, (st.out[i, 0], st.out[i, 1]), noise_tau, noise_insole, st)
 
