@@ -38,6 +38,7 @@ import numpy as np
 from scipy import signal
 
 from exo_core.errors import ParameterError
+from exo_core.textsource import read_text_source
 
 FS_HZ = 2000.0
 BANDPASS_HZ = (30.0, 450.0)
@@ -361,26 +362,6 @@ class EmgRecording:
         )
 
 
-def _read_text(source: str | os.PathLike) -> tuple[str, str]:
-    """``(text, name)``. A str holding a line break is the file's text, else a path."""
-    if isinstance(source, str) and ("\n" in source or "\r" in source):
-        return source, "<text>"
-    if not isinstance(source, str | os.PathLike):
-        raise EmgFileError(f"expected a file path or the file's text, got {type(source).__name__}")
-    name = os.fsdecode(source)
-    try:
-        with open(source, "rb") as handle:
-            data = handle.read(MAX_FILE_BYTES + 1)
-    except (OSError, ValueError) as exc:
-        raise EmgFileError(f"cannot read EMG file {name!r}: {exc}") from None
-    if len(data) > MAX_FILE_BYTES:
-        raise EmgFileError(f"{name}: larger than {MAX_FILE_BYTES} bytes")
-    try:
-        return data.decode("utf-8-sig"), name
-    except UnicodeDecodeError as exc:
-        raise EmgFileError(f"{name}: not a text file (byte {exc.start} is not UTF-8)") from None
-
-
 def read_emg_csv(source: str | os.PathLike) -> EmgRecording:
     """Read EMG from CSV: a header row, then one row per sample, comma-separated.
 
@@ -395,7 +376,9 @@ def read_emg_csv(source: str | os.PathLike) -> EmgRecording:
         If the file cannot be read or is malformed; the message names the line and
         column at fault.
     """
-    text, name = _read_text(source)
+    text, name = read_text_source(
+        source, kind="EMG file", error=EmgFileError, max_bytes=MAX_FILE_BYTES
+    )
     rows = [
         (number, line)
         for number, line in enumerate(text.splitlines(), 1)

@@ -39,6 +39,7 @@ from scipy.signal import find_peaks, peak_prominences
 from exo_core.errors import GaitFileError, ParameterError
 from exo_core.gait import FourierGait
 from exo_core.kinematics import ankle_positions
+from exo_core.textsource import read_text_source
 
 SIDES = {"right": "r", "left": "l"}
 MAX_FILE_BYTES = 64 * 1024 * 1024
@@ -93,28 +94,6 @@ class Motion:
 def _is_count(value: object) -> bool:
     """True for integers (numpy's included) but not for bools."""
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _read(path_or_text: str | os.PathLike) -> tuple[str, str]:
-    """Return ``(text, source)``. A str holding a line break is the file's text."""
-    if isinstance(path_or_text, str) and ("\n" in path_or_text or "\r" in path_or_text):
-        return path_or_text, "<text>"
-    if not isinstance(path_or_text, str | os.PathLike):
-        raise GaitFileError(
-            f"expected a file path or the file's text, got {type(path_or_text).__name__}"
-        )
-    source = os.fsdecode(path_or_text)
-    try:
-        with open(path_or_text, "rb") as handle:
-            data = handle.read(MAX_FILE_BYTES + 1)
-    except (OSError, ValueError) as exc:
-        raise GaitFileError(f"cannot read motion file {source!r}: {exc}") from None
-    if len(data) > MAX_FILE_BYTES:
-        raise GaitFileError(f"{source}: larger than {MAX_FILE_BYTES} bytes; not a motion file")
-    try:
-        return data.decode("utf-8"), source
-    except UnicodeDecodeError as exc:
-        raise GaitFileError(f"{source}: not a text file (byte {exc.start} is not UTF-8)") from None
 
 
 Header = dict[str, tuple[int, str, str]]
@@ -189,7 +168,9 @@ def load_motion(path_or_text: str | os.PathLike, side: str = "right") -> Motion:
     """
     if side not in SIDES:
         raise ParameterError("side", f"must be 'right' or 'left', got {side!r}")
-    text, source = _read(path_or_text)
+    text, source = read_text_source(
+        path_or_text, kind="motion file", error=GaitFileError, max_bytes=MAX_FILE_BYTES
+    )
     lines = text.splitlines()
     end, values = _header(lines, source)
     in_degrees = _in_degrees(values, source)

@@ -2,13 +2,9 @@
 
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import httpx
 import pytest
@@ -16,21 +12,10 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
+from tests.support import TEST_WATCHDOG_MS, free_port, wait_for
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-
-
-def wait_for(predicate: Callable[[], Any], timeout_s: float = 5.0, what: str = "") -> Any:
-    """Poll ``predicate`` until it returns something truthy; fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        result = predicate()
-        if result:
-            return result
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s:g} s waiting for {what or predicate}")
-        time.sleep(0.01)
 
 
 @pytest.fixture
@@ -59,20 +44,6 @@ def make_subject(client: TestClient, code: str = "S01") -> int:
 def start_walking(client: TestClient) -> None:
     assert client.post("/api/session/start").status_code == 200
     wait_for(lambda: client.get("/api/state").json()["walking"], what="walking")
-
-
-# In-process the loop shares its interpreter (and the GIL) with the test's own
-# requests, and on a busy 2-core CI machine a subprocess server's loop shares the cores
-# with the tests and browsers; a looser watchdog keeps tests that are about something
-# else from faulting. The watchdog itself is still tested: the injected loop stall of
-# test_api_faults lasts longer than this, and tests/core test the supervisor's 20 ms.
-TEST_WATCHDOG_MS = 100.0
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 class Server:

@@ -4,7 +4,6 @@ watch on each page's JavaScript errors, and the console's recurring gestures."""
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,6 +15,8 @@ from typing import Any
 import httpx
 import pytest
 from playwright.sync_api import BrowserContext, Page, Playwright, expect
+
+from tests.support import TEST_WATCHDOG_MS, free_port, wait_for
 
 TOKEN = "browser-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -34,30 +35,9 @@ CHROMIUM_ARGS = [
 ]
 VIEWPORT = {"width": 1366, "height": 768}
 VIEWER_VIEWPORT = {"width": 1100, "height": 620}
-# As the server tests' (tests/app/conftest.py): the watchdog is about the loop, these
-# tests are about the console; a stall longer still is walked through (see `stalled`).
-TEST_WATCHDOG_MS = 100.0
 # API answers the console turns into words (the tests check the words); Chromium still
 # logs each as a failed resource load.
 EXPECTED_API_STATUS = re.compile(r"status of (401|404|409|422) ")
-
-
-def wait_until(predicate: Callable[[], Any], timeout_s: float = 10.0, what: str = "") -> Any:
-    """Poll ``predicate`` until it returns something truthy; fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        result = predicate()
-        if result:
-            return result
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s:g} s waiting for {what or predicate}")
-        time.sleep(0.05)
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 class Server:
@@ -83,7 +63,7 @@ class Server:
             )
         keep_off_browser_cpu(self.process.pid)
         self.api = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
-        wait_until(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
+        wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
 
     def _up(self) -> bool:
         if self.process.poll() is not None:
@@ -112,7 +92,7 @@ class Server:
                 self.api.post("/api/estop/reset")
             return self.safety_state() == "idle"
 
-        wait_until(idle, what="the rig to be idle")
+        wait_for(idle, what="the rig to be idle")
 
     def start_walking(self) -> None:
         """Start walking over the API, past a watchdog fault the machine may cause

@@ -17,7 +17,7 @@ from tests.browser.support import (
     start_walking,
     through_stalls,
     viewer_nodes,
-    wait_until,
+    wait_for,
     walk_on,
 )
 
@@ -147,7 +147,7 @@ def test_blind_session_end_to_end(server, pages):
 
     # The session is over: the world shows again, in the console and the viewer.
     expect(page.locator("#st-world")).not_to_have_text("hidden")
-    wait_until(lambda: viewer_nodes(server)["/world/label"]["text"] != "hidden", what="reveal")
+    wait_for(lambda: viewer_nodes(server)["/world/label"]["text"] != "hidden", what="reveal")
     page.select_option("#results-scope", "all")
     expect(page.locator("#results-summary")).to_contain_text("1 session, 8 answered trials")
 
@@ -157,14 +157,14 @@ def test_subject_display_draws_both_markers_from_telemetry(server, pages):
     subject = pages()
     subject.goto(f"{server.base}/subject#token={TOKEN}")
     assert "token" not in subject.url
-    first = wait_until(
+    first = wait_for(
         lambda: (pixels := subject.evaluate(MARKER_PIXELS))["green"] > 200
         and pixels["red"] > 100
         and pixels,
         what="the green target and the red ankle on the canvas",
     )
     # Drawn from the telemetry: as the subject walks, the red ankle moves.
-    wait_until(
+    wait_for(
         lambda: abs(subject.evaluate(MARKER_PIXELS)["redX"] - first["redX"]) > 10,
         what="the red ankle to move",
     )

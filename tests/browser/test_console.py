@@ -17,7 +17,7 @@ from tests.browser.support import (
     screenshot,
     start_walking,
     viewer_nodes,
-    wait_until,
+    wait_for,
 )
 
 
@@ -68,7 +68,7 @@ def test_switching_worlds_updates_the_status_and_the_viewer(server, pages):
                 return not fluid["visible"]
             return fluid["visible"] and fluid["color"] == list(look.fluid)
 
-        wait_until(viewer_follows, what=f"the viewer to draw {env.name}")
+        wait_for(viewer_follows, what=f"the viewer to draw {env.name}")
         expect(viewer.get_by_text(f"World: {env.name}")).to_be_visible(timeout=20000)
         if slug == "olive_oil":
             screenshot(viewer, "viewer-olive-oil")

@@ -21,7 +21,7 @@ from tests.browser.support import (
     open_viewer,
     screenshot,
     viewer_nodes,
-    wait_until,
+    wait_for,
 )
 
 LEG = [name for name in NODE_NAMES if name.startswith("/leg/")]
@@ -72,7 +72,7 @@ def test_two_browsers_keep_the_viewer_at_30_hz_and_the_loop_at_1_khz(
     try:
         open_viewer(pages(), server)
         open_viewer(second.new_page(), server)
-        browsers = wait_until(
+        browsers = wait_for(
             lambda: (n := server.get("/api/viewer")["clients"]) >= 2 and n, what="two viewers"
         )
         probe = ViserProbe(server.viewer_port)

@@ -1,0 +1,32 @@
+"""What the server tests and the browser tests share: polling, free ports, the watchdog."""
+
+import socket
+import time
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+# A subprocess server's loop shares this 2-core machine with the tests and the browsers;
+# a looser watchdog keeps tests that are about something else from faulting. The
+# watchdog itself is still tested: the injected loop stall of test_api_faults lasts
+# longer than this, and tests/core test the supervisor's 20 ms.
+TEST_WATCHDOG_MS = 100.0
+
+
+def wait_for(predicate: Callable[[], Any], timeout_s: float = 10.0, what: str = "") -> Any:
+    """Poll ``predicate`` until it returns something truthy; fail after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        result = predicate()
+        if result:
+            return result
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s:g} s waiting for {what or predicate}")
+        time.sleep(0.02)
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
