@@ -10,6 +10,8 @@ at_end`` the whole session until it ends):
 - the rendered world's name and slug are withheld (``environment: null``), and so is the
   blend factor, which would tell whether the world changed;
 - the per-component torques (gravity, buoyancy, drag) are withheld; only totals remain;
+- so is ``render_limited``: at the default speed only peanut butter's drag reaches the
+  actuators' soft limit, so the flag alone would name it;
 - no world's parameters (g, rho, mu, Re, C_D) are served, not even the catalogue's, since
   matching totals against them would identify the world;
 - world slugs and names appear only as the full list of choices the subject answers from
@@ -34,8 +36,9 @@ from app.persistence.records import SESSION_FINISHED, TRIAL_GUESSED
 from exo_core.environments import Environment
 
 BLINDED = "[blinded]"
-# Snapshot keys withheld while blinded: the world's identity and its parts of the torque.
-SNAPSHOT_WITHHELD = ("environment", "blend", "gravity", "buoyancy", "drag")
+# Snapshot keys withheld while blinded: the world's identity, its parts of the torque,
+# and whether rendering it reached the soft limit (which only the thickest world does).
+SNAPSHOT_WITHHELD = ("environment", "blend", "gravity", "buoyancy", "drag", "render_limited")
 # A number rounded to fewer digits than this is too common ("1", "5.0") to scrub from text.
 _MIN_ROUNDED_DIGITS = 3
 _NUMBER = re.compile(r"(?<![\w.])[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?(?![\w.])")

@@ -86,8 +86,9 @@ class SafetyOut(BaseModel):
 class StateOut(BaseModel):
     """The latest control tick. Angles rad (OpenSim convention), torques Nm, positions m.
 
-    While a blinded trial is on, ``environment``, ``blend`` and the world's parts of the
-    torque (``gravity``, ``buoyancy``, ``drag``) are null; the totals stay.
+    While a blinded trial is on, ``environment``, ``blend``, the world's parts of the
+    torque (``gravity``, ``buoyancy``, ``drag``) and ``render_limited`` are null; the
+    totals stay.
     """
 
     t_s: float = Field(description="simulated time, s")
@@ -107,7 +108,9 @@ class StateOut(BaseModel):
     buoyancy: Pair | None
     drag: Pair | None
     grf_n: float | None
-    render_limited: bool
+    render_limited: bool | None = Field(
+        description="the world's torque reached the actuators' soft limit; null while blinded"
+    )
     safety_state: Literal["idle", "active", "fault", "estop"]
     safety_cause: str | None
     blinded: bool
