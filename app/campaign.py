@@ -43,30 +43,67 @@ def _format(result: dict) -> str:
 
 
 def _plot(path: str, result: dict, run: campaign.CampaignResult) -> None:
+    """The confusion heat map and Table III on top; below, per world, Figs. 5-6: the HAM
+    and RF EMG envelopes (mean and SD over strides) against the forces estimated from
+    Eq. 2, each scaled to its own peak as the paper does."""
     labels = result["confusion"]["labels"]
-    fig = Figure(figsize=(13, 9), layout="constrained")
-    grid = fig.add_gridspec(3, 8)
-    ax = fig.add_subplot(grid[0, :3])
+    names = [PRESETS[slug].name for slug in labels]
+    fig = Figure(figsize=(16, 9), layout="constrained")
+    # Two subfigures, so that the top row's layout never shifts the curves' columns.
+    top, curves = fig.subfigures(2, 1, height_ratios=(1.2, 2))
+    ax, bars = top.subplots(1, 2, width_ratios=(1, 1.6))
     matrix = np.array(result["confusion"]["matrix"], float)
     rows = matrix.sum(axis=1, keepdims=True)
     image = ax.imshow(matrix / np.maximum(rows, 1), cmap="Blues", vmin=0, vmax=1)
-    ax.set_xticks(range(len(labels)), labels, rotation=60, fontsize=7)
-    ax.set_yticks(range(len(labels)), labels, fontsize=7)
-    ax.set_xlabel("named")
-    ax.set_ylabel("presented")
-    ax.set_title("blind test: share of trials")
-    fig.colorbar(image, ax=ax, shrink=0.8)
-    phase = np.arange(run.familiar.tau_muscle.shape[1])
-    n_worlds = len(labels)
+    ax.set_xticks(range(len(labels)), names, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(range(len(labels)), names, fontsize=8)
+    ax.set_xlabel("world named")
+    ax.set_ylabel("world presented")
+    ax.set_title(f"Blinded trials: share named ({result['n_trials']} trials)")
+    # An inset colour bar stays out of the layout, which would widen the grid's columns.
+    fig.colorbar(image, cax=ax.inset_axes((1.04, 0.0, 0.05, 1.0)))
+    ax = bars
+    rates = [100.0 * result["success_rate"][slug] for slug in labels]
+    ax.bar(range(len(labels)), rates, color="#1f5fbf")
+    ax.axhline(100.0 / len(labels), color="k", linestyle=":", label="chance")
+    ax.set_xticks(range(len(labels)), names, rotation=45, ha="right", fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success rate (%)")
+    ax.set_title("Table III: success rate per world")
+    ax.legend(fontsize=8, loc="lower right")
+    grid = curves.subplots(2, len(labels))
     for k, slug in enumerate(labels):
-        for row, (joint, name) in enumerate(((0, "hip"), (1, "knee")), start=1):
-            ax = fig.add_subplot(grid[row, k])
-            profiles = run.familiar.tau_muscle[k::n_worlds, :, joint]
-            ax.plot(phase, profiles.mean(axis=0), "k")
-            ax.fill_between(phase, profiles.min(axis=0), profiles.max(axis=0), alpha=0.3)
-            ax.set_title(f"{slug}\n{name}", fontsize=7)
+        check = run.emg_examples[slug]
+        cycle = check.comparison.cycle
+        for row, muscle in enumerate(("ham", "rf")):
+            ax = grid[row, k]
+            j = check.comparison.channels.index(muscle)
+            peak = cycle.mean[:, j].max()
+            ax.plot(cycle.percent, cycle.mean[:, j] / peak, color="#c0392b", label="EMG")
+            ax.fill_between(
+                cycle.percent,
+                (cycle.mean[:, j] - cycle.sd[:, j]) / peak,
+                (cycle.mean[:, j] + cycle.sd[:, j]) / peak,
+                color="#c0392b",
+                alpha=0.25,
+            )
+            force = check.forces[muscle]
+            ax.plot(cycle.percent, force / force.max(), "k--", label="simulation")
+            ax.set_title(
+                f"{names[k]} {muscle.upper()}\nr = {result['emg_r'][slug][muscle]:.2f}",
+                fontsize=8,
+            )
             ax.tick_params(labelsize=6)
-    fig.suptitle("Muscle torque over the gait cycle per world (subjects' range shaded)")
+            if row == 1:
+                ax.set_xlabel("gait cycle (%)", fontsize=7)
+            if k == 0:
+                ax.set_ylabel("scaled to peak", fontsize=7)
+                if row == 0:
+                    ax.legend(fontsize=6, loc="upper left")
+    fig.suptitle(
+        "Virtual blind test and EMG check (first subject's walk per world; "
+        "r is the mean over subjects)"
+    )
     fig.savefig(path, dpi=100)
 
 

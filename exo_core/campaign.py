@@ -94,11 +94,20 @@ def walk(
     return Profiles(**{k: v / counts[:, :, None] for k, v in sums.items()})
 
 
-def emg_correlation(
+@dataclass(frozen=True)
+class EmgCheck:
+    """One walk's HAM and RF EMG envelopes (``comparison``, with r) and the forces of the
+    same muscles estimated from Eq. 2 for that walk (``forces``, N over 0-100 %)."""
+
+    comparison: emg.EmgComparison
+    forces: dict[str, np.ndarray]
+
+
+def emg_check(
     leg: LegModel, slug: str, profiles: Profiles, index: int, stride_time_s: float,
     rng: np.random.Generator,
-) -> dict[str, float]:  # fmt: skip
-    """Pearson r of the HAM and RF EMG envelopes with the forces estimated for the walk."""
+) -> EmgCheck:  # fmt: skip
+    """The HAM and RF EMG envelopes of a walk against the forces estimated for it."""
     theta = profiles.theta[index]
     actual = muscles.static_optimization(profiles.tau_muscle[index], theta)
     estimated_tau = dynamics.inverse_dynamics(
@@ -114,7 +123,7 @@ def emg_correlation(
         "ham": emg.cycle_profile(phase_pct, estimated.forces_n[:, muscles.HAMSTRINGS]),
         "rf": emg.cycle_profile(phase_pct, estimated.forces_n[:, muscles.RECTUS_FEMORIS]),
     }
-    return emg.compare_with_forces(t, signal, strikes, forces, ("ham", "rf")).r
+    return EmgCheck(emg.compare_with_forces(t, signal, strikes, forces, ("ham", "rf")), forces)
 
 
 @dataclass(frozen=True)
@@ -123,6 +132,7 @@ class CampaignResult:
     emg_r: dict[str, dict[str, float]]
     familiar: Profiles
     subjects: list[LegModel]
+    emg_examples: dict[str, EmgCheck]  # the first subject's, per world (the plot's curves)
 
     def to_dict(self) -> dict:
         s = self.score.to_dict()
@@ -183,12 +193,16 @@ def run_campaign(
 
     stride_time = BatchRig(legs[:1], [PRESETS["earth"]], config).stride_time_s[0]
     emg_r: dict[str, dict[str, float]] = {}
+    examples: dict[str, EmgCheck] = {}
     for k, w in enumerate(worlds):
-        rs = [
-            emg_correlation(legs[i], w, familiar, i * len(worlds) + k, stride_time, rng)
+        checks = [
+            emg_check(legs[i], w, familiar, i * len(worlds) + k, stride_time, rng)
             for i in range(subjects)
         ]
-        emg_r[w] = {m: float(np.mean([r[m] for r in rs])) for m in ("ham", "rf")}
+        emg_r[w] = {m: float(np.mean([c.comparison.r[m] for c in checks])) for m in ("ham", "rf")}
+        examples[w] = checks[0]
     if progress is not None:
         progress("EMG", 1.0)
-    return CampaignResult(score=score, emg_r=emg_r, familiar=familiar, subjects=legs)
+    return CampaignResult(
+        score=score, emg_r=emg_r, familiar=familiar, subjects=legs, emg_examples=examples
+    )
