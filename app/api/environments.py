@@ -50,6 +50,11 @@ def create_environment(body: EnvironmentIn, store: StoreDep, redactor: RedactorD
     responses=errors(404, 409),
 )
 def delete_environment(slug: str, runtime: RuntimeDep) -> Response:
+    if runtime.redactor.blinded:
+        # Which world is on, or offered, would show in why a deletion is refused.
+        raise ConflictError(
+            "worlds cannot be deleted during a blinded trial; delete it after the session"
+        )
     env = runtime.resolve_world(slug)  # 404 for unknown slugs, before the preset check
     if env.preset:
         raise ConflictError(f"{slug!r} is a preset world; presets cannot be deleted")

@@ -2,7 +2,7 @@
 
 from typing import Literal
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
 
 from app.api.health import safety_view
@@ -99,9 +99,35 @@ def update_settings(body: SettingsIn, runtime: RuntimeDep) -> SessionOut:
     return session_view(runtime)
 
 
-@router.post("/api/estop", response_model=SafetyOut, responses=errors(422))
-def estop(runtime: RuntimeDep, body: EstopIn | None = None) -> SafetyOut:
-    runtime.estop("operator" if body is None else body.cause)
+ESTOP_CAUSE_UNREADABLE = "operator (the request's cause was not readable)"
+
+
+def estop_cause(raw: bytes) -> str:
+    """The cause named by an e-stop request's body, or a stand-in: a body that is not
+    ``{"cause": text}`` is only a bad cause, never a reason not to stop."""
+    if not raw.strip():
+        return "operator"
+    try:
+        return EstopIn.model_validate_json(raw).cause
+    except ValueError:
+        return ESTOP_CAUSE_UNREADABLE
+
+
+@router.post(
+    "/api/estop",
+    response_model=SafetyOut,
+    responses=errors(),
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "content": {"application/json": {"schema": EstopIn.model_json_schema()}},
+        }
+    },
+)
+async def estop(request: Request, runtime: RuntimeDep) -> SafetyOut:
+    """Engage the e-stop; it acts whatever the body holds (the cause is optional)."""
+    raw = await request.body()
+    runtime.estop(estop_cause(raw))
     return safety_view(runtime, runtime.redactor)
 
 

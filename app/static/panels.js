@@ -121,7 +121,11 @@ export class Panels {
     card.addEventListener("click", () => this.chooseWorld(env));
     if (env.preset) return card;
     const wrap = el("div", { class: "custom-card" }, card);
-    const remove = el("button", { type: "button", class: "btn small del" }, `Delete ${env.name}`);
+    const remove = el(
+      "button",
+      { type: "button", class: "btn small del", disabled: this.blinded },
+      `Delete ${env.name}`,
+    );
     remove.addEventListener("click", () => this.deleteWorld(env));
     wrap.append(remove);
     return wrap;

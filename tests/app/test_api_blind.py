@@ -156,3 +156,21 @@ def test_unknown_ids_are_404(client):
     sid = _create(client, make_subject(client))["id"]
     missing = client.post(f"/api/blind-sessions/{sid}/trials/8/guess", json={"environment": "moon"})
     assert missing.status_code == 404 and "0 to 7" in missing.json()["detail"]
+
+
+def test_deleting_a_world_while_blinded_says_nothing_about_which_is_on(client):
+    for name, rho in (("Slime", 1100.0), ("Goo", 1300.0)):
+        made = client.post(
+            "/api/environments", json={"name": name, "g": 9.81, "rho": rho, "mu": 2.0}
+        )
+        assert made.status_code == 201, made.text
+    subject = make_subject(client)
+    start_walking(client)
+    sid = _create(client, subject, environments=["slime", "goo"], trial_duration_s=60.0)["id"]
+    assert client.post(f"/api/blind-sessions/{sid}/next").status_code == 200
+    refusals = [client.delete(f"/api/environments/{slug}") for slug in ("slime", "goo")]
+    assert [r.status_code for r in refusals] == [409, 409]
+    assert refusals[0].json() == refusals[1].json()  # the on world and the other alike
+    assert "slime" not in refusals[0].text and "goo" not in refusals[0].text
+    client.post(f"/api/blind-sessions/{sid}/abort")
+    assert client.delete("/api/environments/goo").status_code == 204

@@ -83,6 +83,27 @@ def test_estop_latches_until_reset(client):
     assert client.post("/api/estop").json()["cause"] == "operator"  # no body: the default
 
 
+@pytest.mark.parametrize(
+    "body",
+    [
+        b'{"cause": "' + b"x" * 201 + b'"}',
+        b'{"reason": "x"}',
+        b"not json",
+        b'{"cause": 5}',
+        b'{"cause": "a\u0000b"}',
+    ],
+)
+def test_a_bad_estop_body_still_stops(client, body):
+    """The cause is optional decoration: no body is ever a reason not to stop."""
+    start_walking(client)
+    stopped = client.post(
+        "/api/estop", content=body, headers={"Content-Type": "application/json"}
+    )
+    assert stopped.status_code == 200 and stopped.json()["state"] == "estop"
+    assert "not readable" in stopped.json()["cause"]
+    assert client.get("/api/state").json()["safety_state"] == "estop"
+
+
 def test_telemetry_streams_snapshots_at_the_asked_rate(client):
     with client.websocket_connect(f"/api/telemetry?token={TOKEN}&rate_hz=100") as ws:
         frames = [ws.receive_json() for _ in range(20)]
