@@ -274,4 +274,9 @@ class WorldController:
                 self._engage_start = None
             u1 *= k
             u2 *= k
+        total = u1 + u2
+        if total - total != 0.0:
+            # A non-finite world or estimate: the supervisor faults on the command, and
+            # the filters must not keep it, or no later world could be rendered.
+            self._clear_filters()
         return CommandFrame(u1, u2)

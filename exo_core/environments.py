@@ -18,7 +18,9 @@ HUMAN_DENSITY_KG_M3 = 1041.0  # body density used by the paper (its ref. [24])
 
 G_RANGE_M_S2 = (0.0, 50.0)
 RHO_RANGE_KG_M3 = (0.0, 3000.0)
-MU_RANGE_PA_S = (0.0, 1e5)  # open at zero: Eq. 14 divides by the viscosity
+# Eq. 14 divides by the viscosity: the floor is below every real fluid (hydrogen gas,
+# 8.8e-6 Pa s at 20 C) yet keeps Re and C_D finite for any density allowed.
+MU_RANGE_PA_S = (1e-6, 1e5)
 
 
 def reynolds_number(
@@ -39,15 +41,13 @@ def cylinder_drag_coefficient(re: float) -> float:
     return 1.18 + 6.8 / re**0.89 + 1.96 / re**0.5 - 0.0004 * re / (1.0 + 3.64e-7 * re * re)
 
 
-def _check_range(name: str, value: float, low: float, high: float, *, open_low=False) -> None:
+def _check_range(name: str, value: float, low: float, high: float) -> None:
     if not isinstance(value, int | float) or isinstance(value, bool):
         raise ParameterError(name, f"must be a number, got {value!r}")
     if not math.isfinite(value):
         raise ParameterError(name, f"must be finite, got {value!r}")
-    below = value <= low if open_low else value < low
-    if below or value > high:
-        bracket = "(" if open_low else "["
-        raise ParameterError(name, f"must be in {bracket}{low:g}, {high:g}], got {value:g}")
+    if value < low or value > high:
+        raise ParameterError(name, f"must be in [{low:g}, {high:g}], got {value:g}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +78,7 @@ class Environment:
             raise ParameterError("name", "must be a non-empty string")
         _check_range("g", self.g_m_s2, *G_RANGE_M_S2)
         _check_range("rho", self.rho_kg_m3, *RHO_RANGE_KG_M3)
-        _check_range("mu", self.mu_pa_s, *MU_RANGE_PA_S, open_low=True)
+        _check_range("mu", self.mu_pa_s, *MU_RANGE_PA_S)
         re = reynolds_number(self.rho_kg_m3, self.mu_pa_s)
         object.__setattr__(self, "re", re)
         # Eq. 13 diverges as Re -> 0; a fluid that thin has no drag to speak of, and an

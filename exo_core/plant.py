@@ -244,6 +244,10 @@ class SimulatedRobot:
             if not (isinstance(value, int | float) and math.isfinite(value) and abs(value) <= 100):
                 raise ParameterError("value", "load-cell bias must be finite, within +-100 Nm")
         elif kind == "actuator_stuck":
+            if value is not None and not (isinstance(value, int | float) and math.isfinite(value)):
+                raise ParameterError(
+                    "value", "a stuck actuator's value is its sign: a finite number"
+                )
             sign = -1.0 if value is not None and value < 0 else 1.0
             value = sign * (self.exo.saturation_hip_nm, self.exo.saturation_knee_nm)[j]
         elif kind == "encoder_frozen":

@@ -26,7 +26,7 @@ from exo_core.errors import ParameterError
 from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
 from exo_core.plant import FAULT_KINDS, ExoParameters, SimulatedRobot
 from exo_core.robot import ZERO_COMMAND
-from exo_core.safety import SafetyLimits, SafetyState, SafetySupervisor
+from exo_core.safety import SafetyLimits, SafetyState, SafetySupervisor, SafetyTransitionError
 from exo_core.subject import SubjectParameters
 
 __all__ = ["FAULT_KINDS", "Rig", "RigConfig", "Snapshot"]
@@ -210,6 +210,13 @@ class Rig:
         self.robot.subject.walking = False
 
     def reset(self) -> None:
+        """Leave FAULT or ESTOP (see SafetySupervisor.reset); refused while a simulated
+        fault is still injected, since the drives would be re-armed onto it."""
+        if self.robot.faults:
+            kinds = ", ".join(sorted({kind for kind, _ in self.robot.faults}))
+            raise SafetyTransitionError(
+                f"reset refused: simulated faults still injected ({kinds}); clear them first"
+            )
         self.safety.reset(self.t_s)
 
     def set_walking_speed(self, speed_m_s: float) -> None:

@@ -17,7 +17,7 @@ class EnvironmentIn(Model):
     name: Text = Field(description="display name, 1-60 characters; the slug derives from it")
     g: float = Field(description="gravitational acceleration, m/s^2, 0 to 50")
     rho: float = Field(description="fluid density, kg/m^3, 0 to 3000")
-    mu: float = Field(description="dynamic viscosity, Pa s, above 0 up to 1e5")
+    mu: float = Field(description="dynamic viscosity, 1e-6 to 1e5 Pa s")
     slug: Text | None = Field(None, description="a-z, 0-9 and _; default derived from name")
 
 

@@ -10,8 +10,9 @@ from hypothesis import strategies as st
 
 from exo_core import headless
 from exo_core.environments import PRESET_ORDER, PRESETS, Environment
+from exo_core.errors import ParameterError
 from exo_core.rig import Rig, RigConfig, ideal_config
-from exo_core.safety import SafetyState
+from exo_core.safety import SafetyState, SafetyTransitionError
 
 RENDERABLE = [s for s in PRESET_ORDER if s != "peanut_butter"]
 STRIDES = 12
@@ -187,3 +188,50 @@ def test_any_custom_world_stays_within_the_limits(g, rho, log_mu):
         assert abs(cmd.tau2 - prev.tau2) <= limits.knee_torque_rate_max_nm_s * 1e-3 + 1e-9
         assert math.isfinite(cmd.tau1) and math.isfinite(cmd.tau2)
         prev = cmd
+
+
+def test_a_non_finite_world_faults_and_leaves_nothing_behind():
+    """A world whose drag is NaN (no valid world is; a bug could make one) faults the rig,
+    and once a real world is back the rig renders it: the NaN did not stay in a filter."""
+    rig = Rig(RigConfig())
+    rig.start_walking()
+    for _ in range(1500):
+        rig.tick()
+    broken = Environment("broken", "Broken", 9.81, 1000.0, 1.0)
+    object.__setattr__(broken, "drag_factor", math.nan)
+    rig.set_world(broken)
+    for _ in range(5):
+        rig.tick()
+    assert rig.safety.state is SafetyState.FAULT
+    rig.set_world(PRESETS["earth"])
+    for _ in range(2000):  # past the blend away from it, and the stop ramp
+        rig.tick()
+    rig.reset()
+    for _ in range(10):  # idle, the supervisor still checks the controller's command
+        rig.tick()
+    assert rig.safety.state is SafetyState.IDLE
+    rig.start_walking()
+    for _ in range(1500):
+        snap = rig.tick()
+    assert snap.safety_state == "ACTIVE"
+    assert all(math.isfinite(t) for t in (*snap.tau_ref, *snap.tau_motor))
+
+
+def test_reset_is_refused_while_a_simulated_fault_is_injected():
+    rig = Rig(RigConfig())
+    rig.start_walking()
+    rig.inject_fault("actuator_stuck", "knee")
+    for _ in range(1000):
+        rig.tick()
+    assert rig.safety.state is SafetyState.FAULT
+    with pytest.raises(SafetyTransitionError, match=r"actuator_stuck.*clear them first"):
+        rig.reset()
+    rig.clear_faults()
+    rig.reset()
+    assert rig.safety.state is SafetyState.IDLE
+
+
+def test_a_stuck_actuators_value_must_be_a_finite_sign():
+    rig = Rig(RigConfig())
+    with pytest.raises(ParameterError, match="finite"):
+        rig.inject_fault("actuator_stuck", "hip", math.nan)

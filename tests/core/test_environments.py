@@ -67,8 +67,8 @@ def test_drag_coefficient_known_values():
         ("g", {"g_m_s2": math.nan}, "finite"),
         ("rho", {"rho_kg_m3": 3000.5}, "[0, 3000]"),
         ("rho", {"rho_kg_m3": math.inf}, "finite"),
-        ("mu", {"mu_pa_s": 0.0}, "(0, 100000]"),
-        ("mu", {"mu_pa_s": 2e5}, "(0, 100000]"),
+        ("mu", {"mu_pa_s": 0.0}, "[1e-06, 100000]"),
+        ("mu", {"mu_pa_s": 2e5}, "[1e-06, 100000]"),
         ("mu", {"mu_pa_s": "thick"}, "number"),
     ],
 )
