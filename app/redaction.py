@@ -36,6 +36,7 @@ from app.persistence.records import SESSION_FINISHED, TRIAL_GUESSED
 from exo_core.environments import Environment
 
 BLINDED = "[blinded]"
+ACCESS_LOGGER = "uvicorn.access"
 # Snapshot keys withheld while blinded: the world's identity, its parts of the torque,
 # and whether rendering it reached the soft limit (which only the thickest world does).
 SNAPSHOT_WITHHELD = ("environment", "blend", "gravity", "buoyancy", "drag", "render_limited")
@@ -210,8 +211,19 @@ class _RedactingFilter(logging.Filter):
         self._redactor = redactor
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if self._redactor.blinded:
-            # Format once, then blind the result: arguments may carry the world too.
-            record.msg = self._redactor.text(record.getMessage())
-            record.args = None
+        if not self._redactor.blinded:
+            return True
+        text = self._redactor.text
+        if record.exc_info and not record.exc_text:
+            # A traceback's messages may name the world: format it now, blinded (the
+            # handler's formatter uses exc_text when it is set).
+            record.exc_text = text(logging.Formatter().formatException(record.exc_info))
+        if record.name == ACCESS_LOGGER and isinstance(record.args, tuple):
+            # uvicorn's access formatter unpacks the arguments (client, method, path,
+            # version, status) itself: blind each one, keep the shape.
+            record.args = tuple(text(a) if isinstance(a, str) else a for a in record.args)
+            return True
+        # Format once, then blind the result: arguments may carry the world too.
+        record.msg = text(record.getMessage())
+        record.args = None
         return True
