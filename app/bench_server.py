@@ -99,7 +99,9 @@ def _measure(server: subprocess.Popen, port: int, token: str, duration_s: float)
     base = f"http://127.0.0.1:{port}"
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=base, headers=headers, timeout=5.0) as client:
-        client.post("/api/session/start").raise_for_status()
+        walking = client.post("/api/session/start")
+        if walking.status_code != 200:
+            raise RuntimeError(f"the server refused to start walking: {walking.text}")
         rss_start = rss_mb(server.pid)
         before = client.get("/api/health").json()["loop"]
         stop, frames = threading.Event(), [0]

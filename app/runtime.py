@@ -52,6 +52,11 @@ from exo_core.safety import SafetyEvent, SafetyLimits, SafetyState
 
 log = logging.getLogger("exoworlds")
 
+
+def _shown(text: str, limit: int = 40) -> str:
+    """``text`` quoted for an error message, cut short: a request's junk is not echoed."""
+    return repr(text) if len(text) <= limit else f"{text[:limit]!r}... ({len(text)} characters)"
+
 LOOP_STALL = "loop_stall"
 STALL_RANGE_MS = (1.0, 1000.0)
 
@@ -186,7 +191,7 @@ class Runtime:
         record = self.store.get_world(slug) if SLUG_PATTERN.fullmatch(slug) else None
         if record is None:
             raise NotFoundError(
-                f"no world has slug {slug!r}; presets are {list(PRESETS)}, "
+                f"no world has slug {_shown(slug)}; presets are {list(PRESETS)}, "
                 "custom worlds are listed by GET /api/environments"
             )
         return record.to_environment()

@@ -411,7 +411,7 @@ class SafetySupervisor:
         """
         if self._state is not SafetyState.IDLE:
             hint = (
-                f" (cause: {self._cause}); call reset() first"
+                f" (cause: {self._cause}); reset the e-stop or fault first"
                 if self._state in (SafetyState.FAULT, SafetyState.ESTOP)
                 else ""
             )

@@ -31,9 +31,11 @@ Pair = Annotated[list[float | None], Field(min_length=2, max_length=2)]
 
 
 class Model(BaseModel):
-    """Request bodies refuse unknown fields, so a misspelt setting is an error, not a no-op."""
+    """Request bodies refuse unknown fields, so a misspelt setting is an error, not a
+    no-op, and take values as typed: ``true`` is no speed and ``"70"`` no mass (an
+    integer still serves for a number)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class ErrorOut(BaseModel):

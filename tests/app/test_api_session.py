@@ -49,6 +49,22 @@ def test_walk_change_world_and_stop(client):
     wait_for(lambda: client.get("/api/state").json()["safety_state"] == "idle")
 
 
+@pytest.mark.parametrize(
+    ("route", "body", "field"),
+    [
+        ("/api/session/settings", {"walking_speed_m_s": True}, "walking_speed_m_s"),
+        ("/api/session/settings", {"body_weight_support": "0.5"}, "body_weight_support"),
+        ("/api/subjects", {"code": "S9", "body_mass_kg": "70", "height_m": 1.7}, "body_mass_kg"),
+    ],
+)
+def test_values_are_taken_as_typed(client, route, body, field):
+    """``true`` is no speed and ``"70"`` no mass: nothing is quietly converted."""
+    before = client.get("/api/session").json()["settings"]
+    sent = client.request("PUT" if "settings" in route else "POST", route, json=body)
+    assert sent.status_code == 422 and sent.json()["detail"].startswith(field), sent.text
+    assert client.get("/api/session").json()["settings"] == before
+
+
 def test_settings_are_checked_by_the_core(client):
     changed = client.put(
         "/api/session/settings", json={"walking_speed_m_s": 1.0, "body_weight_support": 0.5}
@@ -90,7 +106,7 @@ def test_estop_latches_until_reset(client):
         b'{"reason": "x"}',
         b"not json",
         b'{"cause": 5}',
-        b'{"cause": "a\u0000b"}',
+        rb'{"cause": "a\u0000b"}',
     ],
 )
 def test_a_bad_estop_body_still_stops(client, body):

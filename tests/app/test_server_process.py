@@ -108,8 +108,8 @@ def test_bench_server_reports_its_figures():
         capture_output=True,
         text=True,
         timeout=120,
-        check=True,
     )
+    assert done.returncode == 0, done.stderr[-3000:]
     figures = json.loads(done.stdout)
     assert figures["requests"] >= 150 and figures["dropped_ticks"] == 0
     assert 900 < figures["tick_rate_hz"] < 1100
