@@ -1,7 +1,6 @@
 """Fixtures for the server's tests: a real app (lifespan on) in a temporary data dir."""
 
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from tests.support import TEST_WATCHDOG_MS, free_port, wait_for
+from tests.support import TEST_WATCHDOG_MS, free_port, stop_process, wait_for
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -95,14 +94,7 @@ class Server:
     def stop(self) -> int:
         """SIGTERM, the clean stop; returns the exit code."""
         self.client.close()
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(15.0)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(10.0)
-        return self.process.returncode
+        return stop_process(self.process)
 
 
 @pytest.fixture

@@ -3,7 +3,6 @@ watch on each page's JavaScript errors, and the console's recurring gestures."""
 
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -16,7 +15,7 @@ import httpx
 import pytest
 from playwright.sync_api import BrowserContext, Page, Playwright, expect
 
-from tests.support import TEST_WATCHDOG_MS, free_port, wait_for
+from tests.support import TEST_WATCHDOG_MS, free_port, stop_process, wait_for
 
 TOKEN = "browser-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -105,13 +104,7 @@ class Server:
 
     def stop(self) -> None:
         self.api.close()
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(15.0)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(10.0)
+        stop_process(self.process)
 
 
 def _children(pid: int) -> list[int]:
