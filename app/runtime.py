@@ -19,6 +19,7 @@ mid-session stays blinded.
 """
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -51,6 +52,9 @@ from exo_core.rig import FAULT_KINDS, Rig, RigConfig, Snapshot
 from exo_core.safety import SafetyEvent, SafetyLimits, SafetyState
 
 log = logging.getLogger("exoworlds")
+# How long a soft-limit hit keeps render_limited on in the session view: longer than a
+# stride, so that a world beyond the actuators reads as such and does not flicker.
+RENDER_LIMITED_HOLD_S = 2.0
 
 
 def _shown(text: str, limit: int = 40) -> str:
@@ -87,6 +91,7 @@ class Runtime:
         self._rig = Rig(RigConfig(seed=seed, limits=limits))
         self._loop = ControlLoop(self._rig, period_s=self._rig.dt_s, on_tick=self._on_tick)
         self._snapshot: Snapshot = self._rig.snapshot
+        self._limited_at_s = -math.inf  # simulated time the rendering last hit the soft limit
         self._period = housekeeping_period_s
         self._stop = threading.Event()
         self._housekeeper: threading.Thread | None = None
@@ -154,6 +159,12 @@ class Runtime:
     def safety_state(self) -> tuple[str, str | None]:
         """The supervisor's state name ("idle", "active", "fault", "estop") and cause, now."""
         return self._loop.call(lambda rig: (rig.safety.state.value, rig.safety.cause))
+
+    @property
+    def render_limited(self) -> bool:
+        """Whether the world's torque reached the soft limit within the last stride or
+        so (it does a few times a stride in a world beyond the actuators)."""
+        return self._snapshot.t_s - self._limited_at_s <= RENDER_LIMITED_HOLD_S
 
     @property
     def walking(self) -> bool:
@@ -428,6 +439,8 @@ class Runtime:
 
     def _on_tick(self, snapshot: Snapshot, tick: int) -> None:
         self._snapshot = snapshot
+        if snapshot.render_limited:
+            self._limited_at_s = snapshot.t_s
         self.recorder.offer(snapshot, tick)
         if self._virtual.collecting:
             self._virtual.offer(snapshot)

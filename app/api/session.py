@@ -32,6 +32,10 @@ class SessionOut(BaseModel):
     settings: SettingsOut
     safety_state: Literal["idle", "active", "fault", "estop"]
     recording_id: int | None
+    render_limited: bool | None = Field(
+        description="the world's torque reached the actuators' soft limit in the last 2 s "
+        "(a world beyond the actuators at this speed); null while blinded"
+    )
 
 
 class EnvironmentChoiceIn(Model):
@@ -67,6 +71,8 @@ def session_view(runtime: Runtime) -> SessionOut:
         settings=SettingsOut(**runtime.settings()),
         safety_state=runtime.safety_state()[0],
         recording_id=None if recording is None else recording.id,
+        # Only the thickest world reaches the limit: while blinded the flag would name it.
+        render_limited=None if scope is not None else runtime.render_limited,
     )
 
 

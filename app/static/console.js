@@ -94,6 +94,9 @@ function renderStatus() {
       const left = session.blind.trial_ends_in_s;
       extra.push(`Blind trial ${session.blind.trial_n + 1}${left ? ` · ${Math.ceil(left)} s left` : " · awaiting answer"}`);
     }
+    if (session.render_limited) {
+      extra.push("Beyond the actuators: capped");
+    }
     if (session.recording_id !== null) extra.push(`● Recording #${session.recording_id}`);
     $("st-extra").textContent = extra.join(" · ");
     $("st-extra").title = extra.join("\n");

@@ -144,3 +144,14 @@ def test_health_reports_the_loop(client):
     assert health["status"] == "ok" and health["loop"]["running"] is True
     assert health["loop"]["target_rate_hz"] == 1000.0
     assert health["loop"]["dropped_ticks"] == 0
+
+
+def test_a_world_beyond_the_actuators_is_said_to_be(client):
+    start_walking(client)
+    assert client.get("/api/session").json()["render_limited"] is False
+    client.put("/api/session/environment", json={"environment": "peanut_butter"})
+    wait_for(lambda: client.get("/api/session").json()["render_limited"], timeout_s=10.0)
+    client.put("/api/session/environment", json={"environment": "earth"})
+    wait_for(
+        lambda: client.get("/api/session").json()["render_limited"] is False, timeout_s=15.0
+    )

@@ -163,6 +163,7 @@ def test_a_blinded_trial_leaks_nothing(client, caplog):
     assert frames[-1]["blinded"] is True and frames[-1]["gravity"] is None
     # Only peanut butter reaches the soft limit at the default speed: the flag would name it.
     assert all(frame["render_limited"] is None for frame in frames)
+    assert client.get("/api/session").json()["render_limited"] is None
     assert any("[blinded]" in line for line in lines)  # the trial start line was scrubbed
 
     # Control: once the session ends, the same checks find the world.

@@ -16,8 +16,10 @@ from tests.browser.support import (
     safety_chip,
     screenshot,
     start_walking,
+    through_stalls,
     viewer_nodes,
     wait_for,
+    walk_on,
 )
 
 
@@ -81,6 +83,26 @@ def test_switching_worlds_updates_the_status_and_the_viewer(server, pages):
     dismiss_software_webgl_notice(embedded)
     expect(embedded.frame_locator("#viewer").get_by_text("World: Moon")).to_be_visible()
     screenshot(embedded, "console-with-viewer")
+
+
+def test_a_world_beyond_the_actuators_is_said_to_be_in_the_status_bar(server, pages):
+    server.make_idle()
+    page = open_console(pages(), server)
+    start_walking(page, server)
+
+    def choose() -> None:
+        page.click('.world-card[data-slug="peanut_butter"]')
+
+    def said() -> None:
+        expect(page.locator("#st-extra")).to_contain_text(
+            "Beyond the actuators", timeout=15000
+        )
+
+    through_stalls(server, choose, said, lambda: walk_on(page, server))
+    screenshot(page, "console-beyond-the-actuators")
+    page.click('.world-card[data-slug="earth"]')
+    expect(page.locator("#st-extra")).not_to_contain_text("Beyond the actuators", timeout=15000)
+    server.api.post("/api/session/stop")
 
 
 def test_estop_by_button_and_by_escape_then_reset(server, pages):
