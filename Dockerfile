@@ -1,11 +1,14 @@
 # The console's server: `exoworlds serve --host 0.0.0.0`, data on a volume, non-root.
+# The batch kernel's numba cache goes to /tmp: the installed package is not writable by
+# the service user, who has no home either.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    EXOWORLDS_DATA_DIR=/data
+    EXOWORLDS_DATA_DIR=/data \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
 
 WORKDIR /opt/exoworlds
 # Metadata first, so editing the code does not invalidate the dependency layer's cache.
