@@ -31,7 +31,11 @@ from exo_core.subject import SubjectParameters
 
 __all__ = ["FAULT_KINDS", "Rig", "RigConfig", "Snapshot"]
 
-BODY_WEIGHT_SUPPORT_RANGE = (0.0, 1.0)
+# Below 70 % support the ground reaction's joint torques at the (fixed) hip's leg exceed
+# what the actuators can cancel within their render limit, and the simulated leg is
+# pushed past its range (measured: 0.6 faults within seconds in Earth, Jupiter and honey;
+# 0.7 walks on). A rig on this robot refuses less support.
+BODY_WEIGHT_SUPPORT_RANGE = (0.7, 1.0)
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,17 @@ class RigConfig:
             raise ParameterError("parameter_mismatch", "must be in [0, 0.5]")
         if self.world not in PRESETS:
             raise ParameterError("world", f"unknown preset {self.world!r}")
+        _check_support(self.body_weight_support)
+
+
+def _check_support(fraction: float) -> None:
+    low, high = BODY_WEIGHT_SUPPORT_RANGE
+    if not (isinstance(fraction, int | float) and low <= fraction <= high):
+        raise ParameterError(
+            "body_weight_support",
+            f"must be in [{low:g}, {high:g}], got {fraction!r}: with less support the "
+            "ground reaction's torques exceed what the actuators can cancel",
+        )
 
 
 class Snapshot(NamedTuple):
@@ -228,6 +243,7 @@ class Rig:
         self.robot.subject.set_stride_time(normal_gait(speed_m_s, 1.746).stride_time_s)
 
     def set_body_weight_support(self, fraction: float) -> None:
+        _check_support(fraction)
         self.robot.set_body_weight_support(fraction)
 
     def inject_fault(self, kind: str, joint: str, value: float | None = None) -> None:

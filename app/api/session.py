@@ -15,7 +15,7 @@ router = APIRouter(tags=["session"])
 
 class SettingsOut(BaseModel):
     walking_speed_m_s: float
-    body_weight_support: float = Field(description="fraction of body weight carried, 0-1")
+    body_weight_support: float = Field(description="fraction of body weight carried, 0.7-1")
 
 
 class BlindStatusOut(BaseModel):
@@ -44,7 +44,9 @@ class EnvironmentChoiceIn(Model):
 
 class SettingsIn(Model):
     walking_speed_m_s: float | None = Field(None, description="0.3 to 1.5 m/s")
-    body_weight_support: float | None = Field(None, description="fraction, 0 to 1")
+    body_weight_support: float | None = Field(
+        None, description="fraction carried, 0.7 to 1 (less exceeds the actuators)"
+    )
 
 
 class EstopIn(Model):
