@@ -187,6 +187,7 @@ export class BlindPanel {
     }
     this.busy = false;
     await this.refresh();
+    $("blind-state").focus(); // the button just pressed is disabled now
   }
 
   async guess(slug) {
@@ -204,9 +205,12 @@ export class BlindPanel {
     }
     this.busy = false;
     await this.refresh();
+    $("blind-state").focus();
   }
 
   async abort() {
+    // An aborted session cannot be resumed: its pending trials are never presented.
+    if (!window.confirm(`Abort session #${this.session.id}? Its remaining trials will not be presented.`)) return;
     try {
       this.show(await api("POST", `/api/blind-sessions/${this.session.id}/abort`));
       showMessage(`Session #${this.session.id} aborted.`, "info");

@@ -78,6 +78,11 @@ function renderStatus() {
     lag.textContent = `${health.loop.sim_lag_ms.toFixed(1)} ms`;
     lag.classList.toggle("bad", health.loop.sim_lag_ms > 10);
     safetyChip($("st-safety"), health.safety.state, health.safety.cause);
+    if (app.announcedState !== undefined && app.announcedState !== health.safety.state) {
+      // Polled changes (a fault the server found) are read out, not only coloured.
+      $("st-announce").textContent = `Safety ${health.safety.state}${health.safety.cause ? `: ${health.safety.cause}` : ""}`;
+    }
+    app.announcedState = health.safety.state;
     const stopped = health.safety.state === "fault" || health.safety.state === "estop";
     $("reset").classList.toggle("attention", stopped);
   }
@@ -149,18 +154,34 @@ async function estop(cause) {
 }
 
 $("estop").addEventListener("click", () => estop("operator: console e-stop button"));
+// Escape stops the robot from anywhere in the page, even while typing in a field. An open
+// drop-down list swallows the key press and lets only its release through, so a release
+// that followed no press stops too.
+let escapePressed = false;
 document.addEventListener("keydown", (event) => {
-  // Escape stops the robot from anywhere in the page, even while typing in a field.
   if (event.key !== "Escape" || !app.polling) return;
   event.preventDefault();
-  estop("operator: Escape key");
+  if (!event.repeat) estop("operator: Escape key");
+  escapePressed = true;
+});
+document.addEventListener("keyup", (event) => {
+  if (event.key !== "Escape" || !app.polling) return;
+  if (!escapePressed) estop("operator: Escape key");
+  escapePressed = false;
 });
 
 $("reset").addEventListener("click", async () => {
   try {
-    const safety = await api("POST", "/api/estop/reset");
-    safetyChip($("st-safety"), safety.state, safety.cause);
-    showMessage("Reset: the robot is idle. Start walking when ready.", "info");
+    await api("POST", "/api/estop/reset");
+    // Say "idle" only if it holds: a cause still present faults the rig again at once.
+    await new Promise((resolve) => setTimeout(resolve, 300));
+    const health = await api("GET", "/api/health");
+    safetyChip($("st-safety"), health.safety.state, health.safety.cause);
+    if (health.safety.state === "idle") {
+      showMessage("Reset: the robot is idle. Start walking when ready.", "info");
+    } else {
+      showMessage(`Reset, but the robot is ${health.safety.state} again: ${health.safety.cause ?? "see the safety log"}. Remove the cause (see the Safety tab), then reset.`, "error");
+    }
   } catch (error) {
     failed("Reset", error);
   }
@@ -251,6 +272,8 @@ async function loadViewer() {
     if (!info.enabled) {
       $("viewer-note").textContent = "The 3D viewer is off (the server was started with --no-viewer).";
       $("viewer-toggle").disabled = true;
+      $("viewer-toggle").textContent = "3D view off";
+      $("viewer-toggle").setAttribute("aria-pressed", "false");
       return;
     }
     viewer.url = `${location.protocol}//${location.hostname}:${info.port}/`;
@@ -261,6 +284,15 @@ async function loadViewer() {
 }
 
 $("viewer-toggle").addEventListener("click", () => showViewer($("viewer-toggle").getAttribute("aria-pressed") !== "true"));
+
+// Keys pressed inside the viewer (another origin) never reach this page, so Escape would
+// not stop the robot there. The viewer is driven by the pointer, which needs no focus:
+// focus that lands in it comes straight back.
+window.addEventListener("blur", () => {
+  setTimeout(() => {
+    if (document.activeElement === $("viewer")) $("estop").focus();
+  }, 0);
+});
 
 $("subject-open").addEventListener("click", () => {
   // The token travels in the fragment, which is never sent to a server or logged.

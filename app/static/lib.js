@@ -90,7 +90,8 @@ const MAX_MESSAGES = 3;
 export function showMessage(text, kind = "error") {
   const area = document.getElementById("messages");
   if (!area) return null;
-  const box = el("div", { class: `message ${kind}` }, el("p", {}, text));
+  // Errors interrupt a screen reader; routine notices wait their turn.
+  const box = el("div", { class: `message ${kind}`, role: kind === "error" ? "alert" : "status" }, el("p", {}, text));
   const close = el("button", { type: "button", "aria-label": "Dismiss message" }, "×");
   close.addEventListener("click", () => box.remove());
   box.append(close);

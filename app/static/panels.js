@@ -225,9 +225,14 @@ export class Panels {
       return;
     }
     const rows = recordings.map((r) => {
-      const download = el("button", { type: "button", class: "btn small" }, `Download #${r.id}`);
+      const running = r.n_samples === null;
+      const download = el(
+        "button",
+        { type: "button", class: "btn small", disabled: running, title: running ? "stop the recording first" : "" },
+        `Download #${r.id}`,
+      );
       download.addEventListener("click", () => this.download(r));
-      const samples = r.n_samples === null ? "running" : String(r.n_samples);
+      const samples = running ? "running" : String(r.n_samples);
       return el("tr", {}, el("td", {}, String(r.id)), el("td", {}, r.label),
         el("td", { class: "num" }, `${fmt(r.sample_rate_hz, 0)} Hz`), el("td", {}, clock(r.started_at)),
         el("td", { class: "num" }, samples), el("td", {}, download));

@@ -112,7 +112,24 @@ function toggleFullScreen() {
 
 full.addEventListener("click", toggleFullScreen);
 canvas.addEventListener("dblclick", toggleFullScreen);
-document.addEventListener("keydown", (event) => { if (event.key === "f") toggleFullScreen(); });
+document.addEventListener("keydown", (event) => {
+  if (event.key === "f") toggleFullScreen();
+  // As in the console, Escape stops the robot (it also leaves full screen).
+  if (event.key === "Escape" && token && !event.repeat) estop();
+});
+
+async function estop() {
+  try {
+    const response = await fetch("/api/estop", {
+      method: "POST",
+      headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json" },
+      body: JSON.stringify({ cause: "operator: Escape key on the subject display" }),
+    });
+    note.textContent = response.ok ? "Stopped: the torque ramps to zero." : "E-STOP NOT CONFIRMED: use the hardware stop now";
+  } catch {
+    note.textContent = "E-STOP NOT CONFIRMED: use the hardware stop now";
+  }
+}
 document.addEventListener("fullscreenchange", () => { full.hidden = Boolean(document.fullscreenElement); });
 window.addEventListener("resize", resize);
 

@@ -128,6 +128,12 @@ def test_estop_by_button_and_by_escape_then_reset(server, pages):
     assert "operator: Escape key" in causes
     reset_until_idle(page)
 
+    # An open drop-down list swallows the key press; its release alone still stops.
+    start_walking(page, server)
+    page.evaluate("document.dispatchEvent(new KeyboardEvent('keyup', {key: 'Escape'}))")
+    expect(safety_chip(page)).to_have_text("estop")
+    reset_until_idle(page)
+
 
 def test_custom_world_form_shows_the_apis_validation_messages(server, pages):
     server.make_idle()
@@ -206,6 +212,9 @@ def test_subjects_and_recordings(server, pages):
     page.click("#rec-start")
     expect(page.locator("#rec-state")).to_have_text(re.compile(r"Recording #\d+ is running"))
     expect(page.locator("#st-extra")).to_contain_text("Recording #")
+    running = page.locator("#rec-table tbody tr", has_text="walk in earth")
+    # Nothing to download until it is stopped.
+    expect(running.get_by_role("button", name=re.compile("Download"))).to_be_disabled()
     page.click("#rec-stop")
     expect(page.locator("#rec-state")).to_have_text("Not recording.")
     row = page.locator("#rec-table tbody tr", has_text="walk in earth")
