@@ -244,10 +244,15 @@ def through_stalls(
         try:
             check()
             return
-        except AssertionError:
+        except AssertionError as error:
             cause = stalled(server)
             if cause is None or attempt == attempts - 1:
-                raise
+                # What the rig and the console said, for whoever reads the failure.
+                safety = server.get("/api/health")["safety"]
+                events = server.get("/api/safety-events")[-3:]
+                raise AssertionError(
+                    f"{error}\nrig safety: {safety}\nlast safety events: {events}"
+                ) from error
             warnings.warn(f"the machine stalled the control loop ({cause})", stacklevel=3)
             recover()
 

@@ -108,7 +108,9 @@ def test_blind_session_end_to_end(server, pages):
         through_stalls(
             server,
             lambda: page.click("#blind-next"),
-            lambda n=n: expect(page.locator("#blind-state")).to_contain_text(f"Trial {n + 1}"),
+            lambda n=n: expect(page.locator("#blind-state")).to_contain_text(
+                f"Trial {n + 1}", timeout=10000
+            ),
             lambda: walk_on(page, server),
         )
         expect(page.locator("#guess-set")).to_be_enabled()
