@@ -9,9 +9,13 @@ Screenshots go to ``artifacts/screenshots/``.
 from collections.abc import Callable, Iterator
 
 import pytest
-from playwright.sync_api import BrowserContext, Page, Playwright, sync_playwright
+from playwright.sync_api import BrowserContext, Page, Playwright, expect, sync_playwright
 
 from tests.browser.support import Server, WatchedPage, launch, pin_playwright_driver
+
+# On a busy 2-core machine a request and the redraw after it can take seconds; an
+# expectation that holds waits no longer for this, one that fails only fails later.
+expect.set_options(timeout=15_000)
 
 
 @pytest.fixture(scope="module")
