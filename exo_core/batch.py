@@ -10,10 +10,10 @@ does not need is left out: fault injection, world changes after the start, e-sto
 batch is never worn), and the event log.
 
 The kernel calls the scalar rig's own leaf functions (gravity, strip integrals, forward
-dynamics, soft limit, GRF torques), compiled from the same source; legs are numpy
-records whose field names are :class:`LegModel`'s, so those functions read them as they
-read a leg. The stance profile is tabulated. Learning, once a stride, stays in numpy.
-Only this module uses numba; the 1 kHz tick never calls it.
+dynamics, soft limit, GRF torques, the supervisor's shaping), compiled from the same
+source; legs are numpy records whose field names are :class:`LegModel`'s, so those
+functions read them as they read a leg. The stance profile is tabulated. Learning, once
+a stride, stays in numpy. Only this module uses numba; the 1 kHz tick never calls it.
 """
 
 import itertools
@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from exo_core import dynamics, grf, plant
+from exo_core import dynamics, grf, plant, safety
 from exo_core.body import LegModel
 from exo_core.controller import smoothstep, soft_limit
 from exo_core.environments import PRESETS, Environment
@@ -45,6 +45,7 @@ _strip_integrals = _leaf(dynamics._strip_integrals)
 _accelerations = _leaf(plant._accelerations)
 _soft_limit = _leaf(soft_limit)
 _grf_torques = _leaf(grf.grf_joint_torques)
+_shape_active = _leaf(safety._shape_active)
 
 LEG_DTYPE = np.dtype(
     [
@@ -259,13 +260,19 @@ def _unit_loads(leg, th1, th2, om1, om2):
 
 @numba.njit(inline="always", **_JIT)
 def _shape(u, prev, theta, omega, j, k):
-    """The supervisor's ACTIVE shaping of joint ``j`` (see safety._shape_active)."""
-    out = min(max(u, -k.torque_max[j]), k.torque_max[j])
-    if (theta > k.angle_max[j] and out > 0.0) or (theta < k.angle_min[j] and out < 0.0):
-        out = 0.0
-    if abs(omega) > k.velocity_max[j] and out * omega > 0.0:
-        out = 0.0
-    return min(max(out, prev - k.torque_step[j]), prev + k.torque_step[j])
+    """The supervisor's ACTIVE shaping of joint ``j``, with the rig's limits."""
+    out, _ = _shape_active(
+        u,
+        prev,
+        theta,
+        omega,
+        k.torque_max[j],
+        k.angle_min[j],
+        k.angle_max[j],
+        k.velocity_max[j],
+        k.torque_step[j],
+    )
+    return out
 
 
 @numba.njit(inline="always", **_JIT)

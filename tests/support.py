@@ -5,8 +5,10 @@ import socket
 import subprocess
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 
 # A subprocess server's loop shares this 2-core machine with the tests and the browsers;
@@ -44,3 +46,13 @@ def stop_process(process: subprocess.Popen) -> int:
             process.kill()
             process.wait(10.0)
     return process.returncode
+
+
+def server_up(process: subprocess.Popen, base: str, log: Path) -> bool:
+    """Whether a server subprocess answers ``/api/health``; fails with its log if it died."""
+    if process.poll() is not None:
+        pytest.fail(f"server exited with {process.returncode}:\n{log.read_text()}")
+    try:
+        return httpx.get(f"{base}/api/health", timeout=1.0).is_success
+    except httpx.TransportError:
+        return False

@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from tests.support import TEST_WATCHDOG_MS, free_port, stop_process, wait_for
+from tests.support import TEST_WATCHDOG_MS, free_port, server_up, stop_process, wait_for
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -75,12 +75,7 @@ class Server:
         self.client = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
 
     def _up(self) -> bool:
-        if self.process.poll() is not None:
-            pytest.fail(f"server exited with {self.process.returncode}:\n{self.log.read_text()}")
-        try:
-            return httpx.get(f"{self.base}/api/health", timeout=1.0).is_success
-        except httpx.TransportError:
-            return False
+        return server_up(self.process, self.base, self.log)
 
     def output(self) -> str:
         return self.log.read_text()

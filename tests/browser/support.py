@@ -15,7 +15,7 @@ import httpx
 import pytest
 from playwright.sync_api import BrowserContext, Page, Playwright, expect
 
-from tests.support import TEST_WATCHDOG_MS, free_port, stop_process, wait_for
+from tests.support import TEST_WATCHDOG_MS, free_port, server_up, stop_process, wait_for
 
 TOKEN = "browser-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -65,12 +65,7 @@ class Server:
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
 
     def _up(self) -> bool:
-        if self.process.poll() is not None:
-            pytest.fail(f"server exited with {self.process.returncode}:\n{self.log.read_text()}")
-        try:
-            return httpx.get(f"{self.base}/api/health", timeout=1.0).is_success
-        except httpx.TransportError:
-            return False
+        return server_up(self.process, self.base, self.log)
 
     def get(self, path: str) -> Any:
         response = self.api.get(path)
