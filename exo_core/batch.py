@@ -150,7 +150,6 @@ class Constants(NamedTuple):
     reflex_kp: tuple[float, float]
     reflex_kd: tuple[float, float]
     strength: tuple[float, float]
-    earth_weight: float
     # plant and sensors
     saturation: tuple[float, float]
     a_motor: float
@@ -201,7 +200,6 @@ class Constants(NamedTuple):
             reflex_kp=(p.reflex_kp_hip, p.reflex_kp_knee),
             reflex_kd=(p.reflex_kd_hip, p.reflex_kd_knee),
             strength=(p.strength_hip_nm, p.strength_knee_nm),
-            earth_weight=earth.g_m_s2 * (1.0 - earth.buoyancy_ratio),
             saturation=(exo.saturation_hip_nm, exo.saturation_knee_nm),
             a_motor=lag(exo.actuator_bandwidth_hz),
             cuff_k=(exo.cuff_stiffness_hip_nm_rad, exo.cuff_stiffness_knee_nm_rad),
@@ -369,7 +367,7 @@ def _subject(i, k, cadence, learning, leg, gait, table, fb_sum, fb_count, histor
         history[now, i, j] = theta - st.h[i, j]
         history[now, i, 2 + j] = omega - st.h[i, 2 + j]
     # Starting and stopping, the feedforward fades from standing's static load.
-    static = _gravity(leg[i], st.target[i, 0], st.target[i, 1], k.earth_weight)
+    static = _gravity(leg[i], st.target[i, 0], st.target[i, 1], k.air[0])  # Earth's weight
     for j in range(2):
         fb = (
             k.stiffness[j] * history[now, i, j]
