@@ -163,7 +163,8 @@ class ControlLoop:
                 began = clock()
                 late = began - (self._start + n * period)
                 with lock:
-                    snapshot = rig.tick(tick_late_s=late)
+                    rig.tick(tick_late_s=late)
+                    snapshot = rig.snapshot
                 n += 1
                 self._ticks = n
                 self._cost_sum += clock() - began

@@ -158,7 +158,7 @@ class Runtime:
 
     def safety_state(self) -> tuple[str, str | None]:
         """The supervisor's state name ("idle", "active", "fault", "estop") and cause, now."""
-        return self._loop.call(lambda rig: (rig.safety.state.value, rig.safety.cause))
+        return self._loop.call(lambda rig: (rig.safety_state[0].value, rig.safety_state[1]))
 
     @property
     def render_limited(self) -> bool:
@@ -186,10 +186,9 @@ class Runtime:
         return None if clock is None else max(0.0, clock.ends_at - time.monotonic())
 
     def settings(self) -> dict[str, float]:
-        robot = self._rig.robot
         return {
             "walking_speed_m_s": self._walking_speed,
-            "body_weight_support": robot.body_weight_support,
+            "body_weight_support": self._rig.body_weight_support,
         }
 
     # -- operator actions ----------------------------------------------------------------
@@ -223,7 +222,7 @@ class Runtime:
         """Start walking; a repeated start while walking changes nothing."""
 
         def start(rig: Rig) -> None:
-            if not (rig.walking and rig.safety.state is SafetyState.ACTIVE):
+            if not (rig.walking and rig.safety_state[0] is SafetyState.ACTIVE):
                 rig.start_walking()
 
         self._loop.call(start)
@@ -244,7 +243,7 @@ class Runtime:
         """Apply the given settings (both checked before either is applied)."""
 
         def apply(rig: Rig) -> None:
-            previous = rig.robot.body_weight_support
+            previous = rig.body_weight_support
             if body_weight_support is not None:
                 rig.set_body_weight_support(body_weight_support)
             if walking_speed_m_s is not None:
@@ -286,11 +285,11 @@ class Runtime:
             # fault recorded while the state stays). Events logged before it are drained
             # first and the supervisor's answer can only come at a later tick, so the
             # log keeps the order things happened in.
-            state = rig.safety.state
+            state = rig.safety_state[0]
             amount = "" if value is None else f" ({value:g})"
             cause = f"injected by the operator: {kind}{amount}"
             injected = SafetyEvent(rig.t_s, "fault", state, state, joint, cause)
-            return rig.t_s, [*rig.safety.drain_events(), injected]
+            return rig.t_s, [*rig.drain_safety_events(), injected]
 
         with self._events_lock:  # lock order everywhere: events, then the loop's
             t_s, events = self._loop.call(inject)
@@ -464,7 +463,7 @@ class Runtime:
         # Drained events stay in _unstored until a commit succeeds: a failed write is
         # retried next period, so the log never loses a fault.
         with self._events_lock:
-            self._unstored += self._loop.call(lambda rig: rig.safety.drain_events())
+            self._unstored += self._loop.call(lambda rig: rig.drain_safety_events())
             if not self._unstored:
                 return
             self.store.add_safety_events(self._unstored)

@@ -80,6 +80,19 @@ def _strip_integrals(a: float, b: float, length: float) -> tuple[float, float]:
     return i0, i1
 
 
+def passive_drag_scalar(
+    leg: LegModel, theta2: float, omega1: float, omega2: float, drag_factor: float
+) -> tuple[float, float]:
+    """Passive drag torques D (Nm) for ``drag_factor`` = rho_F * C_D (kg/m^3)."""
+    l1 = leg.thigh_length_m
+    k2 = drag_factor * leg.r2
+    l1_sq = l1 * l1
+    thigh = drag_factor * leg.r1 * l1_sq * l1_sq * 0.25 * omega1 * abs(omega1)
+    cos2 = math.cos(theta2)
+    i0, i1 = _strip_integrals(l1 * omega1 * cos2, omega1 + omega2, leg.shank_length_m)
+    return thigh + k2 * (l1 * cos2 * i0 + i1), k2 * i1
+
+
 def drag_scalar(
     leg: LegModel,
     theta2: float,
@@ -89,17 +102,15 @@ def drag_scalar(
     model: DragModel = "passive",
 ) -> tuple[float, float]:
     """Drag torques D (Nm) for ``drag_factor`` = rho_F * C_D (kg/m^3)."""
-    l1 = leg.thigh_length_m
-    l2 = leg.shank_length_m
-    k2 = drag_factor * leg.r2
-    omega12 = omega1 + omega2
-    l1_sq = l1 * l1
-    thigh = drag_factor * leg.r1 * l1_sq * l1_sq * 0.25 * omega1 * abs(omega1)
     if model == "passive":
-        cos2 = math.cos(theta2)
-        i0, i1 = _strip_integrals(l1 * omega1 * cos2, omega12, l2)
-        return thigh + k2 * (l1 * cos2 * i0 + i1), k2 * i1
+        return passive_drag_scalar(leg, theta2, omega1, omega2, drag_factor)
     if model == "paper":
+        l1 = leg.thigh_length_m
+        l2 = leg.shank_length_m
+        k2 = drag_factor * leg.r2
+        omega12 = omega1 + omega2
+        l1_sq = l1 * l1
+        thigh = drag_factor * leg.r1 * l1_sq * l1_sq * 0.25 * omega1 * abs(omega1)
         sgn1 = math.copysign(1.0, omega1) if omega1 else 0.0
         sgn12 = math.copysign(1.0, omega12) if omega12 else 0.0
         l2_sq = l2 * l2

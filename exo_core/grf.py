@@ -20,8 +20,8 @@ def vertical_grf_fraction(phase: float) -> float:
         return 0.0
     s = math.pi * phase / STANCE_FRACTION
     total = 0.0
-    for k, coefficient in enumerate(_STANCE_SINE_SERIES, start=1):
-        total += coefficient * math.sin(k * s)
+    for k in range(len(_STANCE_SINE_SERIES)):  # indexed: the compiled tick runs this too
+        total += _STANCE_SINE_SERIES[k] * math.sin((k + 1) * s)
     return max(total, 0.0)
 
 

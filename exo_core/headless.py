@@ -46,15 +46,14 @@ def run(env: Environment, strides: int, config: RigConfig = RigConfig()) -> tupl
     rig = Rig(config)
     rig.set_world(env)
     rig.start_walking()
-    subject, robot = rig.robot.subject, rig.robot
     rows = []
-    while subject.strides_completed < strides:
-        snap = rig.tick()
-        truth = robot.truth
+    while rig.strides_completed < strides:
+        rig.tick()
+        snap, truth, command = rig.snapshot, rig.truth, rig.last_command
         rows.append(
             (
                 snap.t_s,
-                subject.strides_completed,
+                rig.strides_completed,
                 truth.theta1,
                 truth.theta2,
                 truth.omega1,
@@ -66,8 +65,8 @@ def run(env: Environment, strides: int, config: RigConfig = RigConfig()) -> tupl
                 *snap.tau_int,
                 *snap.tau_ref,
                 *snap.tau_motor,
-                rig.last_command.tau1,
-                rig.last_command.tau2,
+                command.tau1,
+                command.tau2,
                 *snap.ankle_target_m,
                 *snap.ankle_actual_m,
             )

@@ -12,12 +12,14 @@ load cells read (positive: the robot pushes the leg towards positive angles). Ac
 follow their command through a first-order lag and saturate. Sensors quantise the
 encoders, differentiate them through a low-pass filter, add noise and bias to the load
 cells and read the insole's vertical force. Integration is semi-implicit Euler in
-``substeps`` per tick; all noise comes from one seeded generator, so a seed fixes a run.
+``substeps`` per tick; all noise comes from one seeded stream of normals, so a seed fixes
+a run.
 """
 
 import math
-import random
 from dataclasses import dataclass
+
+import numpy as np
 
 from exo_core import dynamics, grf
 from exo_core.body import LegModel
@@ -35,6 +37,9 @@ FAULT_KINDS: tuple[str, ...] = (
     "actuator_stuck",
     "loop_stall",
 )
+# Sensor noise is drawn in blocks of standard normals that the compiled tick
+# (exo_core.tick_kernel) reads as well, so both paths use one stream.
+NOISE_BLOCK = 4096
 
 
 @dataclass(frozen=True, slots=True)
@@ -176,7 +181,9 @@ class SimulatedRobot:
         self.subject = VirtualSubject(leg, gait, subject, dt_s)
         self.body_weight_support = body_weight_support
         self._air = PRESETS["earth"]
-        self._rng = random.Random(seed)
+        self._rng = np.random.default_rng(seed)
+        self.noise = self._rng.standard_normal(NOISE_BLOCK)
+        self.noise_at = 0  # the next unread value of ``noise``
         self._active = False
         self._command = (0.0, 0.0)
         self._faults: dict[tuple[str, int], float] = {}
@@ -262,6 +269,20 @@ class SimulatedRobot:
     @property
     def faults(self) -> dict[tuple[str, int], float]:
         return dict(self._faults)
+
+    def refill_noise(self) -> None:
+        """Move the unread normals to the front and draw the rest afresh, in place."""
+        rest = NOISE_BLOCK - self.noise_at
+        self.noise[:rest] = self.noise[self.noise_at :]
+        self.noise[rest:] = self._rng.standard_normal(NOISE_BLOCK - rest)
+        self.noise_at = 0
+
+    def _normal(self) -> float:
+        if self.noise_at == NOISE_BLOCK:
+            self.refill_noise()
+        z = float(self.noise[self.noise_at])
+        self.noise_at += 1
+        return z
 
     def _quantise(self, angle: float) -> float:
         step = 2.0 * math.pi / self.exo.encoder_counts_per_rev
@@ -349,7 +370,7 @@ class SimulatedRobot:
         self._frame = self._measure(cuff1, cuff2, force)
 
     def _measure(self, cuff1: float, cuff2: float, force: float) -> SensorFrame:
-        exo, rng, faults = self.exo, self._rng, self._faults
+        exo, faults = self.exo, self._faults
         dt = self.dt_s
         alpha = 1.0 - math.exp(-2.0 * math.pi * exo.velocity_filter_hz * dt)
         enc, vel = self._enc, self._vel
@@ -366,8 +387,8 @@ class SimulatedRobot:
         if fresh_encoder:
             self._enc_seq += 1
         noise = exo.loadcell_noise_nm
-        lc1 = cuff1 + exo.loadcell_bias_hip_nm + rng.gauss(0.0, noise)
-        lc2 = cuff2 + exo.loadcell_bias_knee_nm + rng.gauss(0.0, noise)
+        lc1 = cuff1 + exo.loadcell_bias_hip_nm + noise * self._normal()
+        lc2 = cuff2 + exo.loadcell_bias_knee_nm + noise * self._normal()
         if faults:
             lc1 += faults.get(("loadcell_bias", 0), 0.0)
             lc2 += faults.get(("loadcell_bias", 1), 0.0)
@@ -376,7 +397,7 @@ class SimulatedRobot:
             if ("loadcell_nan", 1) in faults:
                 lc2 = math.nan
         self._lc_seq += 1
-        insole = max(0.0, force + rng.gauss(0.0, exo.insole_noise_n)) if force > 0 else 0.0
+        insole = max(0.0, force + exo.insole_noise_n * self._normal()) if force > 0 else 0.0
         return SensorFrame(
             self._t,
             enc[0],

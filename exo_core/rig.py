@@ -9,8 +9,12 @@ One tick is ros2_control's read / update / write split with the safety layer in 
     robot.write(cmd)
     robot.step(dt)
 
-Nothing reaches the robot except through ``safety.filter``. Each tick publishes an
-immutable :class:`Snapshot` that other threads may read while the next tick runs.
+Nothing reaches the robot except through ``safety.filter``. While the subject walks and
+nothing is out of the ordinary, the same tick runs compiled (:mod:`exo_core.tick_kernel`)
+on arrays; the first tick in which the supervisor would act runs here in Python, on
+objects brought up to date, and so does every operator action. Reading ``robot``,
+``controller`` or ``safety`` brings the objects up to date too, so they are never seen
+stale. :attr:`Rig.snapshot` is the latest tick's state for the console, immutable.
 """
 
 import dataclasses
@@ -18,16 +22,23 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
-from exo_core import kinematics
+from exo_core import kinematics, tick_kernel
 from exo_core.body import PAPER_SUBJECT, LegModel
 from exo_core.controller import ControllerParameters, WorldController
 from exo_core.environments import PRESETS, Environment
 from exo_core.errors import ParameterError
 from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
-from exo_core.plant import FAULT_KINDS, ExoParameters, SimulatedRobot
-from exo_core.robot import ZERO_COMMAND
-from exo_core.safety import SafetyLimits, SafetyState, SafetySupervisor, SafetyTransitionError
+from exo_core.plant import FAULT_KINDS, NOISE_BLOCK, ExoParameters, PlantTruth, SimulatedRobot
+from exo_core.robot import ZERO_COMMAND, CommandFrame
+from exo_core.safety import (
+    SafetyEvent,
+    SafetyLimits,
+    SafetyState,
+    SafetySupervisor,
+    SafetyTransitionError,
+)
 from exo_core.subject import SubjectParameters
+from exo_core.tick_kernel import NOMINAL, S
 
 __all__ = ["FAULT_KINDS", "Rig", "RigConfig", "Snapshot"]
 
@@ -82,8 +93,8 @@ class Snapshot(NamedTuple):
 
     Pairs are (hip, knee); positions (x forward, y up) relative to the hip.
     ``gravity``, ``buoyancy`` and ``drag`` are the world's parts as rendered (G*, B*, D*).
-    Immutable like the frames; a named tuple because one is built every tick, and that
-    costs a quarter of a frozen dataclass's construction.
+    Immutable like the frames; a named tuple because the server builds one every tick,
+    and that costs a quarter of a frozen dataclass's construction.
     """
 
     t_s: float
@@ -159,14 +170,26 @@ def _mismatched(leg: LegModel, fraction: float) -> LegModel:
     )
 
 
-class Rig:
-    """A simulated exoskeleton session under control; see the module docstring."""
+# The kernel reads up to three normals a tick; below this many left, they are refilled.
+_NOISE_REFILL_AT = NOISE_BLOCK - 3
+# Plain indices: Python reads IntEnum members slowly.
+_NOISE_AT, _T, _STRIDES, _OUT1, _OUT2 = (
+    int(i) for i in (S.NOISE_AT, S.T, S.STRIDES, S.OUT1, S.OUT2)
+)
 
-    def __init__(self, config: RigConfig = RigConfig()):
+
+class Rig:
+    """A simulated exoskeleton session under control; see the module docstring.
+
+    ``compiled=False`` keeps every tick in Python (the reference the compiled tick is
+    tested against).
+    """
+
+    def __init__(self, config: RigConfig = RigConfig(), compiled: bool = True):
         self.config = config
         self.dt_s = config.dt_s
         gait = normal_gait(config.walking_speed_m_s, 1.746)
-        self.robot = SimulatedRobot(
+        self._robot = SimulatedRobot(
             config.leg,
             gait,
             config.exo,
@@ -176,33 +199,100 @@ class Rig:
             config.body_weight_support,
         )
         estimate = _mismatched(config.leg, config.parameter_mismatch)
-        true_links = self.robot.links
+        true_links = self._robot.links
         links_estimate = dataclasses.replace(
             true_links,
             x1=true_links.x1 * (1 - config.parameter_mismatch),
             x2=true_links.x2 * (1 + config.parameter_mismatch),
         )
         self.estimated_leg = estimate
-        self.controller = WorldController(
+        self._controller = WorldController(
             estimate, links_estimate, config.controller, world=PRESETS[config.world]
         )
-        self.safety = SafetySupervisor(config.limits, config.dt_s)
-        self.last_command = ZERO_COMMAND
-        self.snapshot = self._snapshot()
+        self._safety = SafetySupervisor(config.limits, config.dt_s)
+        self._last_command = ZERO_COMMAND
+        self._kernel = (
+            tick_kernel.Kernel(self._robot, self._controller, self._safety)
+            if compiled and tick_kernel.covers(self._robot, self._controller)
+            else None
+        )
+        self._compiled = False  # True while the kernel's arrays hold the state
+        self.ran_compiled = False  # whether the latest tick ran in the kernel
+        self._ticks = 0
+        self._snapshot: tuple[int, Snapshot] | None = None
 
-    # -- operator actions ----------------------------------------------------------
+    # -- the objects, always up to date when seen --------------------------------------
+
+    def _objects(self) -> None:
+        """Bring the objects up to date after compiled ticks; the next tick is Python's."""
+        if self._compiled:
+            self._last_command = self.last_command
+            self._kernel.restore()
+            self._compiled = False
+
+    @property
+    def robot(self) -> SimulatedRobot:
+        self._objects()
+        return self._robot
+
+    @property
+    def controller(self) -> WorldController:
+        self._objects()
+        return self._controller
+
+    @property
+    def safety(self) -> SafetySupervisor:
+        self._objects()
+        return self._safety
+
+    # -- what the console reads every tick, without leaving the compiled tick ----------
 
     @property
     def t_s(self) -> float:
-        return self.robot.t_s
+        return float(self._kernel.state[_T]) if self._compiled else self._robot.t_s
 
     @property
     def world(self) -> Environment:
-        return self.controller.world
+        return self._controller.world  # only operator actions change it
 
     @property
     def walking(self) -> bool:
-        return self.robot.subject.walking
+        return self._robot.subject.walking  # only operator actions change it
+
+    @property
+    def body_weight_support(self) -> float:
+        return self._robot.body_weight_support  # only operator actions change it
+
+    @property
+    def strides_completed(self) -> int:
+        if self._compiled:
+            return int(self._kernel.state[_STRIDES])
+        return self._robot.subject.strides_completed
+
+    @property
+    def truth(self) -> PlantTruth:
+        if self._compiled:
+            return tick_kernel.truth_of(self._kernel.state[: tick_kernel.SCALARS].tolist())
+        return self._robot.truth
+
+    @property
+    def last_command(self) -> CommandFrame:
+        """What the supervisor let through to the robot in the latest tick (Nm)."""
+        if self._compiled:
+            state = self._kernel.state
+            return CommandFrame(float(state[_OUT1]), float(state[_OUT2]))
+        return self._last_command
+
+    @property
+    def safety_state(self) -> tuple[SafetyState, str | None]:
+        """The supervisor's state and cause (compiled ticks never change them)."""
+        return self._safety.state, self._safety.cause
+
+    def drain_safety_events(self) -> list[SafetyEvent]:
+        """The supervisor's undrained events (only Python ticks and actions log any)."""
+        return self._safety.drain_events()
+
+    # -- operator actions ----------------------------------------------------------
 
     def start_walking(self) -> None:
         """Enable the drives and the rendering; the subject starts to walk."""
@@ -254,44 +344,111 @@ class Rig:
 
     # -- the tick ------------------------------------------------------------------
 
-    def tick(self, tick_late_s: float = 0.0) -> Snapshot:
-        robot, safety = self.robot, self.safety
+    def tick(self, tick_late_s: float = 0.0) -> None:
+        """Read, control, filter, write, step: one tick of ``dt_s``."""
+        self._ticks += 1
+        kernel = self._kernel
+        if self._compiled or (kernel is not None and self._enter_compiled()):
+            state = kernel.state
+            if state[_NOISE_AT] > _NOISE_REFILL_AT:
+                self._robot.noise_at = int(state[_NOISE_AT])
+                self._robot.refill_noise()
+                state[_NOISE_AT] = 0
+            code = tick_kernel.tick(
+                state, kernel.work, kernel.constants, kernel.legs, self._robot.noise, tick_late_s
+            )
+            if code == NOMINAL:
+                self.ran_compiled = True
+                return
+            self._objects()  # the kernel left the state as it was: Python takes this tick
+        self.ran_compiled = False
+        robot, safety = self._robot, self._safety
         frame = robot.read()
-        cmd = self.controller.update(frame.t_s, self.dt_s, frame)
+        cmd = self._controller.update(frame.t_s, self.dt_s, frame)
         cmd = safety.filter(frame, cmd, tick_late_s=tick_late_s)
         if safety.power_off_requested and robot.active:
             robot.deactivate()
         robot.write(cmd)
         robot.step(self.dt_s)
-        self.last_command = cmd
-        self.snapshot = self._snapshot()
-        return self.snapshot
+        self._last_command = cmd
 
-    def _snapshot(self) -> Snapshot:
-        robot, c = self.robot, self.controller
+    def _enter_compiled(self) -> bool:
+        if not self._kernel.ready():
+            return False
+        self._kernel.export()
+        self._compiled = True
+        return True
+
+    @property
+    def snapshot(self) -> Snapshot:
+        """The latest tick's state for the console (built once per tick, on demand)."""
+        cached = self._snapshot
+        if cached is not None and cached[0] == self._ticks:
+            return cached[1]
+        snap = self._snapshot_compiled() if self._compiled else self._snapshot_objects()
+        self._snapshot = (self._ticks, snap)
+        return snap
+
+    def _snapshot_objects(self) -> Snapshot:
+        robot, c = self._robot, self._controller
         truth, subject, frame = robot.truth, robot.subject, robot.read()
+        return self._snapshot_of(
+            truth,
+            subject.phase,
+            subject.target,
+            (frame.tau_int1, frame.tau_int2),
+            frame.grf_n,
+            c.blend,
+            c.tau_ref,
+            c.gravity,
+            c.buoyancy,
+            c.drag,
+            c.limited,
+        )
+
+    def _snapshot_compiled(self) -> Snapshot:
+        v = self._kernel.state[: tick_kernel.SCALARS].tolist()
+        phase, th1, th2, ti1, ti2, grf_n, blend, *rest = tick_kernel.TELEMETRY(v)
+        r1, r2, g1, g2, b1, b2, d1, d2, limited = rest
+        return self._snapshot_of(
+            tick_kernel.truth_of(v),
+            phase,
+            (th1, th2),
+            (ti1, ti2),
+            grf_n,
+            blend,
+            (r1, r2),
+            (g1, g2),
+            (b1, b2),
+            (d1, d2),
+            bool(limited),
+        )
+
+    def _snapshot_of(
+        self, truth, phase, target, tau_int, grf_n, blend, tau_ref, gravity, buoyancy, drag, limited
+    ) -> Snapshot:
         leg = self.config.leg
-        ref = subject.target
         l1, l2 = leg.thigh_length_m, leg.shank_length_m
+        state, cause = self._safety.state, self._safety.cause
         return Snapshot(
             t_s=truth.t_s,
-            walking=subject.walking,
-            environment=c.world.slug,
-            blend=c.blend,
-            gait_phase=subject.phase,
+            walking=self._robot.subject.walking,
+            environment=self._controller.world.slug,
+            blend=blend,
+            gait_phase=phase,
             theta=(truth.theta1, truth.theta2),
             omega=(truth.omega1, truth.omega2),
-            ankle_target_m=kinematics.ankle_position(l1, l2, ref[0], ref[1]),
+            ankle_target_m=kinematics.ankle_position(l1, l2, target[0], target[1]),
             ankle_actual_m=kinematics.ankle_position(l1, l2, truth.theta1, truth.theta2),
-            tau_int=(frame.tau_int1, frame.tau_int2),
-            tau_ref=c.tau_ref,
+            tau_int=tau_int,
+            tau_ref=tau_ref,
             tau_motor=(truth.tau_motor1, truth.tau_motor2),
             tau_muscle=(truth.tau_muscle1, truth.tau_muscle2),
-            gravity=c.gravity,
-            buoyancy=c.buoyancy,
-            drag=c.drag,
-            grf_n=frame.grf_n,
-            render_limited=c.limited,
-            safety_state=self.safety.state.name,
-            safety_cause=self.safety.cause,
+            gravity=gravity,
+            buoyancy=buoyancy,
+            drag=drag,
+            grf_n=grf_n,
+            render_limited=limited,
+            safety_state=state.name,
+            safety_cause=cause,
         )

@@ -212,7 +212,8 @@ def test_a_non_finite_world_faults_and_leaves_nothing_behind():
     assert rig.safety.state is SafetyState.IDLE
     rig.start_walking()
     for _ in range(1500):
-        snap = rig.tick()
+        rig.tick()
+    snap = rig.snapshot
     assert snap.safety_state == "ACTIVE"
     assert all(math.isfinite(t) for t in (*snap.tau_ref, *snap.tau_motor))
 
