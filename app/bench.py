@@ -100,20 +100,43 @@ def _mujoco_leg(env, leg, dt_s: float):
 
 
 def bench_tick() -> dict:
-    """Median and p99 of one full rig tick, beside MuJoCo's mj_step of the same leg."""
+    """Median and p99 of one full rig tick, beside MuJoCo's mj_step of the same leg.
+
+    The rig walks in water, where the tick runs compiled; beside it, the same tick kept
+    in Python (what a tick costs in which the supervisor acts) and the snapshot the
+    server publishes after every tick.
+    """
     from exo_core.rig import Rig, RigConfig
 
-    rig = Rig(RigConfig())
-    rig.set_world(PRESETS["water"])
-    rig.start_walking()
-    for _ in range(2000):  # past the engage ramp and the world blend
-        rig.tick()
+    def walking(compiled: bool) -> Rig:
+        rig = Rig(RigConfig(), compiled=compiled)
+        rig.set_world(PRESETS["water"])
+        rig.start_walking()
+        for _ in range(2000):  # past the engage ramp and the world blend
+            rig.tick()
+        return rig
+
+    rig = walking(compiled=True)
     mujoco, model, data = _mujoco_leg(PRESETS["water"], rig.config.leg, rig.dt_s)
     for _ in range(1000):
         mujoco.mj_step(model, data)
 
-    tick_ns = _per_call_ns(rig.tick, 20_000)
+    compiled_ticks = 0
+
+    def tick() -> None:
+        nonlocal compiled_ticks
+        rig.tick()
+        compiled_ticks += rig.ran_compiled
+
+    tick_ns = _per_call_ns(tick, 20_000)
     step_ns = _per_call_ns(lambda: mujoco.mj_step(model, data), 20_000)
+    python_ns = _per_call_ns(walking(compiled=False).tick, 5_000)
+
+    def publish() -> None:
+        rig.tick()
+        rig.snapshot  # noqa: B018 -- built on first read
+
+    publish_ns = _per_call_ns(publish, 5_000)
     tick_median = float(np.median(tick_ns)) / 1e3
     step_median = float(np.median(step_ns)) / 1e3
     return {
@@ -121,6 +144,9 @@ def bench_tick() -> dict:
         "tick_p99_us": float(np.percentile(tick_ns, 99)) / 1e3,
         "mujoco_step_median_us": step_median,
         "ratio": tick_median / step_median,
+        "compiled_share": compiled_ticks / len(tick_ns),
+        "python_tick_median_us": float(np.median(python_ns)) / 1e3,
+        "snapshot_median_us": float(np.median(publish_ns)) / 1e3 - tick_median,
     }
 
 

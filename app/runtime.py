@@ -61,6 +61,7 @@ def _shown(text: str, limit: int = 40) -> str:
     """``text`` quoted for an error message, cut short: a request's junk is not echoed."""
     return repr(text) if len(text) <= limit else f"{text[:limit]!r}... ({len(text)} characters)"
 
+
 LOOP_STALL = "loop_stall"
 STALL_RANGE_MS = (1.0, 1000.0)
 

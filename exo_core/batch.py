@@ -13,7 +13,7 @@ The kernel calls the scalar rig's own leaf functions (gravity, strip integrals, 
 dynamics, soft limit, GRF torques, the supervisor's shaping), compiled from the same
 source; legs are numpy records whose field names are :class:`LegModel`'s, so those
 functions read them as they read a leg. The stance profile is tabulated. Learning, once
-a stride, stays in numpy. Only this module uses numba; the 1 kHz tick never calls it.
+a stride, stays in numpy. (The rig's own tick is compiled in :mod:`exo_core.tick_kernel`.)
 """
 
 import itertools

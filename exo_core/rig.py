@@ -393,62 +393,62 @@ class Rig:
         robot, c = self._robot, self._controller
         truth, subject, frame = robot.truth, robot.subject, robot.read()
         return self._snapshot_of(
-            truth,
-            subject.phase,
-            subject.target,
-            (frame.tau_int1, frame.tau_int2),
-            frame.grf_n,
-            c.blend,
-            c.tau_ref,
-            c.gravity,
-            c.buoyancy,
-            c.drag,
-            c.limited,
+            (
+                truth.t_s,
+                truth.theta1,
+                truth.theta2,
+                truth.omega1,
+                truth.omega2,
+                subject.target[0],
+                subject.target[1],
+                frame.tau_int1,
+                frame.tau_int2,
+                *c.tau_ref,
+                truth.tau_motor1,
+                truth.tau_motor2,
+                truth.tau_muscle1,
+                truth.tau_muscle2,
+                *c.gravity,
+                *c.buoyancy,
+                *c.drag,
+                frame.grf_n,
+                c.limited,
+                c.blend,
+                subject.phase,
+            )
         )
 
     def _snapshot_compiled(self) -> Snapshot:
-        v = self._kernel.state[: tick_kernel.SCALARS].tolist()
-        phase, th1, th2, ti1, ti2, grf_n, blend, *rest = tick_kernel.TELEMETRY(v)
-        r1, r2, g1, g2, b1, b2, d1, d2, limited = rest
         return self._snapshot_of(
-            tick_kernel.truth_of(v),
+            tick_kernel.PUBLISHED(self._kernel.state[: tick_kernel.SCALARS].tolist())
+        )
+
+    def _snapshot_of(self, v) -> Snapshot:
+        """The snapshot of ``v``, in tick_kernel.PUBLISHED's order."""
+        t, th1, th2, om1, om2, target1, target2, ti1, ti2, r1, r2, m1, m2, mu1, mu2, *v = v
+        g1, g2, b1, b2, d1, d2, grf_n, limited, blend, phase = v
+        leg = self.config.leg
+        l1, l2 = leg.thigh_length_m, leg.shank_length_m
+        safety = self._safety
+        return Snapshot(
+            t,
+            self._robot.subject.walking,
+            self._controller.world.slug,
+            blend,
             phase,
             (th1, th2),
+            (om1, om2),
+            kinematics.ankle_position(l1, l2, target1, target2),
+            kinematics.ankle_position(l1, l2, th1, th2),
             (ti1, ti2),
-            grf_n,
-            blend,
             (r1, r2),
+            (m1, m2),
+            (mu1, mu2),
             (g1, g2),
             (b1, b2),
             (d1, d2),
+            grf_n,
             bool(limited),
-        )
-
-    def _snapshot_of(
-        self, truth, phase, target, tau_int, grf_n, blend, tau_ref, gravity, buoyancy, drag, limited
-    ) -> Snapshot:
-        leg = self.config.leg
-        l1, l2 = leg.thigh_length_m, leg.shank_length_m
-        state, cause = self._safety.state, self._safety.cause
-        return Snapshot(
-            t_s=truth.t_s,
-            walking=self._robot.subject.walking,
-            environment=self._controller.world.slug,
-            blend=blend,
-            gait_phase=phase,
-            theta=(truth.theta1, truth.theta2),
-            omega=(truth.omega1, truth.omega2),
-            ankle_target_m=kinematics.ankle_position(l1, l2, target[0], target[1]),
-            ankle_actual_m=kinematics.ankle_position(l1, l2, truth.theta1, truth.theta2),
-            tau_int=tau_int,
-            tau_ref=tau_ref,
-            tau_motor=(truth.tau_motor1, truth.tau_motor2),
-            tau_muscle=(truth.tau_muscle1, truth.tau_muscle2),
-            gravity=gravity,
-            buoyancy=buoyancy,
-            drag=drag,
-            grf_n=grf_n,
-            render_limited=limited,
-            safety_state=state.name,
-            safety_cause=cause,
+            safety.state.name,
+            safety.cause,
         )

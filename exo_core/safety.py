@@ -23,8 +23,10 @@ States (CORC-style, with a stop reachable from any state)::
 Joint index 1 is the hip, 2 the knee; torques are positive towards positive joint angles.
 Angle conventions live in :mod:`exo_core.kinematics`.
 
-``filter`` runs at 1 kHz in pure Python, so it is plain float math on attributes cached
-in ``__init__``; strings and events are only built on the rare paths (faults, limit onsets).
+``filter`` runs in every tick the rig does not run compiled (every tick in which it acts),
+so it is plain float math on attributes cached in ``__init__``; strings and events are
+only built on the rare paths (faults, limit onsets). :mod:`exo_core.tick_kernel` mirrors
+its checks and shaping for the nominal ticks and hands back any tick in which it acts.
 Time never comes from a clock here: events carry the frame's ``t_s`` or the caller's ``t_s``,
 so a recorded run replays exactly.
 """

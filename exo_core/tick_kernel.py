@@ -789,17 +789,19 @@ _TRUTH = operator.itemgetter(
     )
 )
 _FRAME = operator.itemgetter(*range(int(S.F_T), int(S.F_TM2) + 1))
-TELEMETRY = operator.itemgetter(
+PUBLISHED = operator.itemgetter(
     *(
         int(i)
         for i in (
-            *(S.PHASE, S.TGT0, S.TGT1, S.F_TI1, S.F_TI2, S.F_GRF, S.BLEND, S.REF1, S.REF2),
-            *(S.GRAV1, S.GRAV2, S.BUOY1, S.BUOY2, S.DRAG1, S.DRAG2, S.LIMITED),
+            *(S.T, S.TH1, S.TH2, S.OM1, S.OM2, S.TGT0, S.TGT1, S.F_TI1, S.F_TI2, S.REF1),
+            *(S.REF2, S.MOTOR1, S.MOTOR2, S.MUSCLE1, S.MUSCLE2, S.GRAV1, S.GRAV2, S.BUOY1),
+            *(S.BUOY2, S.DRAG1, S.DRAG2, S.F_GRF, S.LIMITED, S.BLEND, S.PHASE),
         )
     )
 )
-"""(phase, target theta1, theta2, tau_int1, tau_int2, grf, blend, tau_ref1, tau_ref2,
-G1, G2, B1, B2, D1, D2, limited) from a state's scalars as a list."""
+"""What the console's snapshot shows, from a state's scalars as a list: t, theta1,
+theta2, omega1, omega2, the target's theta1 and theta2, tau_int, tau_ref, tau_motor,
+tau_muscle (pairs), G, B, D (pairs), grf, limited, blend, phase."""
 
 
 def truth_of(v) -> PlantTruth:
