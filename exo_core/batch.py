@@ -27,44 +27,22 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from exo_core import dynamics, grf, plant, safety
+from exo_core import dynamics, grf
 from exo_core.body import LegModel
-from exo_core.controller import smoothstep, soft_limit
+from exo_core.compiled import JIT as _JIT  # the leaves: see exo_core.compiled on their cache
+from exo_core.compiled import LEG_DTYPE
+from exo_core.compiled import accelerations as _accelerations
+from exo_core.compiled import gravity as _gravity
+from exo_core.compiled import grf_torques as _grf_torques
+from exo_core.compiled import passive_drag as _drag
+from exo_core.compiled import shape_active as _shape_active
+from exo_core.compiled import soft_limit as _soft_limit
+from exo_core.controller import smoothstep
 from exo_core.environments import PRESETS, Environment
 from exo_core.gait import normal_gait
 from exo_core.rig import RigConfig, _mismatched
 from exo_core.subject import LEARNING_LEAD_S, PHASE_BINS, SMOOTHING_BINS
 
-# The scalar rig's leaf functions, compiled. Cached kernels are keyed on this file only:
-# after changing one of these functions elsewhere, delete exo_core/__pycache__/*.nb[ic]
-# (test_batch then fails, the scalar rig and the stale kernel disagreeing).
-_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
-_leaf = numba.njit(inline="always", **_JIT)
-_gravity = _leaf(dynamics.gravity_scalar)
-_strip_integrals = _leaf(dynamics._strip_integrals)
-_accelerations = _leaf(plant._accelerations)
-_soft_limit = _leaf(soft_limit)
-_grf_torques = _leaf(grf.grf_joint_torques)
-_shape_active = _leaf(safety._shape_active)
-
-LEG_DTYPE = np.dtype(
-    [
-        (name, np.float64)
-        for name in (
-            "thigh_length_m",
-            "shank_length_m",
-            "x1",
-            "y1",
-            "x2",
-            "y2",
-            "j1",
-            "j2",
-            "r1",
-            "r2",
-            "body_mass_kg",
-        )
-    ]
-)
 WORLD_DTYPE = np.dtype([("weight", np.float64), ("drag_factor", np.float64)])
 # grf.vertical_grf_fraction tabulated finely: a lookup costs a tenth of its sine series
 # and differs from it by under 1e-5 of body weight.
@@ -243,17 +221,14 @@ class State(NamedTuple):
 
 @numba.njit(inline="always", **_JIT)
 def _unit_loads(leg, th1, th2, om1, om2):
-    """Gravity at g = 1 and passive drag at rho C_D = 1 (dynamics.drag_scalar's form).
+    """Gravity at g = 1 and passive drag at rho C_D = 1.
 
     Every world's G + B + D is then weight * G1 + drag_factor * D1 (Eqs. 9-11 and the
     passive drag are linear in g and in rho_F C_D), so one evaluation serves all.
     """
     g1, g2 = _gravity(leg, th1, th2, 1.0)
-    l1 = leg.thigh_length_m
-    cos2 = math.cos(th2)
-    i0, i1 = _strip_integrals(l1 * om1 * cos2, om1 + om2, leg.shank_length_m)
-    thigh = leg.r1 * l1 * l1 * l1 * l1 * 0.25 * om1 * abs(om1)
-    return g1, g2, thigh + leg.r2 * (l1 * cos2 * i0 + i1), leg.r2 * i1
+    d1, d2 = _drag(leg, th2, om1, om2, 1.0)
+    return g1, g2, d1, d2
 
 
 @numba.njit(inline="always", **_JIT)

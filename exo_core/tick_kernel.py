@@ -16,50 +16,38 @@ the Python supervisor; this kernel only ever produces ticks in which nothing hap
 The arithmetic follows the Python objects operation by operation (a test holds the two
 paths together over walking, world changes, stops and faults), calling the same leaf
 functions (gravity, drag, ground reaction, forward dynamics, soft limit, shaping),
-compiled from the same source. The layout of the arrays is named by :class:`S` (state)
-and :class:`K` (constants); tables follow the named scalars.
+compiled from the same source (:mod:`exo_core.compiled`). The layout of the arrays is
+named by :class:`S` (state) and :class:`K` (constants); tables follow the named scalars.
 """
 
 import enum
 import math
 import operator
-import types
 
 import numba
 import numpy as np
 
-from exo_core import dynamics, grf, plant, safety
-from exo_core.controller import AIR, WorldController, smoothstep, soft_limit
+from exo_core.compiled import JIT as _JIT
+from exo_core.compiled import LEG_DTYPE
+from exo_core.compiled import accelerations as _accelerations
+from exo_core.compiled import gravity as _gravity
+from exo_core.compiled import grf_torques as _grf_torques
+from exo_core.compiled import passive_drag as _drag
+from exo_core.compiled import shape_active as _shape_active
+from exo_core.compiled import smoothstep as _smoothstep
+from exo_core.compiled import soft_limit as _soft_limit
+from exo_core.compiled import stance_fraction as _stance
+from exo_core.controller import AIR, WorldController
 from exo_core.plant import PlantTruth, SimulatedRobot
 from exo_core.robot import CommandFrame, SensorFrame
 from exo_core.safety import SafetyState, SafetySupervisor
 from exo_core.subject import LEARNING_LEAD_S, PHASE_BINS, SMOOTHING_BINS
 
-_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
-_leaf = numba.njit(inline="always", **_JIT)
-_gravity = _leaf(dynamics.gravity_scalar)
-
-
-def _leaf_calling(function, **compiled):
-    """``function`` compiled, with the module functions it calls swapped for compiled ones."""
-    globals_ = {**function.__globals__, **compiled}
-    return _leaf(types.FunctionType(function.__code__, globals_, function.__name__))
-
-
-_drag = _leaf_calling(
-    dynamics.passive_drag_scalar, _strip_integrals=_leaf(dynamics._strip_integrals)
-)
-_accelerations = _leaf(plant._accelerations)
-_stance = _leaf(grf.vertical_grf_fraction)
-_grf_torques = _leaf(grf.grf_joint_torques)
-_soft_limit = _leaf(soft_limit)
-_smoothstep = _leaf(smoothstep)
-_shape_active = _leaf(safety._shape_active)
-
 NOMINAL = 0
 """Returned when the tick ran and was committed; anything else: run this tick in Python."""
 
 
+@enum.unique  # an overlapping range would alias two fields
 class S(enum.IntEnum):
     """Scalar state, in the units of the objects it mirrors (SI, rad)."""
 
@@ -102,6 +90,7 @@ def state_size(history_cap: int) -> int:
     return HISTORY + 4 * history_cap
 
 
+@enum.unique
 class K(enum.IntEnum):
     """Constants: the rig's configuration and the filter gains the objects compute."""
 
@@ -124,25 +113,7 @@ class K(enum.IntEnum):
 REFERENCE = int(K.COUNT)
 CONSTANTS_SIZE = REFERENCE + 3 * (PHASE_BINS + 1) * 2
 
-# The legs the kernel reads, in LegModel's field names: the true leg, the true frame, the
-# controller's estimates of both.
-LEG_DTYPE = np.dtype(
-    [
-        (name, np.float64)
-        for name in (
-            "thigh_length_m",
-            "shank_length_m",
-            "x1",
-            "y1",
-            "x2",
-            "y2",
-            "j1",
-            "j2",
-            "r1",
-            "r2",
-        )
-    ]
-)
+# The legs the kernel reads: the true leg, the true frame, the controller's estimates.
 TRUE_LEG, TRUE_LINKS, EST_LEG, EST_LINKS = range(4)
 
 
