@@ -1,6 +1,7 @@
 # The console's server: `exoworlds serve --host 0.0.0.0`, data on a volume, non-root.
-# The batch kernel's numba cache goes to /tmp: the installed package is not writable by
-# the service user, who has no home either.
+# The numba kernels' cache goes to /tmp: the installed package is not writable by the
+# service user, who has no home either. The rig's tick kernel is compiled into it at
+# build time, so a container's first start does not spend 15 s compiling.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -18,7 +19,9 @@ COPY app ./app
 RUN pip install . \
     && useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin exoworlds \
     && mkdir /data \
-    && chown exoworlds /data
+    && chown exoworlds /data \
+    && python -c "from exo_core.rig import Rig; Rig()" \
+    && chown -R exoworlds /tmp/numba-cache
 
 USER exoworlds
 VOLUME /data
