@@ -64,26 +64,28 @@ class S(enum.IntEnum):
     # subject
     CADENCE, PHASE, WALKING, STRIDE_T, HIST_COUNT, HIST_HEAD, STRIDES = range(40, 47)
     TGT0, TGT1, TGT2, TGT3, TGT4, TGT5, EXPECT_G, EXPECT_RATIO = range(47, 55)
-    # controller: worlds and the blend (sources summed), filters, outputs
-    BLEND_START, BLEND, WORLD_G, WORLD_RATIO, WORLD_DRAG = range(55, 60)
-    SRC_G, SRC_BG, SRC_DRAG, HAS_SOURCES = range(60, 64)
-    PREV_OM1, PREV_OM2, PREV_REF1, PREV_REF2, ACC1, ACC2, LEAD1, LEAD2 = range(64, 72)
-    PREV_ERR1, PREV_ERR2, GRF, ENGAGE_START, ERR_RATE1, ERR_RATE2 = range(72, 78)
-    REF1, REF2, GRAV1, GRAV2, BUOY1, BUOY2, DRAG1, DRAG2 = range(78, 86)
-    LIMITED, LIMITED_EVER = range(86, 88)
+    # controller: the world, the blend from the sources (a table), filters, outputs
+    BLEND_START, BLEND, WORLD_G, WORLD_RATIO, WORLD_DRAG, SOURCE_COUNT = range(55, 61)
+    PREV_OM1, PREV_OM2, PREV_REF1, PREV_REF2, ACC1, ACC2, LEAD1, LEAD2 = range(61, 69)
+    PREV_ERR1, PREV_ERR2, GRF, ENGAGE_START, ERR_RATE1, ERR_RATE2 = range(69, 75)
+    REF1, REF2, GRAV1, GRAV2, BUOY1, BUOY2, DRAG1, DRAG2 = range(75, 83)
+    LIMITED, LIMITED_EVER = range(83, 85)
     # supervisor
-    OUT1, OUT2, ENC_PREV, LC_PREV, SAFETY_T, PRED1, PRED2 = range(88, 95)
-    COUNT = 95
+    OUT1, OUT2, ENC_PREV, LC_PREV, SAFETY_T, PRED1, PRED2 = range(85, 92)
+    COUNT = 92
 
 
 # Tables after the scalars: the subject's learned torque, feedback sums and counts, its
-# internal model, then the delayed-feedback ring (HISTORY_CAP rows of 4).
+# internal model; the worlds a blend comes from (rows of g, g rho_F / rho_H, rho_F C_D and
+# weight, in the controller's order); then the delayed-feedback ring (HISTORY_CAP rows of 4).
+MAX_SOURCES = 8
 SCALARS = int(S.COUNT)
 LEARNED = SCALARS
 FB_SUM = LEARNED + 2 * (PHASE_BINS + 1)
 FB_COUNT = FB_SUM + 2 * PHASE_BINS
 MODEL = FB_COUNT + PHASE_BINS
-HISTORY = MODEL + 2 * (PHASE_BINS + 1)
+SOURCES = MODEL + 2 * (PHASE_BINS + 1)
+HISTORY = SOURCES + 4 * MAX_SOURCES
 
 
 def state_size(history_cap: int) -> int:
@@ -232,7 +234,7 @@ def _subject(s, k, legs):
 
 
 @numba.njit(inline="always", **_JIT)
-def _controller(s, k, legs):
+def _controller(s, k, legs, tables):
     """controller.WorldController.update on the frame in ``s``; returns the command."""
     dt = k[K.DT]
     ti1, ti2 = s[S.F_TI1], s[S.F_TI2]
@@ -248,12 +250,15 @@ def _controller(s, k, legs):
     buoyancy = -s[S.WORLD_RATIO] * gravity
     drag = s[S.WORLD_DRAG] * blend
     if blend >= 1.0:
-        s[S.HAS_SOURCES] = 0.0
-    elif s[S.HAS_SOURCES] != 0.0:
+        s[S.SOURCE_COUNT] = 0.0
+    else:
         rest = 1.0 - blend
-        gravity += s[S.SRC_G] * rest
-        buoyancy -= s[S.SRC_BG] * rest
-        drag += s[S.SRC_DRAG] * rest
+        for q in range(int(s[S.SOURCE_COUNT])):
+            row = SOURCES + 4 * q
+            weight = tables[row + 3] * rest
+            gravity += tables[row] * weight
+            buoyancy -= tables[row + 1] * weight
+            drag += tables[row + 2] * weight
     g1, g2 = gravity * gu1, gravity * gu2
     b1, b2 = buoyancy * gu1, buoyancy * gu2
     d1, d2 = drag * du1, drag * du2
@@ -436,7 +441,7 @@ def tick(state, work, k, legs, noise, tick_late_s):
     work[:] = state[:n]
     if not _frame_nominal(work, k, tick_late_s):
         return 1
-    u1, u2 = _controller(work, k, legs)
+    u1, u2 = _controller(work, k, legs, state)
     if not (math.isfinite(u1) and math.isfinite(u2)):
         return 1
     out1, acted1 = _shape_active(
@@ -619,7 +624,8 @@ class Kernel:
 
     def ready(self) -> bool:
         """Whether the objects are in the steady state the kernel covers: ACTIVE, no
-        limit latched, nothing injected, drives powered, filters primed."""
+        limit latched, nothing injected, drives powered, filters primed, a blend from at
+        most MAX_SOURCES worlds."""
         sup, robot, c = self.supervisor, self.robot, self.controller
         return (
             sup._state is SafetyState.ACTIVE
@@ -631,6 +637,7 @@ class Kernel:
             and not robot._faults
             and c._prev_omega is not None
             and c._prev_ref is not None
+            and len(c._sources) <= MAX_SOURCES
         )
 
     def export(self) -> None:
@@ -673,16 +680,20 @@ class Kernel:
         s[LEARNED:FB_SUM] = np.ravel(subject._learned)
         s[FB_SUM:FB_COUNT] = np.ravel(subject._fb_sum)
         s[FB_COUNT:MODEL] = subject._fb_count
-        s[MODEL:HISTORY] = np.ravel(subject._model)
+        s[MODEL:SOURCES] = np.ravel(subject._model)
 
         world = c._target
         s[S.BLEND_START], s[S.BLEND] = c._blend_start, c._blend
         s[S.WORLD_G], s[S.WORLD_RATIO] = world.g_m_s2, world.buoyancy_ratio
         s[S.WORLD_DRAG] = world.drag_factor
-        s[S.SRC_G] = sum(e.g_m_s2 * w for e, w in c._sources)
-        s[S.SRC_BG] = sum(e.buoyancy_ratio * e.g_m_s2 * w for e, w in c._sources)
-        s[S.SRC_DRAG] = sum(e.drag_factor * w for e, w in c._sources)
-        s[S.HAS_SOURCES] = bool(c._sources)
+        s[S.SOURCE_COUNT] = len(c._sources)
+        for q, (e, w) in enumerate(c._sources):
+            s[SOURCES + 4 * q : SOURCES + 4 * q + 4] = (
+                e.g_m_s2,
+                e.buoyancy_ratio * e.g_m_s2,
+                e.drag_factor,
+                w,
+            )
         s[S.PREV_OM1], s[S.PREV_OM2] = c._prev_omega
         s[S.PREV_REF1], s[S.PREV_REF2] = c._prev_ref
         s[S.ACC1], s[S.ACC2], s[S.LEAD1], s[S.LEAD2] = *c._alpha, *c._lead
@@ -726,7 +737,7 @@ class Kernel:
         subject._fb_count = [int(n) for n in s[FB_COUNT:MODEL]]
 
         c._blend = v[S.BLEND]
-        if not v[S.HAS_SOURCES]:
+        if not v[S.SOURCE_COUNT]:
             c._sources = []
         c._prev_omega = (v[S.PREV_OM1], v[S.PREV_OM2])
         c._prev_ref = (v[S.PREV_REF1], v[S.PREV_REF2])

@@ -5,8 +5,10 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from exo_core.environments import PRESETS
+from exo_core.environments import PRESETS, Environment
 from exo_core.plant import NOISE_BLOCK, ExoParameters
 from exo_core.rig import Rig, RigConfig
 from exo_core.safety import SafetyState
@@ -162,3 +164,33 @@ def test_configurations_the_kernel_does_not_cover_stay_in_python():
             rig.tick()
         assert not rig.ran_compiled
         assert math.isfinite(rig.snapshot.tau_ref[0])
+
+
+worlds = st.builds(
+    lambda g, rho, log_mu: Environment("custom", "Custom", g, rho, 10.0**log_mu),
+    st.floats(0.0, 50.0),
+    st.floats(0.0, 3000.0),
+    st.floats(-6.0, 5.0),
+)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(first=worlds, second=worlds, switch_at=st.integers(1, 2500), seed=st.integers(0, 99))
+def test_for_any_custom_worlds_both_ticks_agree(first, second, switch_at, seed):
+    traces = []
+    for compiled in (False, True):
+        rig = Rig(RigConfig(seed=seed), compiled=compiled)
+        rig.set_world(first)
+        rig.start_walking()
+        rows = []
+        for n in range(3000):
+            if n == switch_at:
+                rig.set_world(second)
+            rig.tick()
+            cmd, truth = rig.last_command, rig.truth
+            rows.append((cmd.tau1, cmd.tau2, truth.theta1, truth.theta2, truth.tau_muscle1))
+        events = [(e.t_s, e.kind, e.cause) for e in rig.safety.events]
+        traces.append((np.array(rows), events))
+    (python, python_events), (compiled, compiled_events) = traces
+    assert np.array_equal(python, compiled, equal_nan=True)
+    assert compiled_events == python_events
