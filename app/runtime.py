@@ -189,7 +189,7 @@ class Runtime:
     def settings(self) -> dict[str, float]:
         return {
             "walking_speed_m_s": self._walking_speed,
-            "body_weight_support": self._rig.body_weight_support,
+            "body_weight_support": self._loop.call(lambda rig: rig.body_weight_support),
         }
 
     # -- operator actions ----------------------------------------------------------------

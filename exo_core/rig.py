@@ -13,8 +13,10 @@ Nothing reaches the robot except through ``safety.filter``. While the subject wa
 nothing is out of the ordinary, the same tick runs compiled (:mod:`exo_core.tick_kernel`)
 on arrays; the first tick in which the supervisor would act runs here in Python, on
 objects brought up to date, and so does every operator action. Reading ``robot``,
-``controller`` or ``safety`` brings the objects up to date too, so they are never seen
-stale. :attr:`Rig.snapshot` is the latest tick's state for the console, immutable.
+``controller`` or ``safety`` brings the objects up to date too, and hands the next tick
+to Python; a reference to them kept across ticks is not kept up to date, so read them
+through the rig each time, and change them only through the rig's methods.
+:attr:`Rig.snapshot` is the latest tick's state for the console, immutable.
 """
 
 import dataclasses
@@ -170,7 +172,7 @@ def _mismatched(leg: LegModel, fraction: float) -> LegModel:
     )
 
 
-# The kernel reads up to three normals a tick; below this many left, they are refilled.
+# The kernel reads up to three normals a tick: with fewer left, the block is refilled.
 _NOISE_REFILL_AT = NOISE_BLOCK - 3
 # Plain indices: Python reads IntEnum members slowly.
 _NOISE_AT, _T, _STRIDES, _OUT1, _OUT2 = (
@@ -381,7 +383,9 @@ class Rig:
 
     @property
     def snapshot(self) -> Snapshot:
-        """The latest tick's state for the console (built once per tick, on demand)."""
+        """The latest tick's numbers for the console, with the world and safety state as
+        they are when it is first read (built once per tick, on demand; the control loop
+        reads it right after each tick)."""
         cached = self._snapshot
         if cached is not None and cached[0] == self._ticks:
             return cached[1]

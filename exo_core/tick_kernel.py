@@ -432,7 +432,7 @@ def _plant(s, k, legs, noise):
 
 @numba.njit(**_JIT)
 def tick(state, work, k, legs, noise, tick_late_s):
-    """One nominal tick on ``state``; NOMINAL if it ran, else 1 and ``state`` untouched.
+    """One nominal tick on ``state``; NOMINAL if it ran, else 1 with ``state`` as it was.
 
     ``work`` is scratch of the scalars' size: the tick runs on it, and it is copied back
     only when nothing in it would have made the supervisor act.
@@ -624,8 +624,10 @@ class Kernel:
 
     def ready(self) -> bool:
         """Whether the objects are in the steady state the kernel covers: ACTIVE, no
-        limit latched, nothing injected, drives powered, filters primed, a blend from at
-        most MAX_SOURCES worlds."""
+        limit latched, no fault pending or being counted (a sensor's stale frames
+        included), nothing injected, drives powered, filters primed, a blend from at most
+        MAX_SOURCES worlds. ``restore`` relies on it: what it does not copy back is what
+        this requires, and a compiled tick keeps it so."""
         sup, robot, c = self.supervisor, self.robot, self.controller
         return (
             sup._state is SafetyState.ACTIVE
@@ -633,6 +635,9 @@ class Kernel:
             and not sup.power_off_requested
             and sup._enc_prev is not None
             and sup._lc_prev is not None
+            and sup._enc_still == 0
+            and sup._lc_still == 0
+            and sup._fault_key_prev is None
             and robot._active
             and not robot._faults
             and c._prev_omega is not None
@@ -710,7 +715,7 @@ class Kernel:
         s[S.PRED1], s[S.PRED2] = sup._drive_pred1, sup._drive_pred2
 
     def restore(self) -> None:
-        """Arrays -> objects, after compiled ticks (each of which was nominal)."""
+        """Arrays -> objects, after ``export`` and any number of compiled ticks."""
         s, robot, c, sup = self.state, self.robot, self.controller, self.supervisor
         subject = robot.subject
         v = s[: int(S.COUNT)].tolist()

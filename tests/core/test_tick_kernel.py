@@ -152,6 +152,27 @@ def test_a_broken_reading_mid_walk_is_the_python_supervisors_fault():
     assert not rig.ran_compiled
 
 
+@pytest.mark.parametrize("joint", ["hip", "knee"])
+def test_a_sensor_frozen_for_one_frame_then_repaired_still_faults(joint):
+    """The stale frame counted before a repair belongs to the fault: the kernel must not
+    take over with it pending (Python counts its second stale frame and faults)."""
+    states = []
+    for compiled in (False, True):
+        rig = Rig(RigConfig(), compiled=compiled)
+        rig.start_walking()
+        for _ in range(3063):
+            rig.tick()
+        rig.inject_fault("encoder_frozen", joint)
+        rig.tick()
+        rig.tick()
+        rig.clear_faults()
+        rig.tick()
+        states.append(rig.safety_state)
+    assert states[0] == states[1]
+    assert states[1][0] is SafetyState.FAULT
+    assert "frozen encoder_seq" in states[1][1]
+
+
 def test_configurations_the_kernel_does_not_cover_stay_in_python():
     ideal = RigConfig(exo=ExoParameters(transparent=True))
     paper_drag = RigConfig(
