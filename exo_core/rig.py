@@ -9,13 +9,14 @@ One tick is ros2_control's read / update / write split with the safety layer in 
     robot.write(cmd)
     robot.step(dt)
 
-Nothing reaches the robot except through ``safety.filter``. While the subject walks and
-nothing is out of the ordinary, the same tick runs compiled (:mod:`exo_core.tick_kernel`)
-on arrays; the first tick in which the supervisor would act runs here in Python, on
-objects brought up to date, and so does every operator action. Reading ``robot``,
-``controller`` or ``safety`` brings the objects up to date too, and hands the next tick
-to Python; a reference to them kept across ticks is not kept up to date, so read them
-through the rig each time, and change them only through the rig's methods.
+Nothing reaches the robot except through ``safety.filter``. While nothing is out of the
+ordinary (the subject walks or stands, a stop ramps down), the same tick runs compiled
+(:mod:`exo_core.tick_kernel`) on arrays; the first tick in which the supervisor would
+act runs here in Python, on objects brought up to date, and so does every operator
+action. Reading ``robot``, ``controller`` or ``safety`` brings the objects up to date
+too (the next tick copies them back into the arrays); a reference to them kept across
+ticks is not kept up to date, so read them through the rig each time, and change them
+only through the rig's methods.
 :attr:`Rig.snapshot` is the latest tick's state for the console, immutable.
 """
 

@@ -2,10 +2,11 @@
 
 :class:`exo_core.rig.Rig` ticks the Python objects of :mod:`exo_core.plant`,
 :mod:`exo_core.subject`, :mod:`exo_core.controller` and :mod:`exo_core.safety` whenever
-anything out of the ordinary happens: the supervisor is not ACTIVE, a limit acts, a
-reading is broken, late or implausible, a fault is injected, the configuration is one
-this kernel does not cover. The rest of the time (a subject walking in a world, which
-is nearly every tick) this module runs the same tick on one flat array of numbers.
+anything out of the ordinary happens: a limit acts, a reading is broken, late or
+implausible, a fault is injected or being counted, the drives were cut, the
+configuration is one this kernel does not cover. The rest of the time (a subject
+walking in a world, or standing, or a stop ramping down: nearly every tick) this module
+runs the same tick on one flat array of numbers.
 
 It works on a copy of the state and commits the copy only if the tick was nominal. If
 anything would have made the supervisor act (a fault, a limit, a broken command), it
@@ -72,7 +73,8 @@ class S(enum.IntEnum):
     LIMITED, LIMITED_EVER = range(83, 85)
     # supervisor
     OUT1, OUT2, ENC_PREV, LC_PREV, SAFETY_T, PRED1, PRED2 = range(85, 92)
-    COUNT = 92
+    SHAPING, RAMP_LEFT, RAMP_FROM1, RAMP_FROM2, DRIVES_ON = range(92, 97)
+    COUNT = 97
 
 
 # Tables after the scalars: the subject's learned torque, feedback sums and counts, its
@@ -107,8 +109,8 @@ class K(enum.IntEnum):
     STRENGTH1, STRENGTH2, ADAPT_GAIN, START_STOP = range(52, 56)
     SAT1, SAT2, SUBSTEPS, CK1, CK2, CC1, CC2 = range(56, 63)
     COUL1, COUL2, VISC1, VISC2, ENC_STEP, BIAS1, BIAS2 = range(63, 70)
-    LC_NOISE, INSOLE_NOISE, AIR_BUOY, BODY_MASS = range(70, 74)
-    COUNT = 74
+    LC_NOISE, INSOLE_NOISE, AIR_BUOY, BODY_MASS, RAMP_TICKS, DAMPING = range(70, 76)
+    COUNT = 76
 
 
 # The gait reference over phase at unit stride time, (theta, omega, alpha) x bins x joints.
@@ -362,8 +364,10 @@ def _plant(s, k, legs, noise):
     tau_m1, tau_m2 = _subject(s, k, legs)
     force = _stance(s[S.PHASE]) * k[K.BODY_MASS] * 9.81 * (1.0 - s[S.SUPPORT])
     d1, d2 = _drag(leg, s[S.TH2], s[S.OM1], s[S.OM2], k[K.AIR_DRAG])
-    cmd1 = max(-k[K.SAT1], min(k[K.SAT1], s[S.CMD1]))
-    cmd2 = max(-k[K.SAT2], min(k[K.SAT2], s[S.CMD2]))
+    cmd1 = cmd2 = 0.0
+    if s[S.DRIVES_ON] != 0.0:
+        cmd1 = max(-k[K.SAT1], min(k[K.SAT1], s[S.CMD1]))
+        cmd2 = max(-k[K.SAT2], min(k[K.SAT2], s[S.CMD2]))
     n = int(k[K.SUBSTEPS])
     h = dt / n
     lag = k[K.A_MOTOR]
@@ -430,6 +434,39 @@ def _plant(s, k, legs, noise):
     s[S.F_TM1], s[S.F_TM2] = s[S.MOTOR1], s[S.MOTOR2]
 
 
+@numba.njit(inline="always", **_JIT)
+def _shaped(s, k, u1, u2):
+    """SafetySupervisor.filter's ACTIVE output; NaN when a limit acts (Python's to log)."""
+    out1, acted1 = _shape_active(
+        u1, s[S.OUT1], s[S.F_TH1], s[S.F_OM1], k[K.TMAX1], k[K.AMIN1], k[K.AMAX1],
+        k[K.VMAX1], k[K.STEP1],
+    )  # fmt: skip
+    out2, acted2 = _shape_active(
+        u2, s[S.OUT2], s[S.F_TH2], s[S.F_OM2], k[K.TMAX2], k[K.AMIN2], k[K.AMAX2],
+        k[K.VMAX2], k[K.STEP2],
+    )  # fmt: skip
+    if acted1 or acted2:
+        return math.nan, math.nan
+    return out1, out2
+
+
+@numba.njit(inline="always", **_JIT)
+def _stopped(s, k):
+    """SafetySupervisor._stopped_output for a good frame: the ramp, then zero or damping."""
+    if s[S.RAMP_LEFT] > 0.0:
+        s[S.RAMP_LEFT] -= 1.0
+        fraction = s[S.RAMP_LEFT] / k[K.RAMP_TICKS]
+        return s[S.RAMP_FROM1] * fraction, s[S.RAMP_FROM2] * fraction
+    damping = k[K.DAMPING]
+    if math.isnan(damping):  # stop_mode "zero"
+        return 0.0, 0.0
+    prev1, prev2 = s[S.OUT1], s[S.OUT2]
+    tmax1, tmax2, step1, step2 = k[K.TMAX1], k[K.TMAX2], k[K.STEP1], k[K.STEP2]
+    want1 = min(tmax1, max(-tmax1, -damping * s[S.F_OM1], prev1 - step1), prev1 + step1)
+    want2 = min(tmax2, max(-tmax2, -damping * s[S.F_OM2], prev2 - step2), prev2 + step2)
+    return want1, want2
+
+
 @numba.njit(**_JIT)
 def tick(state, work, k, legs, noise, tick_late_s):
     """One nominal tick on ``state``; NOMINAL if it ran, else 1 with ``state`` as it was.
@@ -444,30 +481,12 @@ def tick(state, work, k, legs, noise, tick_late_s):
     u1, u2 = _controller(work, k, legs, state)
     if not (math.isfinite(u1) and math.isfinite(u2)):
         return 1
-    out1, acted1 = _shape_active(
-        u1,
-        work[S.OUT1],
-        work[S.F_TH1],
-        work[S.F_OM1],
-        k[K.TMAX1],
-        k[K.AMIN1],
-        k[K.AMAX1],
-        k[K.VMAX1],
-        k[K.STEP1],
-    )
-    out2, acted2 = _shape_active(
-        u2,
-        work[S.OUT2],
-        work[S.F_TH2],
-        work[S.F_OM2],
-        k[K.TMAX2],
-        k[K.AMIN2],
-        k[K.AMAX2],
-        k[K.VMAX2],
-        k[K.STEP2],
-    )
-    if acted1 or acted2:
-        return 1
+    if work[S.SHAPING] != 0.0:
+        out1, out2 = _shaped(work, k, u1, u2)
+        if math.isnan(out1):
+            return 1
+    else:
+        out1, out2 = _stopped(work, k)
     # From here on the tick is nominal: commit, then the plant (and the subject's tables,
     # which only the plant step writes) run on the state itself.
     work[S.ENC_PREV], work[S.LC_PREV] = work[S.F_ENC_SEQ], work[S.F_LC_SEQ]
@@ -591,6 +610,8 @@ def _constants(
         K.INSOLE_NOISE: exo.insole_noise_n,
         K.AIR_BUOY: 1.0 - AIR.buoyancy_ratio,
         K.BODY_MASS: robot.leg.body_mass_kg,
+        K.RAMP_TICKS: supervisor._ramp_ticks,
+        K.DAMPING: math.nan if supervisor._damping is None else supervisor._damping,
     }
     assert len(values) == K.COUNT, "every constant is set"
     for index, value in values.items():
@@ -623,22 +644,21 @@ class Kernel:
         tick(self.state, self.work, self.constants, self.legs, robot.noise, 0.0)
 
     def ready(self) -> bool:
-        """Whether the objects are in the steady state the kernel covers: ACTIVE, no
-        limit latched, no fault pending or being counted (a sensor's stale frames
-        included), nothing injected, drives powered, filters primed, a blend from at most
-        MAX_SOURCES worlds. ``restore`` relies on it: what it does not copy back is what
-        this requires, and a compiled tick keeps it so."""
+        """Whether the objects are in a state the kernel covers: no limit latched, no
+        fault pending or being counted (a sensor's stale frames included), nothing
+        injected, drives not powered off by a fault, filters primed, a blend from at most
+        MAX_SOURCES worlds; any supervisor state (outside ACTIVE the output is the stop
+        ramp, then zero or damping). ``restore`` relies on it: what it does not copy back
+        is what this requires, and a compiled tick keeps it so."""
         sup, robot, c = self.supervisor, self.robot, self.controller
         return (
-            sup._state is SafetyState.ACTIVE
-            and not (sup._latched[0] or sup._latched[1])
+            not (sup._latched[0] or sup._latched[1])
             and not sup.power_off_requested
             and sup._enc_prev is not None
             and sup._lc_prev is not None
             and sup._enc_still == 0
             and sup._lc_still == 0
             and sup._fault_key_prev is None
-            and robot._active
             and not robot._faults
             and c._prev_omega is not None
             and c._prev_ref is not None
@@ -711,6 +731,13 @@ class Kernel:
         s[S.LIMITED], s[S.LIMITED_EVER] = c.limited, c.limited_ever
 
         s[S.OUT1], s[S.OUT2] = sup._out1, sup._out2
+        s[S.SHAPING] = sup._state is SafetyState.ACTIVE
+        s[S.RAMP_LEFT], s[S.RAMP_FROM1], s[S.RAMP_FROM2] = (
+            sup._ramp_left,
+            sup._ramp_from1,
+            sup._ramp_from2,
+        )
+        s[S.DRIVES_ON] = robot._active
         s[S.ENC_PREV], s[S.LC_PREV], s[S.SAFETY_T] = sup._enc_prev, sup._lc_prev, sup._t_s
         s[S.PRED1], s[S.PRED2] = sup._drive_pred1, sup._drive_pred2
 
@@ -762,6 +789,7 @@ class Kernel:
         sup._enc_still = sup._lc_still = 0
         sup._t_s, sup._fault_key_prev = v[S.SAFETY_T], None
         sup._drive_pred1, sup._drive_pred2 = v[S.PRED1], v[S.PRED2]
+        sup._ramp_left = int(v[S.RAMP_LEFT])
 
 
 # Python reads members of an IntEnum slowly (a quarter of a microsecond each); the

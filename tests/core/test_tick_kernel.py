@@ -55,8 +55,8 @@ def _scenario(rig: Rig):
     yield from ticks(1500)
 
 
-def _run(compiled: bool) -> tuple[np.ndarray, list, int]:
-    rig = Rig(RigConfig(seed=3), compiled=compiled)
+def _run(compiled: bool, config: RigConfig = RigConfig(seed=3)) -> tuple[np.ndarray, list, int]:
+    rig = Rig(config, compiled=compiled)
     rows, in_kernel = [], 0
     for _ in _scenario(rig):
         s, truth, cmd = rig.snapshot, rig.truth, rig.last_command
@@ -91,16 +91,20 @@ def _run(compiled: bool) -> tuple[np.ndarray, list, int]:
     return np.array(rows, dtype=float), events, in_kernel
 
 
-@pytest.fixture(scope="module")
-def both():
-    return _run(compiled=False), _run(compiled=True)
+DAMPING = RigConfig(seed=4, limits=dataclasses.replace(RigConfig().limits, stop_mode="damping"))
+
+
+@pytest.fixture(scope="module", params=["zero", "damping"])
+def both(request):
+    config = RigConfig(seed=3) if request.param == "zero" else DAMPING
+    return _run(compiled=False, config=config), _run(compiled=True, config=config)
 
 
 def test_the_compiled_tick_gives_the_python_ticks_numbers_and_events(both):
     (python, python_events, none), (compiled, compiled_events, used) = both
     assert np.array_equal(python, compiled, equal_nan=True)  # the same numbers, to the bit
     assert none == 0
-    assert used > 0.6 * len(compiled)  # stops, faults and peanut butter's limits aside
+    assert used > 0.9 * len(compiled)  # peanut butter's limits and the faults aside
     assert compiled_events == python_events
     kinds = {kind for _, kind, *_ in compiled_events}
     assert {"transition", "fault", "limit"} <= kinds  # the scenario exercised them all
@@ -109,6 +113,16 @@ def test_the_compiled_tick_gives_the_python_ticks_numbers_and_events(both):
 def test_the_scenario_outlasts_a_block_of_noise(both):
     (python, _, _), _ = both
     assert len(python) * 3 > 2 * NOISE_BLOCK  # the refill was crossed more than once
+
+
+def test_standing_idle_runs_compiled_and_never_moves_the_drives():
+    rig = Rig(RigConfig())
+    for _ in range(500):
+        rig.tick()
+        assert (rig.last_command.tau1, rig.last_command.tau2) == (0.0, 0.0)
+    assert rig.ran_compiled
+    assert rig.safety_state == (SafetyState.IDLE, None)
+    assert rig.truth.tau_motor1 == rig.truth.tau_motor2 == 0.0
 
 
 def test_steady_walking_runs_compiled():
