@@ -58,11 +58,14 @@ def bench_core() -> dict:
     }
 
 
-def _per_call_ns(fn: Callable[[], object], calls: int) -> np.ndarray:
-    """Cost of each of ``calls`` calls, in nanoseconds."""
+def _per_call_ns(fn: Callable[[], object], calls: int, pause_s: float = 0.0) -> np.ndarray:
+    """Cost of each of ``calls`` calls, in nanoseconds; ``pause_s`` of sleep before each
+    (as in a 1 kHz loop, where every call starts on caches the sleep let go cold)."""
     costs = np.empty(calls)
-    clock = time.perf_counter_ns
+    clock, sleep = time.perf_counter_ns, time.sleep
     for i in range(calls):
+        if pause_s:
+            sleep(pause_s)
         start = clock()
         fn()
         costs[i] = clock() - start
@@ -102,9 +105,10 @@ def _mujoco_leg(env, leg, dt_s: float):
 def bench_tick() -> dict:
     """Median and p99 of one full rig tick, beside MuJoCo's mj_step of the same leg.
 
-    The rig walks in water, where the tick runs compiled; beside it, the same tick kept
-    in Python (what a tick costs in which the supervisor acts) and the snapshot the
-    server publishes after every tick.
+    The rig walks in water, where the tick runs compiled. Back to back (the figures the
+    targets are about), then paced by a 0.9 ms sleep as in the 1 kHz loop, for both;
+    beside them, the same tick kept in Python (what a tick costs in which the supervisor
+    acts) and the snapshot the server publishes after every tick.
     """
     from exo_core.rig import Rig, RigConfig
 
@@ -130,6 +134,8 @@ def bench_tick() -> dict:
 
     tick_ns = _per_call_ns(tick, 20_000)
     step_ns = _per_call_ns(lambda: mujoco.mj_step(model, data), 20_000)
+    paced_tick_ns = _per_call_ns(tick, 2_000, pause_s=0.0009)
+    paced_step_ns = _per_call_ns(lambda: mujoco.mj_step(model, data), 2_000, pause_s=0.0009)
     python_ns = _per_call_ns(walking(compiled=False).tick, 5_000)
 
     def publish() -> None:
@@ -144,7 +150,10 @@ def bench_tick() -> dict:
         "tick_p99_us": float(np.percentile(tick_ns, 99)) / 1e3,
         "mujoco_step_median_us": step_median,
         "ratio": tick_median / step_median,
-        "compiled_share": compiled_ticks / len(tick_ns),
+        "paced_tick_median_us": float(np.median(paced_tick_ns)) / 1e3,
+        "paced_tick_p99_us": float(np.percentile(paced_tick_ns, 99)) / 1e3,
+        "paced_mujoco_step_median_us": float(np.median(paced_step_ns)) / 1e3,
+        "compiled_share": compiled_ticks / (len(tick_ns) + len(paced_tick_ns)),
         "python_tick_median_us": float(np.median(python_ns)) / 1e3,
         "snapshot_median_us": float(np.median(publish_ns)) / 1e3 - tick_median,
     }

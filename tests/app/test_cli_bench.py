@@ -21,3 +21,4 @@ def test_bench_tick_reports_the_tick_beside_mujoco():
     assert result["tick_p99_us"] >= result["tick_median_us"]
     assert result["compiled_share"] == 1.0  # walking in water, nothing makes Python tick
     assert result["python_tick_median_us"] > result["tick_median_us"]
+    assert {"paced_tick_median_us", "paced_mujoco_step_median_us"} <= set(result)
