@@ -491,11 +491,13 @@ def tick(state, work, k, legs, noise, tick_late_s):
     # which only the plant step writes) run on the state itself.
     work[S.ENC_PREV], work[S.LC_PREV] = work[S.F_ENC_SEQ], work[S.F_LC_SEQ]
     work[S.SAFETY_T] = work[S.F_T]
-    work[S.OUT1], work[S.OUT2] = out1, out2
+    if out1 != work[S.OUT1] or out2 != work[S.OUT2]:
+        # As the supervisor: an equal output keeps the held frame (a -0.0 stays -0.0).
+        work[S.OUT1], work[S.OUT2] = out1, out2
     gain = k[K.A_DRIVE]
     work[S.PRED1] += gain * (out1 - work[S.PRED1])
     work[S.PRED2] += gain * (out2 - work[S.PRED2])
-    work[S.CMD1], work[S.CMD2] = out1, out2
+    work[S.CMD1], work[S.CMD2] = work[S.OUT1], work[S.OUT2]
     state[:n] = work
     _plant(state, k, legs, noise)
     return NOMINAL

@@ -102,7 +102,7 @@ def both(request):
 
 def test_the_compiled_tick_gives_the_python_ticks_numbers_and_events(both):
     (python, python_events, none), (compiled, compiled_events, used) = both
-    assert np.array_equal(python, compiled, equal_nan=True)  # the same numbers, to the bit
+    assert python.tobytes() == compiled.tobytes()  # the same numbers, to the bit (and sign)
     assert none == 0
     assert used > 0.9 * len(compiled)  # peanut butter's limits and the faults aside
     assert compiled_events == python_events
@@ -227,5 +227,5 @@ def test_for_any_custom_worlds_both_ticks_agree(first, second, switch_at, seed):
         events = [(e.t_s, e.kind, e.cause) for e in rig.safety.events]
         traces.append((np.array(rows), events))
     (python, python_events), (compiled, compiled_events) = traces
-    assert np.array_equal(python, compiled, equal_nan=True)
+    assert python.tobytes() == compiled.tobytes()
     assert compiled_events == python_events
