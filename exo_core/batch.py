@@ -32,6 +32,7 @@ from exo_core.body import LegModel
 from exo_core.compiled import JIT as _JIT  # the leaves: see exo_core.compiled on their cache
 from exo_core.compiled import LEG_DTYPE
 from exo_core.compiled import accelerations as _accelerations
+from exo_core.compiled import frame_compensation as _frame_compensation
 from exo_core.compiled import gravity as _gravity
 from exo_core.compiled import grf_torques as _grf_torques
 from exo_core.compiled import passive_drag as _drag
@@ -279,32 +280,16 @@ def _controller(i, k, s, engage, first, est, links_est, world, st):
         st.prev_ref[i, j] = ref[j]
         st.tau_ref[i, j] = ref[j]
 
-    links = links_est[i]
-    w1, w2 = vel[0], vel[1]
-    s2, c2 = math.sin(enc[1]), math.cos(enc[1])
-    l1 = links.thigh_length_m
-    coupling = l1 * (links.x2 * c2 - links.y2 * s2)
-    hv = l1 * (links.x2 * s2 + links.y2 * c2)
-    m11 = links.j1 + links.j2 + 2.0 * coupling
-    m12 = links.j2 + coupling
-    al1 = k.inertia_compensation * st.alpha[i, 0]
-    al2 = k.inertia_compensation * st.alpha[i, 1]
-    gr1, gr2 = _gravity(links, enc[0], enc[1], 9.81)
-    comp1 = (
-        m11 * al1
-        + m12 * al2
-        - hv * (w2 * w2 + 2.0 * w1 * w2)
-        + gr1
-        + k.est_coulomb[0] * math.tanh(w1 / 0.05)
-        + k.est_viscous[0] * w1
-    )
-    comp2 = (
-        m12 * al1
-        + links.j2 * al2
-        + hv * w1 * w1
-        + gr2
-        + k.est_coulomb[1] * math.tanh(w2 / 0.05)
-        + k.est_viscous[1] * w2
+    comp1, comp2 = _frame_compensation(
+        links_est[i],
+        enc[0],
+        enc[1],
+        vel[0],
+        vel[1],
+        k.inertia_compensation * st.alpha[i, 0],
+        k.inertia_compensation * st.alpha[i, 1],
+        k.est_coulomb,
+        k.est_viscous,
     )
     return (
         engage * _torque_loop(i, 0, k, comp1, ref[0], tau_int[0], st),

@@ -51,6 +51,16 @@ passive_drag = _leaf_calling(dynamics.passive_drag_scalar, _strip_integrals=stri
 accelerations = _leaf(plant._accelerations)
 stance_fraction = _leaf(grf.vertical_grf_fraction)
 grf_torques = _leaf(grf.grf_joint_torques)
+leg_accelerations = _leaf_calling(
+    plant.leg_accelerations,
+    gravity_scalar=gravity,
+    grf_joint_torques=grf_torques,
+    _accelerations=accelerations,
+)
+frame_accelerations = _leaf_calling(
+    plant.frame_accelerations, gravity_scalar=gravity, _accelerations=accelerations
+)
 soft_limit = _leaf(controller.soft_limit)
 smoothstep = _leaf(controller.smoothstep)
 shape_active = _leaf(safety._shape_active)
+frame_compensation = _leaf_calling(controller.frame_compensation, gravity_scalar=gravity)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 from exo_core import dynamics, grf
 from exo_core.body import LegModel
-from exo_core.dynamics import DRAG_MODELS, DragModel
+from exo_core.dynamics import DRAG_MODELS, DragModel, gravity_scalar
 from exo_core.environments import PRESETS, Environment
 from exo_core.errors import ParameterError
 from exo_core.plant import LinkInertia
@@ -95,6 +95,45 @@ def soft_limit(x: float, limit: float) -> float:
     span = limit - knee
     sign = 1.0 if x > 0 else -1.0
     return sign * (knee + span * math.tanh((abs(x) - knee) / span))
+
+
+def frame_compensation(
+    links: LinkInertia,
+    theta1: float,
+    theta2: float,
+    omega1: float,
+    omega2: float,
+    alpha1: float,
+    alpha2: float,
+    coulomb: tuple[float, float],
+    viscous: tuple[float, float],
+) -> tuple[float, float]:
+    """Eq. 5 for the exoskeleton's own links (Nm): M alpha + V + G + friction, from the
+    estimated links, the frame's measured state and the acceleration to compensate."""
+    s2, c2 = math.sin(theta2), math.cos(theta2)
+    l1 = links.thigh_length_m
+    coupling = l1 * (links.x2 * c2 - links.y2 * s2)
+    hv = l1 * (links.x2 * s2 + links.y2 * c2)
+    m11 = links.j1 + links.j2 + 2.0 * coupling
+    m12 = links.j2 + coupling
+    gr1, gr2 = gravity_scalar(links, theta1, theta2, 9.81)
+    comp1 = (
+        m11 * alpha1
+        + m12 * alpha2
+        - hv * (omega2 * omega2 + 2.0 * omega1 * omega2)
+        + gr1
+        + coulomb[0] * math.tanh(omega1 / 0.05)
+        + viscous[0] * omega1
+    )
+    comp2 = (
+        m12 * alpha1
+        + links.j2 * alpha2
+        + hv * omega1 * omega1
+        + gr2
+        + coulomb[1] * math.tanh(omega2 / 0.05)
+        + viscous[1] * omega2
+    )
+    return comp1, comp2
 
 
 class WorldController:
@@ -228,31 +267,16 @@ class WorldController:
         self._prev_ref = (ref1, ref2)
 
         # Eq. 5: the exoskeleton's own dynamics and friction, from the estimates.
-        links = self.links
-        s2, c2 = math.sin(th2), math.cos(th2)
-        l1 = links.thigh_length_m
-        coupling = l1 * (links.x2 * c2 - links.y2 * s2)
-        hv = l1 * (links.x2 * s2 + links.y2 * c2)
-        m11 = links.j1 + links.j2 + 2.0 * coupling
-        m12 = links.j2 + coupling
-        al1 = p.inertia_compensation * self._alpha[0]
-        al2 = p.inertia_compensation * self._alpha[1]
-        gr1, gr2 = dynamics.gravity_scalar(links, th1, th2, 9.81)
-        comp1 = (
-            m11 * al1
-            + m12 * al2
-            - hv * (om2 * om2 + 2.0 * om1 * om2)
-            + gr1
-            + p.coulomb_hip_nm * math.tanh(om1 / 0.05)
-            + p.viscous_hip_nm_s_rad * om1
-        )
-        comp2 = (
-            m12 * al1
-            + links.j2 * al2
-            + hv * om1 * om1
-            + gr2
-            + p.coulomb_knee_nm * math.tanh(om2 / 0.05)
-            + p.viscous_knee_nm_s_rad * om2
+        comp1, comp2 = frame_compensation(
+            self.links,
+            th1,
+            th2,
+            om1,
+            om2,
+            p.inertia_compensation * self._alpha[0],
+            p.inertia_compensation * self._alpha[1],
+            (p.coulomb_hip_nm, p.coulomb_knee_nm),
+            (p.viscous_hip_nm_s_rad, p.viscous_knee_nm_s_rad),
         )
 
         # Fig. 3: PD on the interaction-torque error, plus a lead for the actuator lag.

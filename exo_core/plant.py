@@ -23,9 +23,11 @@ import numpy as np
 
 from exo_core import dynamics, grf
 from exo_core.body import LegModel
+from exo_core.dynamics import gravity_scalar
 from exo_core.environments import PRESETS
 from exo_core.errors import ParameterError
 from exo_core.gait import FourierGait
+from exo_core.grf import grf_joint_torques
 from exo_core.robot import CommandFrame, SensorFrame
 from exo_core.subject import SubjectParameters, VirtualSubject
 
@@ -159,6 +161,31 @@ def _accelerations(links, th2, om1, om2, tau1, tau2):
     r2 = tau2 - h * om1 * om1
     det = m11 * m22 - m12 * m12
     return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+
+
+def leg_accelerations(leg, th1, th2, om1, om2, tau1, tau2, force, buoyancy, drag1, drag2):
+    """The human leg's joint accelerations under ``tau`` (muscles plus cuffs, Nm), the
+    ground reaction (J^T F of the vertical ``force`` at the ankle, N) and Earth's air:
+    its weight less ``buoyancy`` (1 - rho_F/rho_H) and its drag (Nm)."""
+    gh1, gh2 = gravity_scalar(leg, th1, th2, 9.81)
+    f1, f2 = grf_joint_torques(leg.thigh_length_m, leg.shank_length_m, th1, th2, force)
+    return _accelerations(
+        leg,
+        th2,
+        om1,
+        om2,
+        tau1 + f1 - buoyancy * gh1 - drag1,
+        tau2 + f2 - buoyancy * gh2 - drag2,
+    )
+
+
+def frame_accelerations(links, q1, q2, w1, w2, motor1, motor2, cuff1, cuff2, coulomb, viscous):
+    """The exoskeleton links' joint accelerations under the motors and the cuffs (Nm),
+    their weight and the joints' Coulomb and viscous friction (per joint, hip first)."""
+    gr1, gr2 = gravity_scalar(links, q1, q2, 9.81)
+    fr1 = coulomb[0] * math.tanh(w1 / 0.05) + viscous[0] * w1
+    fr2 = coulomb[1] * math.tanh(w2 / 0.05) + viscous[1] * w2
+    return _accelerations(links, q2, w1, w2, motor1 - fr1 - cuff1 - gr1, motor2 - fr2 - cuff2 - gr2)
 
 
 class SimulatedRobot:
@@ -318,7 +345,8 @@ class SimulatedRobot:
         k1, k2 = exo.cuff_stiffness_hip_nm_rad, exo.cuff_stiffness_knee_nm_rad
         c1, c2 = exo.cuff_damping_hip_nm_s_rad, exo.cuff_damping_knee_nm_s_rad
         buoy = 1.0 - air.buoyancy_ratio
-        l1, l2 = leg.thigh_length_m, leg.shank_length_m
+        coulomb = (exo.coulomb_hip_nm, exo.coulomb_knee_nm)
+        viscous = (exo.viscous_hip_nm_s_rad, exo.viscous_knee_nm_s_rad)
         for _ in range(n):
             th1, th2, om1, om2 = h_state
             q1, q2, w1, w2 = r_state
@@ -333,15 +361,8 @@ class SimulatedRobot:
             else:
                 cuff1 = k1 * (q1 - th1) + c1 * (w1 - om1)
                 cuff2 = k2 * (q2 - th2) + c2 * (w2 - om2)
-            gh1, gh2 = dynamics.gravity_scalar(leg, th1, th2, 9.81)
-            f1, f2 = grf.grf_joint_torques(l1, l2, th1, th2, force)
-            a1, a2 = _accelerations(
-                leg,
-                th2,
-                om1,
-                om2,
-                tau_m1 + cuff1 + f1 - buoy * gh1 - d1,
-                tau_m2 + cuff2 + f2 - buoy * gh2 - d2,
+            a1, a2 = leg_accelerations(
+                leg, th1, th2, om1, om2, tau_m1 + cuff1, tau_m2 + cuff2, force, buoy, d1, d2
             )
             om1 += a1 * h
             om2 += a2 * h
@@ -349,16 +370,8 @@ class SimulatedRobot:
             if exo.transparent:
                 r_state[:] = h_state
                 continue
-            gr1, gr2 = dynamics.gravity_scalar(links, q1, q2, 9.81)
-            fr1 = exo.coulomb_hip_nm * math.tanh(w1 / 0.05) + exo.viscous_hip_nm_s_rad * w1
-            fr2 = exo.coulomb_knee_nm * math.tanh(w2 / 0.05) + exo.viscous_knee_nm_s_rad * w2
-            b1, b2 = _accelerations(
-                links,
-                q2,
-                w1,
-                w2,
-                motor[0] - fr1 - cuff1 - gr1,
-                motor[1] - fr2 - cuff2 - gr2,
+            b1, b2 = frame_accelerations(
+                links, q1, q2, w1, w2, motor[0], motor[1], cuff1, cuff2, coulomb, viscous
             )
             w1 += b1 * h
             w2 += b2 * h

@@ -31,7 +31,7 @@ from exo_core.controller import ControllerParameters, WorldController
 from exo_core.environments import PRESETS, Environment
 from exo_core.errors import ParameterError
 from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
-from exo_core.plant import FAULT_KINDS, NOISE_BLOCK, ExoParameters, PlantTruth, SimulatedRobot
+from exo_core.plant import FAULT_KINDS, ExoParameters, PlantTruth, SimulatedRobot
 from exo_core.robot import ZERO_COMMAND, CommandFrame
 from exo_core.safety import (
     SafetyEvent,
@@ -41,7 +41,6 @@ from exo_core.safety import (
     SafetyTransitionError,
 )
 from exo_core.subject import SubjectParameters
-from exo_core.tick_kernel import NOMINAL, S
 
 __all__ = ["FAULT_KINDS", "Rig", "RigConfig", "Snapshot"]
 
@@ -173,14 +172,6 @@ def _mismatched(leg: LegModel, fraction: float) -> LegModel:
     )
 
 
-# The kernel reads up to three normals a tick: with fewer left, the block is refilled.
-_NOISE_REFILL_AT = NOISE_BLOCK - 3
-# Plain indices: Python reads IntEnum members slowly.
-_NOISE_AT, _T, _STRIDES, _OUT1, _OUT2 = (
-    int(i) for i in (S.NOISE_AT, S.T, S.STRIDES, S.OUT1, S.OUT2)
-)
-
-
 class Rig:
     """A simulated exoskeleton session under control; see the module docstring.
 
@@ -221,8 +212,7 @@ class Rig:
         )
         self._compiled = False  # True while the kernel's arrays hold the state
         self.ran_compiled = False  # whether the latest tick ran in the kernel
-        self._ticks = 0
-        self._snapshot: tuple[int, Snapshot] | None = None
+        self._snapshot: Snapshot | None = None  # built on first read after each tick
 
     # -- the objects, always up to date when seen --------------------------------------
 
@@ -252,7 +242,7 @@ class Rig:
 
     @property
     def t_s(self) -> float:
-        return float(self._kernel.state[_T]) if self._compiled else self._robot.t_s
+        return self._kernel.t_s if self._compiled else self._robot.t_s
 
     @property
     def world(self) -> Environment:
@@ -269,22 +259,17 @@ class Rig:
     @property
     def strides_completed(self) -> int:
         if self._compiled:
-            return int(self._kernel.state[_STRIDES])
+            return self._kernel.strides_completed
         return self._robot.subject.strides_completed
 
     @property
     def truth(self) -> PlantTruth:
-        if self._compiled:
-            return tick_kernel.truth_of(self._kernel.state[: tick_kernel.SCALARS].tolist())
-        return self._robot.truth
+        return self._kernel.truth() if self._compiled else self._robot.truth
 
     @property
     def last_command(self) -> CommandFrame:
         """What the supervisor let through to the robot in the latest tick (Nm)."""
-        if self._compiled:
-            state = self._kernel.state
-            return CommandFrame(float(state[_OUT1]), float(state[_OUT2]))
-        return self._last_command
+        return self._kernel.command if self._compiled else self._last_command
 
     @property
     def safety_state(self) -> tuple[SafetyState, str | None]:
@@ -349,18 +334,9 @@ class Rig:
 
     def tick(self, tick_late_s: float = 0.0) -> None:
         """Read, control, filter, write, step: one tick of ``dt_s``."""
-        self._ticks += 1
-        kernel = self._kernel
-        if self._compiled or (kernel is not None and self._enter_compiled()):
-            state = kernel.state
-            if state[_NOISE_AT] > _NOISE_REFILL_AT:
-                self._robot.noise_at = int(state[_NOISE_AT])
-                self._robot.refill_noise()
-                state[_NOISE_AT] = 0
-            code = tick_kernel.tick(
-                state, kernel.work, kernel.constants, kernel.legs, self._robot.noise, tick_late_s
-            )
-            if code == NOMINAL:
+        self._snapshot = None
+        if self._compiled or (self._kernel is not None and self._enter_compiled()):
+            if self._kernel.run(tick_late_s):
                 self.ran_compiled = True
                 return
             self._objects()  # the kernel left the state as it was: Python takes this tick
@@ -387,49 +363,42 @@ class Rig:
         """The latest tick's numbers for the console, with the world and safety state as
         they are when it is first read (built once per tick, on demand; the control loop
         reads it right after each tick)."""
-        cached = self._snapshot
-        if cached is not None and cached[0] == self._ticks:
-            return cached[1]
-        snap = self._snapshot_compiled() if self._compiled else self._snapshot_objects()
-        self._snapshot = (self._ticks, snap)
-        return snap
+        if self._snapshot is None:
+            self._snapshot = self._snapshot_of(
+                self._kernel.published() if self._compiled else self._published_objects()
+            )
+        return self._snapshot
 
-    def _snapshot_objects(self) -> Snapshot:
+    def _published_objects(self) -> tuple:
+        """The console's numbers from the objects, in Kernel.published's order."""
         robot, c = self._robot, self._controller
         truth, subject, frame = robot.truth, robot.subject, robot.read()
-        return self._snapshot_of(
-            (
-                truth.t_s,
-                truth.theta1,
-                truth.theta2,
-                truth.omega1,
-                truth.omega2,
-                subject.target[0],
-                subject.target[1],
-                frame.tau_int1,
-                frame.tau_int2,
-                *c.tau_ref,
-                truth.tau_motor1,
-                truth.tau_motor2,
-                truth.tau_muscle1,
-                truth.tau_muscle2,
-                *c.gravity,
-                *c.buoyancy,
-                *c.drag,
-                frame.grf_n,
-                c.limited,
-                c.blend,
-                subject.phase,
-            )
-        )
-
-    def _snapshot_compiled(self) -> Snapshot:
-        return self._snapshot_of(
-            tick_kernel.PUBLISHED(self._kernel.state[: tick_kernel.SCALARS].tolist())
+        return (
+            truth.t_s,
+            truth.theta1,
+            truth.theta2,
+            truth.omega1,
+            truth.omega2,
+            subject.target[0],
+            subject.target[1],
+            frame.tau_int1,
+            frame.tau_int2,
+            *c.tau_ref,
+            truth.tau_motor1,
+            truth.tau_motor2,
+            truth.tau_muscle1,
+            truth.tau_muscle2,
+            *c.gravity,
+            *c.buoyancy,
+            *c.drag,
+            frame.grf_n,
+            c.limited,
+            c.blend,
+            subject.phase,
         )
 
     def _snapshot_of(self, v) -> Snapshot:
-        """The snapshot of ``v``, in tick_kernel.PUBLISHED's order."""
+        """The snapshot of ``v``, the console's numbers in Kernel.published's order."""
         t, th1, th2, om1, om2, target1, target2, ti1, ti2, r1, r2, m1, m2, mu1, mu2, *v = v
         g1, g2, b1, b2, d1, d2, grf_n, limited, blend, phase = v
         leg = self.config.leg

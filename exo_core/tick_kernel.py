@@ -30,16 +30,18 @@ import numpy as np
 
 from exo_core.compiled import JIT as _JIT
 from exo_core.compiled import LEG_DTYPE
-from exo_core.compiled import accelerations as _accelerations
+from exo_core.compiled import frame_accelerations as _frame_accelerations
+from exo_core.compiled import frame_compensation as _frame_compensation
 from exo_core.compiled import gravity as _gravity
 from exo_core.compiled import grf_torques as _grf_torques
+from exo_core.compiled import leg_accelerations as _leg_accelerations
 from exo_core.compiled import passive_drag as _drag
 from exo_core.compiled import shape_active as _shape_active
 from exo_core.compiled import smoothstep as _smoothstep
 from exo_core.compiled import soft_limit as _soft_limit
 from exo_core.compiled import stance_fraction as _stance
 from exo_core.controller import AIR, WorldController
-from exo_core.plant import PlantTruth, SimulatedRobot
+from exo_core.plant import NOISE_BLOCK, PlantTruth, SimulatedRobot
 from exo_core.robot import CommandFrame, SensorFrame
 from exo_core.safety import SafetyState, SafetySupervisor
 from exo_core.subject import LEARNING_LEAD_S, PHASE_BINS, SMOOTHING_BINS
@@ -288,31 +290,16 @@ def _controller(s, k, legs, tables):
     s[S.LEAD2] += a_lead * ((ref2 - s[S.PREV_REF2]) / dt - s[S.LEAD2])
     s[S.PREV_OM1], s[S.PREV_OM2], s[S.PREV_REF1], s[S.PREV_REF2] = om1, om2, ref1, ref2
 
-    links = legs[EST_LINKS]
-    s2, c2 = math.sin(th2), math.cos(th2)
-    l1 = links.thigh_length_m
-    coupling = l1 * (links.x2 * c2 - links.y2 * s2)
-    hv = l1 * (links.x2 * s2 + links.y2 * c2)
-    m11 = links.j1 + links.j2 + 2.0 * coupling
-    m12 = links.j2 + coupling
-    al1 = k[K.INERTIA_COMP] * s[S.ACC1]
-    al2 = k[K.INERTIA_COMP] * s[S.ACC2]
-    gr1, gr2 = _gravity(links, th1, th2, 9.81)
-    comp1 = (
-        m11 * al1
-        + m12 * al2
-        - hv * (om2 * om2 + 2.0 * om1 * om2)
-        + gr1
-        + k[K.EST_COUL1] * math.tanh(om1 / 0.05)
-        + k[K.EST_VISC1] * om1
-    )
-    comp2 = (
-        m12 * al1
-        + links.j2 * al2
-        + hv * om1 * om1
-        + gr2
-        + k[K.EST_COUL2] * math.tanh(om2 / 0.05)
-        + k[K.EST_VISC2] * om2
+    comp1, comp2 = _frame_compensation(
+        legs[EST_LINKS],
+        th1,
+        th2,
+        om1,
+        om2,
+        k[K.INERTIA_COMP] * s[S.ACC1],
+        k[K.INERTIA_COMP] * s[S.ACC2],
+        (k[K.EST_COUL1], k[K.EST_COUL2]),
+        (k[K.EST_VISC1], k[K.EST_VISC2]),
     )
     e1 = ref1 - ti1
     e2 = ref2 - ti2
@@ -372,7 +359,7 @@ def _plant(s, k, legs, noise):
     h = dt / n
     lag = k[K.A_MOTOR]
     buoy = k[K.AIR_BUOY]
-    l1, l2 = leg.thigh_length_m, leg.shank_length_m
+    coulomb, viscous = (k[K.COUL1], k[K.COUL2]), (k[K.VISC1], k[K.VISC2])
     a1 = a2 = cuff1 = cuff2 = 0.0
     for _ in range(n):
         th1, th2, om1, om2 = s[S.TH1], s[S.TH2], s[S.OM1], s[S.OM2]
@@ -381,29 +368,14 @@ def _plant(s, k, legs, noise):
         s[S.MOTOR2] += lag * (cmd2 - s[S.MOTOR2])
         cuff1 = k[K.CK1] * (q1 - th1) + k[K.CC1] * (w1 - om1)
         cuff2 = k[K.CK2] * (q2 - th2) + k[K.CC2] * (w2 - om2)
-        gh1, gh2 = _gravity(leg, th1, th2, 9.81)
-        f1, f2 = _grf_torques(l1, l2, th1, th2, force)
-        a1, a2 = _accelerations(
-            leg,
-            th2,
-            om1,
-            om2,
-            tau_m1 + cuff1 + f1 - buoy * gh1 - d1,
-            tau_m2 + cuff2 + f2 - buoy * gh2 - d2,
+        a1, a2 = _leg_accelerations(
+            leg, th1, th2, om1, om2, tau_m1 + cuff1, tau_m2 + cuff2, force, buoy, d1, d2
         )
         om1 += a1 * h
         om2 += a2 * h
         s[S.TH1], s[S.TH2], s[S.OM1], s[S.OM2] = th1 + om1 * h, th2 + om2 * h, om1, om2
-        gr1, gr2 = _gravity(links, q1, q2, 9.81)
-        fr1 = k[K.COUL1] * math.tanh(w1 / 0.05) + k[K.VISC1] * w1
-        fr2 = k[K.COUL2] * math.tanh(w2 / 0.05) + k[K.VISC2] * w2
-        b1, b2 = _accelerations(
-            links,
-            q2,
-            w1,
-            w2,
-            s[S.MOTOR1] - fr1 - cuff1 - gr1,
-            s[S.MOTOR2] - fr2 - cuff2 - gr2,
+        b1, b2 = _frame_accelerations(
+            links, q1, q2, w1, w2, s[S.MOTOR1], s[S.MOTOR2], cuff1, cuff2, coulomb, viscous
         )
         w1 += b1 * h
         w2 += b2 * h
@@ -645,6 +617,38 @@ class Kernel:
         # the tick stops at its first check and changes nothing.
         tick(self.state, self.work, self.constants, self.legs, robot.noise, 0.0)
 
+    def run(self, tick_late_s: float) -> bool:
+        """One compiled tick; False, the state as it was, when Python must take it."""
+        state, robot = self.state, self.robot
+        if state[_NOISE_AT] > _NOISE_REFILL_AT:
+            robot.noise_at = int(state[_NOISE_AT])
+            robot.refill_noise()
+            state[_NOISE_AT] = 0
+        code = tick(state, self.work, self.constants, self.legs, robot.noise, tick_late_s)
+        return code == NOMINAL
+
+    # What the rig reads while the arrays hold the state.
+
+    @property
+    def t_s(self) -> float:
+        return float(self.state[_T])
+
+    @property
+    def strides_completed(self) -> int:
+        return int(self.state[_STRIDES])
+
+    @property
+    def command(self) -> CommandFrame:
+        """What the latest compiled tick sent to the robot (Nm)."""
+        return CommandFrame(float(self.state[_OUT1]), float(self.state[_OUT2]))
+
+    def truth(self) -> PlantTruth:
+        return truth_of(self.state[:SCALARS].tolist())
+
+    def published(self) -> tuple:
+        """The console's numbers, in _PUBLISHED's order."""
+        return _PUBLISHED(self.state[:SCALARS].tolist())
+
     def ready(self) -> bool:
         """Whether the objects are in a state the kernel covers: no limit latched, no
         fault pending or being counted (a sensor's stale frames included), nothing
@@ -794,6 +798,8 @@ class Kernel:
         sup._ramp_left = int(v[S.RAMP_LEFT])
 
 
+# The tick reads up to three normals: with fewer left, the block is refilled.
+_NOISE_REFILL_AT = NOISE_BLOCK - 3
 # Python reads members of an IntEnum slowly (a quarter of a microsecond each); the
 # readers below, used on every published tick, take plain indices once.
 _TRUTH = operator.itemgetter(
@@ -805,8 +811,11 @@ _TRUTH = operator.itemgetter(
         )
     )
 )
+_NOISE_AT, _T, _STRIDES, _OUT1, _OUT2 = (
+    int(i) for i in (S.NOISE_AT, S.T, S.STRIDES, S.OUT1, S.OUT2)
+)
 _FRAME = operator.itemgetter(*range(int(S.F_T), int(S.F_TM2) + 1))
-PUBLISHED = operator.itemgetter(
+_PUBLISHED = operator.itemgetter(
     *(
         int(i)
         for i in (
