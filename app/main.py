@@ -31,6 +31,7 @@ from app.auth import resolve_token
 from app.deps import require_token
 from app.persistence import Store
 from app.redaction import Redactor
+from app.rig_process.realtime import RealtimeOptions
 from app.runtime import Runtime
 from app.settings import Settings
 from app.viewer import Viewer
@@ -58,11 +59,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             seed=settings.rig_seed,
             tick_overrun_s=settings.tick_overrun_limit_ms / 1000.0,
             housekeeping_period_s=settings.housekeeping_period_s,
+            realtime=RealtimeOptions(
+                priority=settings.rt_priority,
+                lock_memory=settings.rt_lock_memory,
+                cpus=None if settings.rt_cpus is None else tuple(settings.rt_cpus),
+            ),
+            host_timeout_s=settings.host_timeout_ms / 1000.0,
         )
         # FastAPI builds its routes and schemas lazily, on the first request, in pydantic's
-        # compiled core, which holds the GIL for ~100 ms: long enough for the control
-        # thread to miss its deadlines and the watchdog to fault. Build them now, before
-        # the loop runs.
+        # compiled core, which holds the GIL for ~100 ms: long enough to delay the rig's
+        # heartbeat and every other request. Build them now.
         app.openapi()
         # Before gc.freeze, so viser's start-up objects are frozen with the rest.
         viewer = None
@@ -75,9 +81,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 raise
         app.state.viewer = viewer
         # A full garbage collection walks every object in the process (numpy, scipy,
-        # SQLAlchemy, FastAPI: ~80 ms here, GIL held) and can start at any allocation.
-        # Freezing what exists after start-up keeps it out of every later collection, so
-        # a collection only walks what was allocated since.
+        # SQLAlchemy, FastAPI: ~80 ms here, GIL held) and can start at any allocation,
+        # delaying the heartbeat the rig watches. Freezing what exists after start-up
+        # keeps it out of every later collection, so a collection only walks what was
+        # allocated since.
         gc.freeze()
         log_filter = redactor.log_filter()
         for name in REDACTED_LOGGERS:

@@ -1,13 +1,16 @@
 """Recordings: snapshots decimated from the 1 kHz loop into a CSV file per recording.
 
-The loop thread only appends every k-th snapshot to a deque (one cheap call per tick);
-the housekeeping thread formats and writes the rows. So a slow disk delays the file,
-never a tick. Units are in the column names (SI, radians), as the header says.
+The rig process publishes every tick into the shared ring; the runtime reads the ring
+(``pull``, before every write) and offers every k-th tick here, and the housekeeping
+thread formats and writes the rows. So a slow disk delays the file, never a tick. Ticks
+the runtime read too late to find in the ring are counted as lost samples, and the
+recording says how many. Units are in the column names (SI, radians), as the header says.
 """
 
 import csv
 import threading
 from collections import deque
+from collections.abc import Callable
 from typing import Any, TextIO
 
 from app.persistence import ConflictError, RecordingRecord, Store
@@ -88,8 +91,10 @@ def decimation(sample_rate_hz: Any) -> int:
 class Recorder:
     """At most one recording at a time; see the module docstring for the threads."""
 
-    def __init__(self, store: Store):
+    def __init__(self, store: Store, pull: Callable[[], None] = lambda: None):
         self._store = store
+        self._pull = pull
+        self.lost_samples = 0
         self._lock = threading.Lock()
         self._queue: deque[Any] | None = None
         self._every = 1
@@ -103,11 +108,21 @@ class Recorder:
         """The recording in progress, or None."""
         return self._record
 
-    def offer(self, snapshot: Any, tick: int) -> None:
-        """Loop thread, every tick: keep the snapshot if it is a sample tick."""
+    @property
+    def every(self) -> int:
+        """Ticks per sample of the recording in progress."""
+        return self._every
+
+    def offer(self, snapshot: Any) -> None:
+        """A sample tick's snapshot (the runtime offers every ``every``-th tick)."""
         queue = self._queue
-        if queue is not None and tick % self._every == 0:
+        if queue is not None:
             queue.append(snapshot)
+
+    def lose(self, ticks: int) -> None:
+        """``ticks`` ticks were gone from the ring before they were read."""
+        if self._queue is not None:
+            self.lost_samples += -(-ticks // self._every)
 
     def start(self, label: str, sample_rate_hz: float) -> RecordingRecord:
         """Start a recording; ConflictError if one is running."""
@@ -124,6 +139,7 @@ class Recorder:
             self._writer.writerow(header())
             self._file.flush()
             self._rows = 0
+            self.lost_samples = 0
             self._every = every
             self._record = record
             self._queue = deque()
@@ -131,11 +147,13 @@ class Recorder:
 
     def flush(self) -> None:
         """Housekeeping thread: write the samples taken since the last flush."""
+        self._pull()
         with self._lock:
             self._write_pending()
 
     def stop(self) -> RecordingRecord:
         """Write what is left, close the file and mark the recording finished."""
+        self._pull()
         with self._lock:
             if self._record is None:
                 raise ConflictError("no recording is running; start one first")

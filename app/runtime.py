@@ -1,14 +1,19 @@
-"""The server's runtime: the rig under its control loop, and everything around it.
+"""The server's runtime: the rig process, and everything around it.
 
-Three kinds of threads meet here:
+The rig and its 1 kHz loop run in their own process (:mod:`app.rig_process`), so nothing
+in this process (requests, JSON, telemetry, the viewer, the database, the garbage
+collector) can make a tick late. Here:
 
-- the control loop (:mod:`app.control_loop`) ticks the rig at 1 kHz and publishes each
-  snapshot; it does nothing else, so nothing here can make it miss a deadline;
-- request threads call the operator actions below; each reaches the rig through
-  :meth:`ControlLoop.call`, between two ticks;
-- one housekeeping thread, every ``housekeeping_period_s``: stores the safety events the
-  supervisor logged, writes the recorder's samples, and ends blinded trials whose time
-  is up. Database and file I/O live here and in request threads, never in the loop.
+- request threads call the operator actions below; each crosses the command channel
+  and is applied between two ticks, and its reply carries the rig's own errors; the
+  e-stop needs no channel (a shared request the rig reads every tick);
+- what the console shows is read from the shared ring: :attr:`snapshot` is the newest
+  tick, built on demand; nothing waits on the rig;
+- one housekeeping thread, every ``housekeeping_period_s``: reads the ticks published
+  since its last pass (for the recorder and the virtual guesser), stores the safety
+  events the rig sent, and ends blinded trials whose time is up;
+- if the rig process dies, motion commands answer 503 (:class:`RigUnavailable`) until a
+  reset starts a fresh rig; the last snapshot stays readable, marked not fresh.
 
 Blind trials. ``next`` stores the trial as running (committed) and only then blends the
 world in, with the blinded scope raised before the world changes, so no snapshot of the
@@ -26,7 +31,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from app.control_loop import ControlLoop, LoopStats
 from app.persistence import (
     BlindSessionRecord,
     ConflictError,
@@ -45,11 +49,14 @@ from app.persistence.records import (
 from app.persistence.validation import SLUG_PATTERN
 from app.recorder import Recorder, finish_orphans
 from app.redaction import BlindScope, Redactor
+from app.rig_process.host import LoopStats, RigHost, RigUnavailable, exit_text, snapshot_from
+from app.rig_process.realtime import Obtained, RealtimeOptions
+from app.rig_process.shared import SLOT
 from app.virtual_guesser import VirtualGuesser
 from exo_core.environments import PRESETS, Environment
 from exo_core.errors import ParameterError
-from exo_core.rig import FAULT_KINDS, Rig, RigConfig, Snapshot
-from exo_core.safety import SafetyEvent, SafetyLimits, SafetyState
+from exo_core.rig import FAULT_KINDS, RigConfig, Snapshot
+from exo_core.safety import SafetyEvent, SafetyLimits
 
 log = logging.getLogger("exoworlds")
 # How long a soft-limit hit keeps render_limited on in the session view: longer than a
@@ -62,8 +69,20 @@ def _shown(text: str, limit: int = 40) -> str:
     return repr(text) if len(text) <= limit else f"{text[:limit]!r}... ({len(text)} characters)"
 
 
+__all__ = ["EstopResult", "LoopStats", "RigUnavailable", "Runtime"]
+
 LOOP_STALL = "loop_stall"
 STALL_RANGE_MS = (1.0, 1000.0)
+
+
+@dataclass(frozen=True, slots=True)
+class EstopResult:
+    """An e-stop as the operator's reply tells it: whether the rig has applied it yet,
+    and if so after how many ticks and how long from the request (ms)."""
+
+    applied: bool
+    ticks: int | None
+    latency_ms: float | None
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,17 +101,30 @@ class Runtime:
         redactor: Redactor,
         *,
         seed: int = 0,
-        tick_overrun_s: float = 0.020,
+        tick_overrun_s: float = 0.005,
         housekeeping_period_s: float = 0.02,
+        realtime: RealtimeOptions = RealtimeOptions(),
+        host_timeout_s: float = 0.1,
     ):
         self.store = store
         self.redactor = redactor
-        self.recorder = Recorder(store)
+        self.recorder = Recorder(store, pull=self._read_ring)
         limits = SafetyLimits(tick_overrun_max_s=tick_overrun_s)
-        self._rig = Rig(RigConfig(seed=seed, limits=limits))
-        self._loop = ControlLoop(self._rig, period_s=self._rig.dt_s, on_tick=self._on_tick)
-        self._snapshot: Snapshot = self._rig.snapshot
+        self._config = RigConfig(seed=seed, limits=limits)
+        self._realtime = realtime
+        self._host_timeout_s = host_timeout_s
+        self._host: RigHost | None = None
+        self._host_lock = threading.Lock()  # held while a fresh rig replaces a dead one
+        self.rig_restarts = 0
+        # The rig knows worlds by number: the server numbers each world it sends.
+        self._worlds: list[Environment] = []
+        self._world_ids: dict[Environment, int] = {}
+        self._world = PRESETS[self._config.world]
+        self._snapshot: Snapshot | None = None
+        self._snapshot_key: tuple[int, int] | None = None  # (tick, status generation)
         self._limited_at_s = -math.inf  # simulated time the rendering last hit the soft limit
+        self._cursor = 0  # the next tick the housekeeper reads from the ring
+        self._ring_lock = threading.Lock()
         self._period = housekeeping_period_s
         self._stop = threading.Event()
         self._housekeeper: threading.Thread | None = None
@@ -104,7 +136,7 @@ class Runtime:
         self._last_event: SafetyEvent | None = None
         self._events_lock = threading.Lock()
         self._unstored: list[SafetyEvent] = []
-        self._walking_speed = RigConfig().walking_speed_m_s
+        self._walking_speed = self._config.walking_speed_m_s
         self.recovered_trials = 0
         self._virtual = VirtualGuesser(RigConfig(seed=seed), seed)
         self._virtual_trial: tuple[int, int] | None = None
@@ -124,7 +156,7 @@ class Runtime:
         self._restore_blind_scope()
         self._virtual.start()
         self._stop.clear()
-        self._loop.start()
+        self._start_rig()
         self._housekeeper = threading.Thread(
             target=self._housekeep, name="exoworlds-housekeeping", daemon=True
         )
@@ -134,7 +166,8 @@ class Runtime:
         """Stop recording, ticking and housekeeping; store the last safety events."""
         if self.recorder.current is not None:
             self.recorder.stop()
-        self._loop.stop()
+        if self._host is not None:
+            self._host.stop()
         self._stop.set()
         if self._housekeeper is not None:
             self._housekeeper.join(5.0)
@@ -142,35 +175,106 @@ class Runtime:
         self._store_events()
         self._virtual.stop()
 
+    def _start_rig(self) -> None:
+        """A fresh rig process (Earth, standing, IDLE) in place of the current one."""
+        self._worlds, self._world_ids = [], {}
+        self._world = PRESETS[self._config.world]
+        self._number(self._world)
+        host = RigHost(
+            self._config,
+            self._realtime,
+            host_timeout_s=self._host_timeout_s,
+            on_events=self._receive_events,
+            on_exit=self._rig_exited,
+        )
+        host.start()
+        self._host, self._cursor, self._snapshot_key = host, 0, None
+        self._walking_speed = self._config.walking_speed_m_s
+
+    def _number(self, env: Environment) -> int:
+        if env not in self._world_ids:
+            self._world_ids[env] = len(self._worlds)
+            self._worlds.append(env)
+        return self._world_ids[env]
+
+    def _rig_exited(self, code: int) -> None:
+        if not self._host.stopping:
+            log.error(
+                "the rig process has stopped (%s): no torque reaches the leg; "
+                "a reset (POST /api/estop/reset) starts a fresh rig",
+                exit_text(code),
+            )
+
     # -- what consumers read ----------------------------------------------------------
 
     @property
     def snapshot(self) -> Snapshot:
-        """The latest tick's snapshot (immutable; raw, not redacted)."""
+        """The newest tick's snapshot (immutable; raw, not redacted)."""
+        host = self._host
+        row = host.latest()
+        key = (int(row[SLOT["tick"]]), int(row[SLOT["status_gen"]]))
+        if key != self._snapshot_key:
+            gen, cause = host.cause()
+            slug = self._worlds[int(row[SLOT["world_id"]])].slug
+            snapshot = snapshot_from(row, self._config, slug, cause if gen == key[1] else None)
+            self._limited_at_s = row[SLOT["limited_at_s"]]
+            self._snapshot, self._snapshot_key = snapshot, key
         return self._snapshot
 
+    def frame_status(self) -> dict[str, bool]:
+        """Whether the rig process is alive and the newest tick is fresh (within 5 ms)."""
+        host = self._host
+        return {"rig_alive": host.alive, "fresh": host.fresh(host.latest())}
+
+    def view(self) -> dict[str, Any]:
+        """The newest tick as every operator channel sends it: redacted, with its status."""
+        return {**self.redactor.snapshot(self.snapshot), **self.frame_status()}
+
     def loop_stats(self) -> LoopStats:
-        return self._loop.stats()
+        return self._host.stats()
+
+    def rig_status(self) -> dict[str, Any]:
+        """The rig process: alive or how it ended, and the scheduling it obtained."""
+        host = self._host
+        obtained: Obtained | None = host.obtained
+        return {
+            "alive": host.alive,
+            "pid": host.pid,
+            "phase": host.phase,
+            "exit": None if host.alive else exit_text(host.exit_code),
+            "restarts": self.rig_restarts,
+            "scheduler": None if obtained is None else obtained.scheduler,
+            "priority": None if obtained is None else obtained.priority,
+            "memory_locked": None if obtained is None else obtained.memory_locked,
+            "cpus": None if obtained is None else list(obtained.cpus),
+            "host_timeout_ms": self._host_timeout_s * 1e3,
+        }
 
     @property
     def world(self) -> Environment:
         """The world rendered (the target of a blend in progress)."""
-        return self._loop.call(lambda rig: rig.world)
+        return self._world
 
     def safety_state(self) -> tuple[str, str | None]:
-        """The supervisor's state name ("idle", "active", "fault", "estop") and cause, now."""
-        return self._loop.call(lambda rig: (rig.safety_state[0].value, rig.safety_state[1]))
+        """The supervisor's state name ("idle", "active", "fault", "estop") and cause, now.
+
+        A dead rig reads as a fault whose cause says so: no torque reaches the leg.
+        """
+        if not self._host.alive:
+            return "fault", str(self._host.unavailable())
+        snap = self.snapshot
+        return snap.safety_state.lower(), snap.safety_cause
 
     @property
     def render_limited(self) -> bool:
         """Whether the world's torque reached the soft limit within the last stride or
         so (it does a few times a stride in a world beyond the actuators)."""
-        return self._snapshot.t_s - self._limited_at_s <= RENDER_LIMITED_HOLD_S
+        return self.snapshot.t_s - self._limited_at_s <= RENDER_LIMITED_HOLD_S
 
     @property
     def walking(self) -> bool:
-        """Whether the subject walks, now (the snapshot may be a tick older)."""
-        return self._loop.call(lambda rig: rig.walking)
+        """Whether the subject walks (as of the newest tick; False once the rig is gone)."""
+        return self._host.alive and self.snapshot.walking
 
     @property
     def last_safety_event(self) -> SafetyEvent | None:
@@ -189,7 +293,7 @@ class Runtime:
     def settings(self) -> dict[str, float]:
         return {
             "walking_speed_m_s": self._walking_speed,
-            "body_weight_support": self._loop.call(lambda rig: rig.body_weight_support),
+            "body_weight_support": float(self._host.latest()[SLOT["body_weight_support"]]),
         }
 
     # -- operator actions ----------------------------------------------------------------
@@ -216,45 +320,49 @@ class Runtime:
                     f"blind session {scope.session_id} is running and hides the world; "
                     "the world cannot be changed until it is complete or aborted"
                 )
-            self._loop.call(lambda rig: rig.set_world(env))
+            self._render(env)
         log.info("rendering world %s", env.slug)
+
+    def _render(self, env: Environment) -> None:
+        self._host.call("set_world", env, self._number(env))
+        self._world = env
 
     def start_walking(self) -> None:
         """Start walking; a repeated start while walking changes nothing."""
-
-        def start(rig: Rig) -> None:
-            if not (rig.walking and rig.safety_state[0] is SafetyState.ACTIVE):
-                rig.start_walking()
-
-        self._loop.call(start)
+        self._host.call("start_walking")
 
     def stop_walking(self) -> None:
-        self._loop.call(lambda rig: rig.stop_walking())
+        self._host.call("stop_walking")
 
-    def estop(self, cause: str) -> None:
-        self._loop.call(lambda rig: rig.estop(cause))
+    def estop(self, cause: str) -> int:
+        """Request the e-stop; the rig applies it at its next tick, whatever the command
+        channel holds. Returns the request's number for :meth:`estop_result`."""
+        number = self._host.request_estop(cause)
         log.warning("e-stop: %s", cause)
+        return number
+
+    def estop_result(self, number: int) -> EstopResult:
+        applied = self._host.estop_applied(number)
+        if applied is None:
+            return EstopResult(False, None, None)
+        return EstopResult(True, applied.ticks, applied.latency_ms)
 
     def reset(self) -> None:
-        self._loop.call(lambda rig: rig.reset())
+        """Leave FAULT or ESTOP; with the rig process gone, start a fresh one instead."""
+        with self._host_lock:
+            if self._host.alive:
+                self._host.call("reset")
+                return
+            self._host.stop()
+            self._start_rig()
+            self.rig_restarts += 1
+        log.warning("a fresh rig process started (%d since the server started)", self.rig_restarts)
 
     def update_settings(
         self, walking_speed_m_s: float | None, body_weight_support: float | None
     ) -> None:
         """Apply the given settings (both checked before either is applied)."""
-
-        def apply(rig: Rig) -> None:
-            previous = rig.body_weight_support
-            if body_weight_support is not None:
-                rig.set_body_weight_support(body_weight_support)
-            if walking_speed_m_s is not None:
-                try:
-                    rig.set_walking_speed(walking_speed_m_s)
-                except ParameterError:
-                    rig.set_body_weight_support(previous)
-                    raise
-
-        self._loop.call(apply)
+        self._host.call("update_settings", walking_speed_m_s, body_weight_support)
         if walking_speed_m_s is not None:
             self._walking_speed = float(walking_speed_m_s)
 
@@ -276,33 +384,20 @@ class Runtime:
         elif kind not in FAULT_KINDS:
             raise ParameterError("type", f"must be one of {list(FAULT_KINDS)}, got {kind!r}")
 
-        def inject(rig: Rig) -> tuple[float, list[SafetyEvent]]:
-            if kind == LOOP_STALL:
-                self._loop.stall(value / 1e3)
-            else:
-                rig.inject_fault(kind, joint, value)
-            # The injection itself goes in the safety log, so every break has an audit
-            # entry: a fault event without a state change (the supervisor's form for a
-            # fault recorded while the state stays). Events logged before it are drained
-            # first and the supervisor's answer can only come at a later tick, so the
-            # log keeps the order things happened in.
-            state = rig.safety_state[0]
-            amount = "" if value is None else f" ({value:g})"
-            cause = f"injected by the operator: {kind}{amount}"
-            injected = SafetyEvent(rig.t_s, "fault", state, state, joint, cause)
-            return rig.t_s, [*rig.drain_safety_events(), injected]
-
-        with self._events_lock:  # lock order everywhere: events, then the loop's
-            t_s, events = self._loop.call(inject)
-            self._unstored += events
+        # The rig logs the injection itself, after the events before it, so every break
+        # has an audit entry in the order things happened.
+        t_s = self._host.call("inject_fault", kind, joint, value)
         log.warning("fault injected: %s on the %s at t = %.3f s", kind, joint, t_s)
         return t_s
 
     def clear_faults(self) -> None:
-        self._loop.call(lambda rig: rig.clear_faults())
+        self._host.call("clear_faults")
 
     def safety_events(self, limit: int) -> list[SafetyEventRecord]:
-        """The latest stored events (after storing the pending ones, so none is missed)."""
+        """The latest stored events (after storing the pending ones, so none is missed:
+        the rig sends what it logged before it answers the flush)."""
+        if self._host.alive:
+            self._host.call("flush_events")
         self._store_events()
         return self.store.list_safety_events(limit)
 
@@ -320,7 +415,7 @@ class Runtime:
                         f"blind session {owner} owns the rig until it is complete or aborted; "
                         f"finish or abort it before running session {session_id}"
                     )
-            state = self._snapshot.safety_state.lower()
+            state = self.safety_state()[0]
             if state != "active":
                 raise ConflictError(
                     f"the rig is {state}, not walking; a trial can only be presented to a "
@@ -347,7 +442,7 @@ class Runtime:
             if session.guesser == "virtual":
                 self._virtual_trial = (session_id, trial.n)
                 self._virtual.start_trial()
-            self._loop.call(lambda rig: rig.set_world(env))
+            self._render(env)
             self._active_session = session_id
             self._trial_clock = _TrialClock(
                 session_id, trial.n, time.monotonic() + session.trial_duration_s
@@ -437,16 +532,31 @@ class Runtime:
 
     # -- threads ----------------------------------------------------------------------
 
-    def _on_tick(self, snapshot: Snapshot, tick: int) -> None:
-        self._snapshot = snapshot
-        if snapshot.render_limited:
-            self._limited_at_s = snapshot.t_s
-        self.recorder.offer(snapshot, tick)
-        if self._virtual.collecting:
-            self._virtual.offer(snapshot)
+    def _read_ring(self) -> None:
+        """Read the ticks published since the last read; offer the recorder its samples
+        and the virtual guesser the running trial's muscle torque."""
+        with self._ring_lock:
+            host = self._host
+            read = host.read_from(self._cursor)
+            self._cursor = read.next_tick
+            rows, recorder = read.rows, self.recorder
+            if recorder.current is not None:
+                recorder.lose(read.lost)
+                for row in rows[rows[:, SLOT["tick"]] % recorder.every == 0]:
+                    slug = self._worlds[int(row[SLOT["world_id"]])].slug
+                    recorder.offer(snapshot_from(row, self._config, slug, None))
+            if self._virtual.collecting and len(rows):
+                muscle = rows[:, [SLOT["tau_muscle_hip"], SLOT["tau_muscle_knee"]]]
+                self._virtual.offer(rows[:, SLOT["gait_phase"]], muscle)
+
+    def _receive_events(self, events: list[SafetyEvent]) -> None:
+        """The rig's reader thread: the supervisor's events, to be stored."""
+        with self._events_lock:
+            self._unstored += events
 
     def _housekeep(self) -> None:
         tasks: tuple[Callable[[], Any], ...] = (
+            self._read_ring,
             self._store_events,
             self.recorder.flush,
             self._end_due_trial,
@@ -464,7 +574,6 @@ class Runtime:
         # Drained events stay in _unstored until a commit succeeds: a failed write is
         # retried next period, so the log never loses a fault.
         with self._events_lock:
-            self._unstored += self._loop.call(lambda rig: rig.drain_safety_events())
             if not self._unstored:
                 return
             self.store.add_safety_events(self._unstored)

@@ -10,10 +10,8 @@ from app.main import create_app
 from app.settings import Settings
 
 # Python hands the GIL to a waiting thread only every switch interval (5 ms by
-# default), so the control thread waking for its 1 ms deadline can wait that long
-# behind a busy request thread. Measured with `exoworlds bench server`: the worst
-# tick lateness is 4.9 ms at 0.5 ms against 6.5 ms at the default, and during start-up
-# (a busy main thread) 2-5 ms against 8-10 ms; throughput is unchanged.
+# default). The rig runs in its own process, but the heartbeat it watches is written by
+# a thread here: a short interval keeps a busy request thread from delaying it.
 GIL_SWITCH_INTERVAL_S = 0.0005
 
 

@@ -37,10 +37,24 @@ class Settings(BaseSettings):
         description="default rate of the telemetry WebSocket",
     )
     tick_overrun_limit_ms: float = Field(
-        20.0,
+        5.0,
         gt=1.0,
         le=200.0,
         description="a control tick this late is a safety FAULT (the watchdog)",
+    )
+    rt_priority: int = Field(
+        80, ge=1, le=99, description="SCHED_FIFO priority of the rig process, where permitted"
+    )
+    rt_lock_memory: bool = Field(True, description="mlockall the rig process, where permitted")
+    rt_cpus: list[int] | None = Field(
+        None, description="CPUs the rig process may run on (e.g. [1]); default: any"
+    )
+    host_timeout_ms: float = Field(
+        100.0,
+        ge=20.0,
+        le=10_000.0,
+        description="the rig stops itself (torque ramped to zero) when the server's "
+        "heartbeat is this old",
     )
     housekeeping_period_s: float = Field(
         0.02,

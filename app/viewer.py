@@ -171,7 +171,7 @@ class Viewer:
     def _frame(self, n: int) -> None:
         runtime, scene, server = self._runtime, self._scene, self._server
         assert scene is not None and server is not None
-        view = runtime.redactor.snapshot(runtime.snapshot)
+        view = runtime.view()
         look = look_for(self._resolve(view["environment"]), blinded=view["blinded"])
         hip, knee = view["theta"]
         target = self._unit_gait.sample(view["gait_phase"])

@@ -18,7 +18,7 @@ from exo_core.batch import BatchRig
 from exo_core.campaign import walk
 from exo_core.environments import PRESETS, Environment
 from exo_core.perception import Perceiver
-from exo_core.rig import RigConfig, Snapshot
+from exo_core.rig import RigConfig
 from exo_core.subject import PHASE_BINS
 
 
@@ -74,12 +74,12 @@ class VirtualGuesser:
         self._count[:] = 0.0
         self.collecting = True
 
-    def offer(self, snapshot: Snapshot) -> None:
-        """Called every tick while a trial runs: bin the muscle torque by gait phase."""
-        b = min(int(snapshot.gait_phase * PHASE_BINS), PHASE_BINS - 1)
-        self._sum[b, 0] += snapshot.tau_muscle[0]
-        self._sum[b, 1] += snapshot.tau_muscle[1]
-        self._count[b] += 1
+    def offer(self, gait_phase: np.ndarray, tau_muscle: np.ndarray) -> None:
+        """Ticks of the running trial (phase in [0, 1), muscle torque (n, 2) Nm): bin the
+        muscle torque by gait phase."""
+        bins = np.minimum((gait_phase * PHASE_BINS).astype(int), PHASE_BINS - 1)
+        np.add.at(self._sum, bins, tau_muscle)
+        np.add.at(self._count, bins, 1.0)
 
     def judge(self) -> str | None:
         """The world the subject names; None if it did not walk a whole stride."""

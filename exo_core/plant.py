@@ -85,6 +85,9 @@ class ExoParameters:
     loadcell_bias_knee_nm: float = -0.04
     insole_noise_n: float = 2.0
     substeps: int = 1
+    # Servo drives disable their torque when no fresh command arrives for this long (a
+    # communication timeout), so a stalled control loop cannot hold torque on a leg.
+    command_timeout_s: float = 0.020
     # An ideal transmission: a massless, rigid, frictionless frame whose motor torque
     # reaches the leg whole. Not hardware: the check that Eq. 6 in Eq. 4 gives Eq. 2.
     transparent: bool = False
@@ -105,6 +108,7 @@ class ExoParameters:
             "substeps",
             "thigh_link_inertia_kg_m2",
             "shank_link_inertia_kg_m2",
+            "command_timeout_s",
         ):
             if getattr(self, name) <= 0:
                 raise ParameterError(name, "must be > 0")
@@ -213,6 +217,8 @@ class SimulatedRobot:
         self.noise_at = 0  # the next unread value of ``noise``
         self._active = False
         self._command = (0.0, 0.0)
+        self._command_age_s = 0.0  # time since the last write, counted only while coasting
+        self.command_timed_out = False
         self._faults: dict[tuple[str, int], float] = {}
         ref = self.subject.reference(0.0)
         # Human and robot start aligned at the reference's heel-strike pose, at rest.
@@ -232,8 +238,9 @@ class SimulatedRobot:
     # -- RobotInterface ---------------------------------------------------------------
 
     def activate(self) -> None:
-        """Power the drives."""
+        """Power the drives (this also re-arms drives that timed out)."""
         self._active = True
+        self.command_timed_out = False
 
     def deactivate(self) -> None:
         """Safe torque off: the drives stop producing torque at once."""
@@ -249,6 +256,20 @@ class SimulatedRobot:
 
     def write(self, command: CommandFrame) -> None:
         self._command = (command.tau1, command.tau2)
+        self._command_age_s = 0.0
+
+    def coast(self, dt_s: float | None = None) -> None:
+        """Advance one tick in which the controller sent nothing (a stalled loop).
+
+        The drives hold their last command until it is ``command_timeout_s`` old, then
+        disable their torque (latched until :meth:`activate`), as servo drives do.
+        """
+        dt = self.dt_s if dt_s is None else dt_s
+        self._command_age_s += dt
+        if self._active and self._command_age_s > self.exo.command_timeout_s + 1e-12:
+            self.deactivate()
+            self.command_timed_out = True
+        self.step(dt)
 
     # -- simulation only ----------------------------------------------------------------
 

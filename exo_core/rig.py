@@ -42,7 +42,36 @@ from exo_core.safety import (
 )
 from exo_core.subject import SubjectParameters
 
-__all__ = ["FAULT_KINDS", "Rig", "RigConfig", "Snapshot"]
+__all__ = ["FAULT_KINDS", "PUBLISHED_FIELDS", "Rig", "RigConfig", "Snapshot"]
+
+# What Rig.published gives, in order (pairs hip, knee): the console's numbers of a tick.
+PUBLISHED_FIELDS = (
+    "t_s",
+    "theta_hip",
+    "theta_knee",
+    "omega_hip",
+    "omega_knee",
+    "target_hip",
+    "target_knee",
+    "tau_int_hip",
+    "tau_int_knee",
+    "tau_ref_hip",
+    "tau_ref_knee",
+    "tau_motor_hip",
+    "tau_motor_knee",
+    "tau_muscle_hip",
+    "tau_muscle_knee",
+    "gravity_hip",
+    "gravity_knee",
+    "buoyancy_hip",
+    "buoyancy_knee",
+    "drag_hip",
+    "drag_knee",
+    "grf_n",
+    "render_limited",
+    "blend",
+    "gait_phase",
+)
 
 # Below 70 % support the ground reaction's joint torques at the (fixed) hip's leg exceed
 # what the actuators can cancel within their render limit, and the simulated leg is
@@ -351,6 +380,26 @@ class Rig:
         robot.step(self.dt_s)
         self._last_command = cmd
 
+    def coast(self, ticks: int) -> None:
+        """Advance ``ticks`` ticks with no controller and no fresh command: what the robot
+        and the subject go through while the control loop is stalled (see
+        :meth:`SimulatedRobot.coast`: the drives hold their command for at most their
+        timeout, then disable their torque)."""
+        self._objects()
+        self._snapshot = None
+        for _ in range(ticks):
+            self._robot.coast(self.dt_s)
+
+    @property
+    def drives_on(self) -> bool:
+        """Whether the drives are powered (only Python ticks and actions change it)."""
+        return self._robot.active
+
+    @property
+    def drives_timed_out(self) -> bool:
+        """Whether the drives disabled their torque for want of a fresh command."""
+        return self._robot.command_timed_out
+
     def _enter_compiled(self) -> bool:
         if not self._kernel.ready():
             return False
@@ -358,15 +407,19 @@ class Rig:
         self._compiled = True
         return True
 
+    def published(self) -> tuple:
+        """The latest tick's numbers for the console as one flat tuple (the order of
+        :data:`PUBLISHED_FIELDS`), without building a :class:`Snapshot`: what the rig
+        process writes into shared memory every tick."""
+        return self._kernel.published() if self._compiled else self._published_objects()
+
     @property
     def snapshot(self) -> Snapshot:
         """The latest tick's numbers for the console, with the world and safety state as
         they are when it is first read (built once per tick, on demand; the control loop
         reads it right after each tick)."""
         if self._snapshot is None:
-            self._snapshot = self._snapshot_of(
-                self._kernel.published() if self._compiled else self._published_objects()
-            )
+            self._snapshot = self._snapshot_of(self.published())
         return self._snapshot
 
     def _published_objects(self) -> tuple:
@@ -398,31 +451,49 @@ class Rig:
         )
 
     def _snapshot_of(self, v) -> Snapshot:
-        """The snapshot of ``v``, the console's numbers in Kernel.published's order."""
-        t, th1, th2, om1, om2, target1, target2, ti1, ti2, r1, r2, m1, m2, mu1, mu2, *v = v
-        g1, g2, b1, b2, d1, d2, grf_n, limited, blend, phase = v
-        leg = self.config.leg
-        l1, l2 = leg.thigh_length_m, leg.shank_length_m
         safety = self._safety
-        return Snapshot(
-            t,
-            self._robot.subject.walking,
-            self._controller.world.slug,
-            blend,
-            phase,
-            (th1, th2),
-            (om1, om2),
-            kinematics.ankle_position(l1, l2, target1, target2),
-            kinematics.ankle_position(l1, l2, th1, th2),
-            (ti1, ti2),
-            (r1, r2),
-            (m1, m2),
-            (mu1, mu2),
-            (g1, g2),
-            (b1, b2),
-            (d1, d2),
-            grf_n,
-            bool(limited),
-            safety.state.name,
-            safety.cause,
+        return snapshot_of(
+            v,
+            self.config.leg,
+            walking=self._robot.subject.walking,
+            environment=self._controller.world.slug,
+            safety_state=safety.state.name,
+            safety_cause=safety.cause,
         )
+
+
+def snapshot_of(
+    v,
+    leg: LegModel,
+    *,
+    walking: bool,
+    environment: str,
+    safety_state: str,
+    safety_cause: str | None,
+) -> Snapshot:
+    """The snapshot of ``v``, a tick's numbers in :data:`PUBLISHED_FIELDS` order."""
+    t, th1, th2, om1, om2, target1, target2, ti1, ti2, r1, r2, m1, m2, mu1, mu2, *v = v
+    g1, g2, b1, b2, d1, d2, grf_n, limited, blend, phase = v
+    l1, l2 = leg.thigh_length_m, leg.shank_length_m
+    return Snapshot(
+        t,
+        walking,
+        environment,
+        blend,
+        phase,
+        (th1, th2),
+        (om1, om2),
+        kinematics.ankle_position(l1, l2, target1, target2),
+        kinematics.ankle_position(l1, l2, th1, th2),
+        (ti1, ti2),
+        (r1, r2),
+        (m1, m2),
+        (mu1, mu2),
+        (g1, g2),
+        (b1, b2),
+        (d1, d2),
+        grf_n,
+        bool(limited),
+        safety_state,
+        safety_cause,
+    )

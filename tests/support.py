@@ -11,12 +11,6 @@ from typing import Any
 import httpx
 import pytest
 
-# A subprocess server's loop shares this 2-core machine with the tests and the browsers;
-# a looser watchdog keeps tests that are about something else from faulting. The
-# watchdog itself is still tested: the injected loop stall of test_api_faults lasts
-# longer than this, and tests/core test the supervisor's 20 ms.
-TEST_WATCHDOG_MS = 100.0
-
 
 def wait_for(predicate: Callable[[], Any], timeout_s: float = 10.0, what: str = "") -> Any:
     """Poll ``predicate`` until it returns something truthy; fail after ``timeout_s``."""

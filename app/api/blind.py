@@ -162,7 +162,9 @@ def get_session(session_id: RecordId, store: StoreDep, redactor: RedactorDep):
 
 
 @router.post(
-    "/api/blind-sessions/{session_id}/next", response_model=TrialOut, responses=errors(404, 409)
+    "/api/blind-sessions/{session_id}/next",
+    response_model=TrialOut,
+    responses=errors(404, 409, 503),
 )
 def next_trial(session_id: RecordId, runtime: RuntimeDep) -> TrialOut:
     """Start the next trial: its world blends in, hidden; it runs ``trial_duration_s``."""

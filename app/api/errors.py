@@ -9,6 +9,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from app.persistence import ConflictError, NotFoundError
+from app.rig_process.host import RigUnavailable
 from exo_core.errors import ParameterError
 from exo_core.safety import SafetyTransitionError
 
@@ -55,6 +56,10 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ConflictError)
     async def _conflict(_request: Request, error: ConflictError) -> JSONResponse:
         return _json(409, str(error))
+
+    @app.exception_handler(RigUnavailable)
+    async def _rig_unavailable(_request: Request, error: RigUnavailable) -> JSONResponse:
+        return _json(503, str(error))
 
     @app.exception_handler(SafetyTransitionError)
     async def _transition(_request: Request, error: SafetyTransitionError) -> JSONResponse:

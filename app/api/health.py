@@ -1,4 +1,5 @@
-"""``GET /api/health``: loop timing and safety state; the one route without a token.
+"""``GET /api/health``: the rig process, its loop's timing and the safety state; the one
+route without a token.
 
 A monitor (or the Docker health check) must reach it without the secret; it reveals
 nothing a blinded trial hides (causes pass the redactor).
@@ -26,13 +27,31 @@ class LoopOut(BaseModel):
     sim_lag_ms: float = Field(description="wall time minus simulated time, now")
     worst_sim_lag_ms: float = Field(description="largest lag at any wake-up since start")
     worst_tick_late_ms: float
+    p99_tick_late_ms: float = Field(description="99th percentile of tick lateness (10 us bins)")
+    p999_tick_late_ms: float = Field(description="99.9th percentile of tick lateness")
     overruns: int = Field(description="ticks started more than one period late")
-    dropped_ticks: int = Field(description="ticks skipped after falling > 1 s behind")
-    tick_cost_us: float = Field(description="mean cost of one tick")
+    dropped_ticks: int = Field(
+        description="controller ticks skipped after a late wake-up (the robot coasted)"
+    )
+    tick_cost_us: float = Field(description="mean cost of one tick, its publishing included")
+
+
+class RigOut(BaseModel):
+    alive: bool = Field(description="false once the rig process has stopped")
+    pid: int | None
+    phase: Literal["starting", "running", "host_lost", "stopping", "stopped"]
+    exit: str | None = Field(description="how the process ended, e.g. 'killed by SIGKILL'")
+    restarts: int = Field(description="fresh rigs started by a reset since the server started")
+    scheduler: Literal["SCHED_FIFO", "SCHED_OTHER"] | None
+    priority: int | None = Field(description="FIFO priority, or niceness under SCHED_OTHER")
+    memory_locked: bool | None = Field(description="mlockall succeeded")
+    cpus: list[int] | None = Field(description="the CPUs the rig may run on")
+    host_timeout_ms: float = Field(description="heartbeat age at which the rig stops itself")
 
 
 class HealthOut(BaseModel):
-    status: Literal["ok"]
+    status: Literal["ok", "rig_stopped"]
+    rig: RigOut
     loop: LoopOut
     safety: SafetyOut
     blinded: bool
@@ -59,8 +78,10 @@ def safety_view(runtime: Runtime, redactor: Redactor) -> SafetyOut:
 @router.get("/api/health", response_model=HealthOut)
 def health(runtime: RuntimeDep) -> HealthOut:
     redactor = runtime.redactor
+    rig = runtime.rig_status()
     return HealthOut(
-        status="ok",
+        status="ok" if rig["alive"] else "rig_stopped",
+        rig=RigOut(**rig),
         loop=LoopOut(**asdict(runtime.loop_stats())),
         safety=safety_view(runtime, redactor),
         blinded=redactor.blinded,

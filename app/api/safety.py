@@ -31,7 +31,7 @@ class FaultOut(BaseModel):
     safety: SafetyOut
 
 
-@router.post("/api/sim/faults", response_model=FaultOut, responses=errors(422))
+@router.post("/api/sim/faults", response_model=FaultOut, responses=errors(422, 503))
 def inject_fault(body: FaultIn, runtime: RuntimeDep) -> FaultOut:
     """Break the simulated robot (or stall the loop) to exercise the safety layer."""
     t_s = runtime.inject_fault(body.type, body.joint, body.value)
@@ -44,7 +44,7 @@ def inject_fault(body: FaultIn, runtime: RuntimeDep) -> FaultOut:
     )
 
 
-@router.delete("/api/sim/faults", response_model=SafetyOut, responses=errors())
+@router.delete("/api/sim/faults", response_model=SafetyOut, responses=errors(503))
 def clear_faults(runtime: RuntimeDep) -> SafetyOut:
     """Repair the robot; the supervisor stays latched until ``POST /api/estop/reset``."""
     runtime.clear_faults()

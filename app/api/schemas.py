@@ -47,6 +47,7 @@ ERRORS = {
     404: {"model": ErrorOut, "description": "unknown id or slug"},
     409: {"model": ErrorOut, "description": "conflicts with the current state"},
     422: {"model": ErrorOut, "description": "invalid input; names the field and its range"},
+    503: {"model": ErrorOut, "description": "the rig process has stopped; a reset starts one"},
 }
 
 
@@ -116,3 +117,7 @@ class StateOut(BaseModel):
     safety_state: Literal["idle", "active", "fault", "estop"]
     safety_cause: str | None
     blinded: bool
+    rig_alive: bool = Field(description="false once the rig process has stopped")
+    fresh: bool = Field(
+        description="the rig ticked within the last 5 ms; false for a stalled or stopped rig"
+    )

@@ -1,5 +1,7 @@
 """The walking session: the world rendered, start/stop, settings, e-stop and the state."""
 
+import asyncio
+import time
 from typing import Literal
 
 from fastapi import APIRouter, Request
@@ -83,28 +85,41 @@ def get_session(runtime: RuntimeDep) -> SessionOut:
     return session_view(runtime)
 
 
-@router.put("/api/session/environment", response_model=SessionOut, responses=errors(404, 409, 422))
+@router.put(
+    "/api/session/environment", response_model=SessionOut, responses=errors(404, 409, 422, 503)
+)
 def set_environment(body: EnvironmentChoiceIn, runtime: RuntimeDep) -> SessionOut:
     runtime.set_environment(runtime.resolve_world(body.environment))
     return session_view(runtime)
 
 
-@router.post("/api/session/start", response_model=SessionOut, responses=errors(409))
+@router.post("/api/session/start", response_model=SessionOut, responses=errors(409, 503))
 def start(runtime: RuntimeDep) -> SessionOut:
     runtime.start_walking()
     return session_view(runtime)
 
 
-@router.post("/api/session/stop", response_model=SessionOut, responses=errors())
+@router.post("/api/session/stop", response_model=SessionOut, responses=errors(503))
 def stop(runtime: RuntimeDep) -> SessionOut:
     runtime.stop_walking()
     return session_view(runtime)
 
 
-@router.put("/api/session/settings", response_model=SessionOut, responses=errors(422))
+@router.put("/api/session/settings", response_model=SessionOut, responses=errors(422, 503))
 def update_settings(body: SettingsIn, runtime: RuntimeDep) -> SessionOut:
     runtime.update_settings(body.walking_speed_m_s, body.body_weight_support)
     return session_view(runtime)
+
+
+ESTOP_REPLY_WAIT_S = 0.05
+
+
+class EstopOut(SafetyOut):
+    applied: bool = Field(description="the rig has applied the e-stop (false: not within 50 ms)")
+    applied_after_ticks: int | None = Field(
+        description="ticks from the request to the one that applied it (1: the next tick)"
+    )
+    latency_ms: float | None = Field(description="from the request to the tick that applied it")
 
 
 ESTOP_CAUSE_UNREADABLE = "operator (the request's cause was not readable)"
@@ -123,8 +138,8 @@ def estop_cause(raw: bytes) -> str:
 
 @router.post(
     "/api/estop",
-    response_model=SafetyOut,
-    responses=errors(),
+    response_model=EstopOut,
+    responses=errors(503),
     openapi_extra={
         "requestBody": {
             "required": False,
@@ -132,11 +147,22 @@ def estop_cause(raw: bytes) -> str:
         }
     },
 )
-async def estop(request: Request, runtime: RuntimeDep) -> SafetyOut:
-    """Engage the e-stop; it acts whatever the body holds (the cause is optional)."""
+async def estop(request: Request, runtime: RuntimeDep) -> EstopOut:
+    """Engage the e-stop; it acts whatever the body holds (the cause is optional).
+
+    The rig applies it at its next tick; the reply waits up to 50 ms to say so.
+    """
     raw = await request.body()
-    runtime.estop(estop_cause(raw))
-    return safety_view(runtime, runtime.redactor)
+    number = runtime.estop(estop_cause(raw))
+    deadline = time.monotonic() + ESTOP_REPLY_WAIT_S
+    while not (result := runtime.estop_result(number)).applied and time.monotonic() < deadline:
+        await asyncio.sleep(0.0005)
+    return EstopOut(
+        **safety_view(runtime, runtime.redactor).model_dump(),
+        applied=result.applied,
+        applied_after_ticks=result.ticks,
+        latency_ms=result.latency_ms,
+    )
 
 
 @router.post("/api/estop/reset", response_model=SafetyOut, responses=errors(409))
@@ -148,4 +174,4 @@ def reset(runtime: RuntimeDep) -> SafetyOut:
 
 @router.get("/api/state", response_model=StateOut, responses=errors())
 def state(runtime: RuntimeDep) -> StateOut:
-    return StateOut(**runtime.redactor.snapshot(runtime.snapshot))
+    return StateOut(**runtime.view())

@@ -48,7 +48,7 @@ async def telemetry(websocket: WebSocket) -> None:
     deadline = time.monotonic()
     try:
         while True:
-            await websocket.send_json(runtime.redactor.snapshot(runtime.snapshot))
+            await websocket.send_json(runtime.view())
             deadline += period
             delay = deadline - time.monotonic()
             if delay < -period:  # fell behind (slow client): skip, don't burst

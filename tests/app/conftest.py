@@ -1,6 +1,5 @@
 """Fixtures for the server's tests: a real app (lifespan on) in a temporary data dir."""
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +10,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from tests.support import TEST_WATCHDOG_MS, free_port, server_up, stop_process, wait_for
+from tests.support import free_port, server_up, stop_process, wait_for
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -19,11 +18,8 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 @pytest.fixture
 def settings(tmp_path) -> Settings:
-    # In-process, the loop shares its interpreter (and the GIL) with the test's own
-    # requests, which the real server never does; a looser watchdog keeps a busy CI
-    # machine from faulting tests that are about something else. The subprocess tests
-    # and the injected loop stall (60 ms) still meet a watchdog.
-    return Settings(data_dir=tmp_path / "data", token=TOKEN, viewer=False, tick_overrun_limit_ms=50)
+    # The rig runs in its own process at the default watchdog (5 ms), as in production.
+    return Settings(data_dir=tmp_path / "data", token=TOKEN, viewer=False)
 
 
 @pytest.fixture
@@ -68,9 +64,8 @@ class Server:
         if token is not None:
             command += ["--token", token]
         data_dir.parent.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(TEST_WATCHDOG_MS)}
         with self.log.open("wb") as out:
-            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
+            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
         self.client = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
 

@@ -8,7 +8,7 @@ import itertools
 import pytest
 
 from exo_core.rig import RigConfig
-from tests.app.conftest import TEST_WATCHDOG_MS, start_walking, wait_for
+from tests.app.conftest import start_walking, wait_for
 
 LIMITS = RigConfig().limits
 # The actuator follows the command with a lag, so its torque steps no more than the
@@ -33,7 +33,10 @@ def _inject(client, body):
     [
         ({"type": "loadcell_nan", "joint": "knee"}, 2, True),
         ({"type": "encoder_frozen", "joint": "hip"}, 2, True),
-        ({"type": "loop_stall", "joint": "hip", "value": 2.5 * TEST_WATCHDOG_MS}, 2, True),
+        # The robot coasts through a 60 ms stall (sim time goes on); the first tick after
+        # it is 60 ms late. Past their 20 ms command timeout the drives disabled their
+        # torque on their own (test_a_stalled_loop_cannot_hold_torque).
+        ({"type": "loop_stall", "joint": "hip", "value": 60.0}, 62, False),
         # A stuck drive shows a tick after its command, and the answer is to power the
         # drives off: their torque drops at once instead of following the ramp.
         ({"type": "actuator_stuck", "joint": "knee"}, 3, False),
@@ -80,6 +83,35 @@ def test_fault_latches_within_two_ticks_and_ramps_down(client, fault, ticks, ram
     # 409 until the supervisor's stop ramp is over, then accepted.
     wait_for(lambda: client.post("/api/estop/reset").status_code == 200, what="reset")
     start_walking(client)
+
+
+def test_a_stalled_loop_cannot_hold_torque(client):
+    """The drives' command timeout: no fresh command for 20 ms and the torque is off,
+    well before the 500 ms stall ends and the watchdog can act."""
+    start_walking(client)
+    wait_for(lambda: max(map(abs, client.get("/api/state").json()["tau_motor"])) > 1.0)
+    recording = client.post(
+        "/api/recordings/start", json={"label": "stall", "sample_rate_hz": 1000}
+    )
+    t_injected = _inject(client, {"type": "loop_stall", "joint": "hip", "value": 500.0})
+    wait_for(lambda: client.get("/api/state").json()["safety_state"] == "fault")
+    estop = client.post("/api/estop").json()
+    assert estop["applied"] and estop["applied_after_ticks"] <= 2
+    client.post("/api/recordings/stop")
+    rows = _recorded(client, recording.json()["id"])
+    held = [r for r in rows if t_injected < float(r["t_s"]) <= t_injected + 0.5]
+    assert len(held) >= 490  # the coasted ticks are published too
+    timeout_s = RigConfig().exo.command_timeout_s
+    for row in held:
+        torque = max(abs(float(row["tau_motor_hip_nm"])), abs(float(row["tau_motor_knee_nm"])))
+        if float(row["t_s"]) > t_injected + timeout_s + 2 * TICK_S:
+            assert torque == 0.0, row
+    first = held[:10]  # the drives still hold their last command
+    assert max(abs(float(r[f"tau_motor_{j}_nm"])) for r in first for j in ("hip", "knee")) > 0.1
+    faults = [e for e in client.get("/api/safety-events").json() if e["to_state"] == "fault"]
+    assert "tick overrun" in faults[0]["cause"]
+    health = client.get("/api/health").json()["loop"]
+    assert health["dropped_ticks"] >= 490 and health["worst_tick_late_ms"] >= 490
 
 
 def test_a_load_cell_bias_the_supervisor_cannot_see_is_still_logged(client):

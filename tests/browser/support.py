@@ -15,7 +15,7 @@ import httpx
 import pytest
 from playwright.sync_api import BrowserContext, Page, Playwright, expect
 
-from tests.support import TEST_WATCHDOG_MS, free_port, server_up, stop_process, wait_for
+from tests.support import free_port, server_up, stop_process, wait_for
 
 TOKEN = "browser-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -55,11 +55,8 @@ class Server:
             "--token", TOKEN,
         ]  # fmt: skip
         data_dir.parent.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(TEST_WATCHDOG_MS)}
         with self.log.open("wb") as out:
-            self.process = subprocess.Popen(
-                command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env
-            )
+            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
         keep_off_browser_cpu(self.process.pid)
         self.api = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
@@ -89,13 +86,10 @@ class Server:
         wait_for(idle, what="the rig to be idle")
 
     def start_walking(self) -> None:
-        """Start walking over the API, past a watchdog fault the machine may cause
-        (see :func:`stalled`)."""
-        for _ in range(3):
-            self.make_idle()
-            if self.api.post("/api/session/start").status_code == 200:
-                return
-        pytest.fail("the rig did not start walking in three attempts")
+        """Start walking over the API from whatever state the last test left."""
+        self.make_idle()
+        response = self.api.post("/api/session/start")
+        assert response.status_code == 200, response.text
 
     def stop(self) -> None:
         self.api.close()
