@@ -50,3 +50,17 @@ def server_up(process: subprocess.Popen, base: str, log: Path) -> bool:
         return httpx.get(f"{base}/api/health", timeout=1.0).is_success
     except httpx.TransportError:
         return False
+
+
+def gone(pid: int) -> bool:
+    """Whether process ``pid`` has exited (a zombie nobody reaped yet counts as exited)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return True
+    return "State:\tZ" in status
+
+
+def rig_pid(base: str) -> int:
+    """The pid of a running server's rig process (from its health)."""
+    return httpx.get(f"{base}/api/health", timeout=5.0).json()["rig"]["pid"]

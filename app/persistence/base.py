@@ -130,4 +130,3 @@ class StoreBase:
     def _writing(self) -> Iterator[Session]:
         with self._write_sessions.begin() as session:
             yield session
-

@@ -175,4 +175,3 @@ def _world_record(row: World) -> WorldRecord:
     return WorldRecord(
         row.id, row.slug, row.name, row.g_m_s2, row.rho_kg_m3, row.mu_pa_s, row.created_at
     )
-

@@ -45,9 +45,7 @@ class LogsMixin(StoreBase):
         """
         n_samples = check.check_int("n_samples", n_samples, 0, 2**63 - 1)
         with self._writing() as db:
-            row = db.scalar(
-                select(Recording).where(Recording.id == recording_id).with_for_update()
-            )
+            row = db.scalar(select(Recording).where(Recording.id == recording_id).with_for_update())
             if row is None:
                 raise NotFoundError(f"no recording has id {recording_id!r}")
             if row.stopped_at is not None:

@@ -325,4 +325,3 @@ def _session_record(row: BlindSession) -> BlindSessionRecord:
         finished_at=row.finished_at,
         trials=tuple(_trial_record(trial) for trial in row.trials),
     )
-

@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from tests.support import free_port, server_up, stop_process, wait_for
+from tests.support import free_port, gone, rig_pid, server_up, stop_process, wait_for
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -68,6 +68,7 @@ class Server:
             self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
         self.client = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
+        self.rig_pid = rig_pid(self.base)
 
     def _up(self) -> bool:
         return server_up(self.process, self.base, self.log)
@@ -101,3 +102,5 @@ def serve(tmp_path):
     for server in started:
         if server.process.poll() is None:
             server.stop()
+        # No process outlives its server, whichever way the server ended.
+        wait_for(lambda s=server: gone(s.rig_pid), timeout_s=5.0, what="the rig to exit")

@@ -115,9 +115,7 @@ def test_estop_latches_until_reset(client):
 def test_a_bad_estop_body_still_stops(client, body):
     """The cause is optional decoration: no body is ever a reason not to stop."""
     start_walking(client)
-    stopped = client.post(
-        "/api/estop", content=body, headers={"Content-Type": "application/json"}
-    )
+    stopped = client.post("/api/estop", content=body, headers={"Content-Type": "application/json"})
     assert stopped.status_code == 200 and stopped.json()["state"] == "estop"
     assert "not readable" in stopped.json()["cause"]
     assert client.get("/api/state").json()["safety_state"] == "estop"
@@ -155,6 +153,4 @@ def test_a_world_beyond_the_actuators_is_said_to_be(client):
     client.put("/api/session/environment", json={"environment": "peanut_butter"})
     wait_for(lambda: client.get("/api/session").json()["render_limited"], timeout_s=10.0)
     client.put("/api/session/environment", json={"environment": "earth"})
-    wait_for(
-        lambda: client.get("/api/session").json()["render_limited"] is False, timeout_s=15.0
-    )
+    wait_for(lambda: client.get("/api/session").json()["render_limited"] is False, timeout_s=15.0)

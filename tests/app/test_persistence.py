@@ -119,7 +119,10 @@ def test_subject_round_trip(store):
     second = store.add_subject("p-2_b", 20, 2.3)
 
     assert (first.code, first.body_mass_kg, first.height_m, first.notes) == (
-        "S01", 72.5, 1.78, "right leg"
+        "S01",
+        72.5,
+        1.78,
+        "right leg",
     )
     assert is_utc(first.created_at)
     assert isinstance(second.body_mass_kg, float) and second.notes == ""
@@ -778,4 +781,3 @@ def test_times_are_stored_as_utc(sqlite_store):
             text("SELECT started_at FROM recordings WHERE id = :id"), {"id": recording.id}
         ).scalar()
     assert stored.startswith(recording.started_at.strftime("%Y-%m-%d %H:%M:%S"))
-

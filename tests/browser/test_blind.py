@@ -160,9 +160,11 @@ def test_subject_display_draws_both_markers_from_telemetry(server, pages):
     subject.goto(f"{server.base}/subject#token={TOKEN}")
     assert "token" not in subject.url
     first = wait_for(
-        lambda: (pixels := subject.evaluate(MARKER_PIXELS))["green"] > 200
-        and pixels["red"] > 100
-        and pixels,
+        lambda: (
+            (pixels := subject.evaluate(MARKER_PIXELS))["green"] > 200
+            and pixels["red"] > 100
+            and pixels
+        ),
         what="the green target and the red ankle on the canvas",
     )
     # Drawn from the telemetry: as the subject walks, the red ankle moves.

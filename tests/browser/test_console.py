@@ -94,9 +94,7 @@ def test_a_world_beyond_the_actuators_is_said_to_be_in_the_status_bar(server, pa
         page.click('.world-card[data-slug="peanut_butter"]')
 
     def said() -> None:
-        expect(page.locator("#st-extra")).to_contain_text(
-            "Beyond the actuators", timeout=15000
-        )
+        expect(page.locator("#st-extra")).to_contain_text("Beyond the actuators", timeout=15000)
 
     through_stalls(server, choose, said, lambda: walk_on(page, server))
     screenshot(page, "console-beyond-the-actuators")
