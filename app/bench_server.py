@@ -1,9 +1,14 @@
-"""``exoworlds bench server``: the server under load, measured from outside.
+"""``exoworlds bench server``: the server under a therapist's load, measured from outside.
 
-Starts ``exoworlds serve`` as a subprocess (fresh data dir, free port, walking subject),
-connects one telemetry WebSocket at 50 Hz, sends 100 ``GET /api/state`` a second on
-absolute deadlines for ``--duration`` seconds, and reports the loop's timing from
-``/api/health``, the REST latency percentiles, and the server's resident memory.
+Starts ``exoworlds serve`` as a subprocess (fresh data dir, free ports, the 3D viewer
+on), starts walking in honey, opens ``--browsers`` headless Chromium tabs on the console
+with its 3D view showing (as a therapist leaves it), connects a telemetry WebSocket at
+50 Hz, sends 100 ``GET /api/state`` a second on absolute deadlines for ``--duration``
+seconds, then presses the e-stop 20 times (reset and walk again between them). It
+reports the rig's timing from ``/api/health`` (its lateness histogram), the faults the
+supervisor logged, the e-stop's latency as the server measured it (request received to
+the first tick that applied it), the telemetry and viewer rates, the REST latency and
+the resident memory of each process.
 """
 
 import json
@@ -24,7 +29,10 @@ from websockets.sync.client import connect
 
 REQUESTS_PER_S = 100
 TELEMETRY_HZ = 50
-STARTUP_TIMEOUT_S = 30.0
+STARTUP_TIMEOUT_S = 60.0
+ESTOPS = 20
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run"]
 
 
 def free_port() -> int:
@@ -34,28 +42,44 @@ def free_port() -> int:
 
 
 def rss_mb(pid: int) -> float:
-    """Resident set size of process ``pid`` (MB), from /proc."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+    """Resident set size of process ``pid`` (MB), from /proc; 0 if it has gone."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except FileNotFoundError:
+        return 0.0
+    for line in lines:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmRSS for process {pid}")
+    return 0.0
 
 
-def start_server(data_dir: Path, port: int, token: str, log: Path) -> subprocess.Popen:
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid``, from /proc."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            children.setdefault(int(stat.rsplit(")", 1)[1].split()[1]), []).append(int(entry.name))
+    found, stack = [], [pid]
+    while stack:
+        for child in children.get(stack.pop(), []):
+            found.append(child)
+            stack.append(child)
+    return found
+
+
+def start_server(data_dir: Path, port: int, viewer_port: int, token: str, log: Path):
     """``exoworlds serve`` on ``port``; returns once ``/api/health`` answers."""
     command = [
-        sys.executable,
-        "-m",
-        "app.cli",
-        "serve",
-        "--port",
-        str(port),
-        "--data-dir",
-        str(data_dir),
-        "--token",
-        token,
-        "--no-viewer",
-    ]
+        sys.executable, "-m", "app.cli", "serve",
+        "--port", str(port),
+        "--viewer-port", str(viewer_port),
+        "--data-dir", str(data_dir),
+        "--token", token,
+    ]  # fmt: skip
     with log.open("wb") as out:
         server = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
@@ -79,90 +103,165 @@ def _telemetry(url: str, stop: threading.Event, frames: list[int]) -> None:
             frames[0] += 1
 
 
-def bench_server(duration_s: float) -> dict:
-    token = secrets.token_urlsafe(24)
-    port = free_port()
-    with tempfile.TemporaryDirectory(prefix="exoworlds-bench-") as tmp:
-        server = start_server(Path(tmp) / "data", port, token, Path(tmp) / "server.log")
+class Browsers:
+    """``n`` tabs of one headless Chromium on the console, each with its 3D view on."""
+
+    def __init__(self, n: int, console_url: str, profile: Path):
+        self._driver = self._context = None
+        self.pids: list[int] = []
+        if n == 0:
+            return
         try:
-            return _measure(server, port, token, duration_s)
+            from playwright.sync_api import sync_playwright
+        except ImportError as error:
+            raise RuntimeError(
+                "--browsers needs Playwright (pip install -e '.[test]') and Chromium"
+            ) from error
+        if not Path(CHROMIUM).exists():
+            raise RuntimeError(
+                f"--browsers needs Chromium at {CHROMIUM} (apt-get install chromium)"
+            )
+        self._driver = sync_playwright().start()
+        self._context = self._driver.chromium.launch_persistent_context(
+            str(profile), executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
+            viewport={"width": 1366, "height": 768},
+        )  # fmt: skip
+        for _ in range(n):
+            page = self._context.new_page()
+            page.add_init_script("localStorage.setItem('exoworlds.viewer', 'on')")
+            page.goto(console_url)
+            page.wait_for_selector("#viewer:not([hidden])", timeout=30_000)
+        self.pids = _descendants(os.getpid())
+
+    def rss_mb(self) -> float:
+        return sum(rss_mb(pid) for pid in self.pids)
+
+    def close(self) -> None:
+        if self._context is not None:
+            self._context.close()
+            self._driver.stop()
+
+
+def bench_server(duration_s: float, browsers: int) -> dict:
+    token = secrets.token_urlsafe(24)
+    port, viewer_port = free_port(), free_port()
+    with tempfile.TemporaryDirectory(prefix="exoworlds-bench-") as tmp:
+        tmp = Path(tmp)
+        server = start_server(tmp / "data", port, viewer_port, token, tmp / "server.log")
+        try:
+            return _measure(server, port, token, duration_s, browsers, tmp)
         finally:
             server.send_signal(signal.SIGTERM)
             try:
-                server.wait(10.0)
+                server.wait(15.0)
             except subprocess.TimeoutExpired:
                 server.kill()
                 server.wait()
 
 
-def _measure(server: subprocess.Popen, port: int, token: str, duration_s: float) -> dict:
+def _measure(server, port: int, token: str, duration_s: float, n_browsers: int, tmp: Path):
     base = f"http://127.0.0.1:{port}"
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=base, headers=headers, timeout=5.0) as client:
         walking = client.post("/api/session/start")
         if walking.status_code != 200:
             raise RuntimeError(f"the server refused to start walking: {walking.text}")
-        rss_start = rss_mb(server.pid)
-        before = client.get("/api/health").json()["loop"]
-        stop, frames = threading.Event(), [0]
-        ws_url = f"ws://127.0.0.1:{port}/api/telemetry?token={token}&rate_hz={TELEMETRY_HZ}"
-        listener = threading.Thread(target=_telemetry, args=(ws_url, stop, frames), daemon=True)
-        listener.start()
-        latencies_ms: list[float] = []
-        rss_samples = [rss_start]
-        period = 1.0 / REQUESTS_PER_S
-        started = time.perf_counter()
-        deadline = started
-        next_rss = started + 5.0
-        while (now := time.perf_counter()) - started < duration_s:
-            if now < deadline:
-                time.sleep(deadline - now)
-            sent = time.perf_counter()
-            client.get("/api/state").raise_for_status()
-            latencies_ms.append((time.perf_counter() - sent) * 1e3)
-            deadline += period
-            if sent >= next_rss:
-                rss_samples.append(rss_mb(server.pid))
-                next_rss += 5.0
-        elapsed = time.perf_counter() - started
-        after = client.get("/api/health").json()["loop"]
-        stop.set()
-        listener.join(5.0)
-        rss_end = rss_mb(server.pid)
+        client.put("/api/session/environment", json={"environment": "honey"}).raise_for_status()
+        rig_pid = client.get("/api/health").json().get("rig", {}).get("pid")
+        browsers = Browsers(n_browsers, f"{base}/?token={token}", tmp / "chromium")
+        try:
+            before = client.get("/api/health").json()
+            events_before = len(client.get("/api/safety-events", params={"limit": 1000}).json())
+            stop, frames = threading.Event(), [0]
+            ws_url = f"ws://127.0.0.1:{port}/api/telemetry?token={token}&rate_hz={TELEMETRY_HZ}"
+            listener = threading.Thread(target=_telemetry, args=(ws_url, stop, frames))
+            listener.start()
+            latencies_ms: list[float] = []
+            viewer_hz: list[float] = []
+            period = 1.0 / REQUESTS_PER_S
+            started = time.perf_counter()
+            deadline, next_sample = started, started + 5.0
+            while (now := time.perf_counter()) - started < duration_s:
+                if now < deadline:
+                    time.sleep(deadline - now)
+                sent = time.perf_counter()
+                client.get("/api/state").raise_for_status()
+                latencies_ms.append((time.perf_counter() - sent) * 1e3)
+                deadline += period
+                if sent >= next_sample:
+                    viewer_hz.append(client.get("/api/viewer").json()["rate_hz"])
+                    next_sample += 5.0
+            elapsed = time.perf_counter() - started
+            stop.set()
+            listener.join(5.0)
+            after = client.get("/api/health").json()
+            events = client.get("/api/safety-events", params={"limit": 1000}).json()
+            rss = {
+                "server": rss_mb(server.pid),
+                "rig": rss_mb(rig_pid) if rig_pid else None,
+                "browsers": browsers.rss_mb(),
+            }
+        finally:
+            browsers.close()
+        estops = _estops(client)
+    faults = [e for e in events[: len(events) - events_before] if e["to_state"] == "fault"]
+    loop = after["loop"]
     latencies_ms.sort()
-    quantiles = statistics.quantiles(latencies_ms, n=100)
     return {
-        "duration_s": elapsed,
+        "duration_s": round(elapsed, 1),
+        "browsers": n_browsers,
+        "scheduler": after.get("rig", {}).get("scheduler"),
+        "faults": len(faults),
+        "fault_causes": sorted({e["cause"] for e in faults})[:5],
+        "overruns": loop["overruns"] - before["loop"]["overruns"],
+        "dropped_ticks": loop["dropped_ticks"] - before["loop"]["dropped_ticks"],
+        "tick_rate_hz": (loop["ticks"] - before["loop"]["ticks"]) / elapsed,
+        "worst_tick_late_ms": loop["worst_tick_late_ms"],
+        "p99_tick_late_ms": loop.get("p99_tick_late_ms"),
+        "p999_tick_late_ms": loop.get("p999_tick_late_ms"),
+        "estop_latency_ms": estops["latency_ms"],
+        "estop_latency_ticks": estops["ticks"],
+        "telemetry_hz": frames[0] / elapsed,
+        "viewer_hz": statistics.mean(viewer_hz) if viewer_hz else None,
+        "viewer_hz_min": min(viewer_hz) if viewer_hz else None,
         "requests": len(latencies_ms),
-        "request_rate_hz": len(latencies_ms) / elapsed,
-        "telemetry_frames_hz": frames[0] / elapsed,
-        "sim_lag_end_ms": after["sim_lag_ms"],
-        "sim_lag_worst_ms": after["worst_sim_lag_ms"],
-        "worst_tick_late_ms": after["worst_tick_late_ms"],
-        "overruns": after["overruns"],
-        "overruns_during_load": after["overruns"] - before["overruns"],
-        "dropped_ticks": after["dropped_ticks"],
-        "tick_rate_hz": (after["ticks"] - before["ticks"]) / elapsed,
-        "tick_cost_us": after["tick_cost_us"],
-        "latency_p50_ms": statistics.median(latencies_ms),
-        "latency_p99_ms": quantiles[98],
-        "latency_max_ms": latencies_ms[-1],
-        "rss_start_mb": rss_start,
-        "rss_end_mb": rss_end,
-        "rss_samples_mb": rss_samples,
+        "rest_p50_ms": statistics.median(latencies_ms),
+        "rest_p99_ms": statistics.quantiles(latencies_ms, n=100)[98],
+        "rest_max_ms": latencies_ms[-1],
+        "rss_mb": rss,
         "cpu_count": os.cpu_count(),
     }
 
 
+def _estops(client: httpx.Client) -> dict:
+    """Press the e-stop ESTOPS times while walking; the worst latency the server saw
+    (None where the server does not report it)."""
+    latencies, ticks = [], []
+    for _ in range(ESTOPS):
+        reply = client.post("/api/estop", json={"cause": "bench"}).json()
+        if reply.get("latency_ms") is not None:
+            latencies.append(reply["latency_ms"])
+            ticks.append(reply["applied_after_ticks"])
+        deadline = time.monotonic() + 5.0
+        while client.post("/api/estop/reset").status_code != 200:  # 409 while it ramps
+            if time.monotonic() > deadline:
+                raise RuntimeError("the rig did not accept a reset within 5 s of an e-stop")
+            time.sleep(0.05)
+        client.post("/api/session/start").raise_for_status()
+        time.sleep(0.1)
+    return {
+        "latency_ms": max(latencies) if latencies else None,
+        "ticks": max(ticks) if ticks else None,
+    }
+
+
 def run(args) -> int:
-    result = bench_server(args.duration)
+    result = bench_server(args.duration, args.browsers)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         width = max(len(key) for key in result)
         for key, value in result.items():
             shown = f"{value:.4g}" if isinstance(value, float) else value
-            if isinstance(value, list):
-                shown = " ".join(f"{v:.1f}" for v in value)
             print(f"{key:<{width}}  {shown}")
     return 0

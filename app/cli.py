@@ -39,6 +39,13 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--duration", type=float, default=30.0, metavar="S", help="server: load time (s)"
     )
+    bench.add_argument(
+        "--browsers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="server: headless Chromium tabs on the console with its 3D view open",
+    )
 
     simulate = sub.add_parser("simulate", help="closed-loop runs of the virtual subject")
     simulate.add_argument("--env", default="all", metavar="NAME|all", help="world slug or all")
