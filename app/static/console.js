@@ -73,8 +73,14 @@ function renderStatus() {
   const rate = $("st-rate");
   const lag = $("st-lag");
   if (health) {
-    rate.textContent = `${health.loop.rate_hz.toFixed(0)} Hz`;
-    rate.classList.toggle("bad", health.loop.rate_hz < 0.98 * health.loop.target_rate_hz);
+    const rigDown = !health.rig.alive;
+    const banner = $("rig-banner");
+    banner.hidden = !rigDown;
+    if (rigDown) {
+      banner.textContent = `The rig process has stopped (${health.rig.exit}). Its drives are off: no torque reaches the leg. Press “Reset e-stop / fault” to start a fresh rig.`;
+    }
+    rate.textContent = rigDown ? "stopped" : `${health.loop.rate_hz.toFixed(0)} Hz`;
+    rate.classList.toggle("bad", rigDown || health.loop.rate_hz < 0.98 * health.loop.target_rate_hz);
     lag.textContent = `${health.loop.sim_lag_ms.toFixed(1)} ms`;
     lag.classList.toggle("bad", health.loop.sim_lag_ms > 10);
     safetyChip($("st-safety"), health.safety.state, health.safety.cause);

@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterator
 import pytest
 from playwright.sync_api import BrowserContext, Page, Playwright, expect, sync_playwright
 
-from tests.browser.support import Server, WatchedPage, launch, pin_playwright_driver
+from tests.browser.support import Server, WatchedPage, launch
 
 # On a busy 2-core machine a request and the redraw after it can take seconds; an
 # expectation that holds waits no longer for this, one that fails only fails later.
@@ -25,10 +25,23 @@ def server(tmp_path_factory) -> Iterator[Server]:
     started.stop()
 
 
+@pytest.fixture(autouse=True)
+def no_watchdog_fault(request) -> Iterator[None]:
+    """No test here injects a late tick: with the console, the viewer and the subject
+    display open, the rig must never miss its deadline (no overrun, no watchdog fault)."""
+    if "server" not in request.fixturenames:
+        yield
+        return
+    server = request.getfixturevalue("server")
+    before = server.watchdog_record()
+    yield
+    after = server.watchdog_record()
+    assert after == before, f"the rig's loop overran: {before} -> {after}"
+
+
 @pytest.fixture(scope="session")
 def playwright_driver() -> Iterator[Playwright]:
     with sync_playwright() as driver:
-        pin_playwright_driver()
         yield driver
 
 

@@ -1,13 +1,10 @@
 """What the browser tests share: the server under test, waiting, screenshots, the
 watch on each page's JavaScript errors, and the console's recurring gestures."""
 
-import os
 import re
 import subprocess
 import sys
 import time
-import warnings
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +33,7 @@ VIEWPORT = {"width": 1366, "height": 768}
 VIEWER_VIEWPORT = {"width": 1100, "height": 620}
 # API answers the console turns into words (the tests check the words); Chromium still
 # logs each as a failed resource load.
-EXPECTED_API_STATUS = re.compile(r"status of (401|404|409|422) ")
+EXPECTED_API_STATUS = re.compile(r"status of (401|404|409|422|503) ")
 
 
 class Server:
@@ -57,7 +54,6 @@ class Server:
         data_dir.parent.mkdir(parents=True, exist_ok=True)
         with self.log.open("wb") as out:
             self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
-        keep_off_browser_cpu(self.process.pid)
         self.api = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
 
@@ -71,6 +67,13 @@ class Server:
 
     def safety_state(self) -> str:
         return self.get("/api/health")["safety"]["state"]
+
+    def watchdog_record(self) -> tuple[int, list[str]]:
+        """The loop's overruns so far and the watchdog faults in the safety log."""
+        overruns = self.get("/api/health")["loop"]["overruns"]
+        events = self.get("/api/safety-events?limit=1000")
+        causes = [e["cause"] for e in events if e["cause"].startswith("tick overrun")]
+        return overruns, causes
 
     def make_idle(self) -> None:
         """Repair the simulated robot and leave any fault or e-stop (a reset is refused
@@ -94,49 +97,6 @@ class Server:
     def stop(self) -> None:
         self.api.close()
         stop_process(self.process)
-
-
-def _children(pid: int) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-            found.append(int(entry.name))
-    return found
-
-
-def _cpus() -> list[int]:
-    return sorted(os.sched_getaffinity(0))
-
-
-def keep_off_browser_cpu(pid: int) -> None:
-    """The server's threads stay off the CPU the browser is pinned to (see below)."""
-    cpus = _cpus()
-    if len(cpus) >= 2:
-        os.sched_setaffinity(pid, cpus[:-1])
-
-
-def pin_playwright_driver() -> None:
-    """Keep the browser on the last CPU, so the server keeps the others.
-
-    On a 2-core machine SwiftShader's software WebGL takes every core it can: measured
-    here, a plain process sleeping 1 ms then misses its wake-up by 100-300 ms, and the
-    server's 1 kHz loop trips its 20 ms watchdog. In a clinic the console's browser runs
-    on its own machine (with a GPU); pinning it to one core stands in for that. Chromium
-    is started by Playwright's driver, and every process it starts inherits the pinning.
-    """
-    cpus = _cpus()
-    if len(cpus) < 2:
-        return
-    for pid in _children(os.getpid()):
-        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
-        if b"playwright" in cmdline and b"run-driver" in cmdline:
-            os.sched_setaffinity(pid, {cpus[-1]})
 
 
 def launch(driver: Playwright, profile: Path) -> BrowserContext:
@@ -204,65 +164,11 @@ def reset_until_idle(page: Page, timeout_s: float = 15.0) -> None:
                 raise
 
 
-def stalled(server: Server) -> str | None:
-    """The cause, if the rig is in a watchdog fault (a late tick) rather than any other.
-
-    The tests run on a 2-vCPU virtual machine that now and then stops for 100 ms or
-    more: measured here, a process pinned to an idle core missed its 1 ms wake-up by up
-    to 1.1 s while Chromium was allocating memory. The watchdog (100 ms here) rightly
-    faults then; that says nothing about the console, so a test walks on, as a therapist
-    would: Reset, then Start walking.
-    """
-    safety = server.get("/api/health")["safety"]
-    cause = safety["cause"] or ""
-    return cause if safety["state"] == "fault" and cause.startswith("tick overrun") else None
-
-
-def through_stalls(
-    server: Server,
-    act: Callable[[], None],
-    check: Callable[[], None],
-    recover: Callable[[], None],
-    attempts: int = 5,
-) -> None:
-    """``act``, then ``check`` (an ``expect``); if the check fails because the machine
-    stalled the loop into its watchdog (see :func:`stalled`), ``recover`` and try again.
-    Any other failure fails the test."""
-    for attempt in range(attempts):
-        act()
-        try:
-            check()
-            return
-        except AssertionError as error:
-            cause = stalled(server)
-            if cause is None or attempt == attempts - 1:
-                # What the rig and the console said, for whoever reads the failure.
-                safety = server.get("/api/health")["safety"]
-                events = server.get("/api/safety-events")[-3:]
-                raise AssertionError(
-                    f"{error}\nrig safety: {safety}\nlast safety events: {events}"
-                ) from error
-            warnings.warn(f"the machine stalled the control loop ({cause})", stacklevel=3)
-            recover()
-
-
 def start_walking(page: Page, server: Server) -> None:
     """Start walking from the console; the chip must turn active."""
-
-    def walking() -> None:
-        expect(safety_chip(page)).to_have_text("active")
-        expect(page.locator("#st-walking")).to_have_text("walking")
-
-    def click() -> None:
-        page.click("#walk-start")
-
-    through_stalls(server, click, walking, lambda: reset_until_idle(page))
-
-
-def walk_on(page: Page, server: Server) -> None:
-    """Reset and walk again, as a therapist does after a fault."""
-    reset_until_idle(page)
-    start_walking(page, server)
+    page.click("#walk-start")
+    expect(safety_chip(page)).to_have_text("active")
+    expect(page.locator("#st-walking")).to_have_text("walking")
 
 
 def viewer_nodes(server: Server) -> dict[str, dict]:

@@ -13,12 +13,9 @@ from tests.browser.support import (
     open_console,
     open_viewer,
     screenshot,
-    stalled,
     start_walking,
-    through_stalls,
     viewer_nodes,
     wait_for,
-    walk_on,
 )
 
 SEED = 11
@@ -103,16 +100,8 @@ def test_blind_session_end_to_end(server, pages):
     truth = make_schedule(DEFAULT_WORLDS, 1, SEED)
     answers = answers_for(truth)
     for n, answer in enumerate(answers):
-        if stalled(server):
-            walk_on(page, server)
-        through_stalls(
-            server,
-            lambda: page.click("#blind-next"),
-            lambda n=n: expect(page.locator("#blind-state")).to_contain_text(
-                f"Trial {n + 1}", timeout=10000
-            ),
-            lambda: walk_on(page, server),
-        )
+        page.click("#blind-next")
+        expect(page.locator("#blind-state")).to_contain_text(f"Trial {n + 1}")
         expect(page.locator("#guess-set")).to_be_enabled()
         expect(page.locator("#st-world")).to_have_text("hidden")
         assert viewer_nodes(server)["/world/label"]["text"] == "hidden"

@@ -1,7 +1,9 @@
 """The therapist's console in Chromium: sign-in, status bar, worlds, e-stop, forms, faults,
 subjects and recordings, against a real server."""
 
+import os
 import re
+import signal
 
 from playwright.sync_api import expect
 
@@ -16,10 +18,8 @@ from tests.browser.support import (
     safety_chip,
     screenshot,
     start_walking,
-    through_stalls,
     viewer_nodes,
     wait_for,
-    walk_on,
 )
 
 
@@ -90,13 +90,8 @@ def test_a_world_beyond_the_actuators_is_said_to_be_in_the_status_bar(server, pa
     page = open_console(pages(), server)
     start_walking(page, server)
 
-    def choose() -> None:
-        page.click('.world-card[data-slug="peanut_butter"]')
-
-    def said() -> None:
-        expect(page.locator("#st-extra")).to_contain_text("Beyond the actuators", timeout=15000)
-
-    through_stalls(server, choose, said, lambda: walk_on(page, server))
+    page.click('.world-card[data-slug="peanut_butter"]')
+    expect(page.locator("#st-extra")).to_contain_text("Beyond the actuators")
     screenshot(page, "console-beyond-the-actuators")
     page.click('.world-card[data-slug="earth"]')
     expect(page.locator("#st-extra")).not_to_contain_text("Beyond the actuators", timeout=15000)
@@ -131,6 +126,26 @@ def test_estop_by_button_and_by_escape_then_reset(server, pages):
     page.evaluate("document.dispatchEvent(new KeyboardEvent('keyup', {key: 'Escape'}))")
     expect(safety_chip(page)).to_have_text("estop")
     reset_until_idle(page)
+
+
+def test_a_dead_rig_process_is_announced_and_reset_brings_a_fresh_one(server, pages):
+    server.make_idle()
+    page = open_console(pages(), server)
+    start_walking(page, server)
+    os.kill(server.get("/api/health")["rig"]["pid"], signal.SIGKILL)
+    banner = page.locator("#rig-banner")
+    expect(banner).to_be_visible()
+    expect(banner).to_contain_text("The rig process has stopped (killed by SIGKILL)")
+    expect(page.locator("#st-rate")).to_have_text("stopped")
+    expect(safety_chip(page)).to_have_text("fault")
+    screenshot(page, "console-rig-stopped")
+    page.click("#walk-start")  # refused in words: no rig to walk with
+    expect(page.locator(".message").first).to_contain_text("HTTP 503")
+    reset_until_idle(page)
+    expect(banner).to_be_hidden()
+    expect(page.locator("#st-rate")).to_have_text(re.compile(r"^\d+ Hz$"))
+    assert server.get("/api/health")["rig"]["restarts"] == 1
+    start_walking(page, server)
 
 
 def test_custom_world_form_shows_the_apis_validation_messages(server, pages):
