@@ -1,4 +1,9 @@
 # The console's server: `exoworlds serve --host 0.0.0.0`, data on a volume, non-root.
+# The rig process asks for SCHED_FIFO (priority 80) and locked memory; a container gets
+# them only when run with
+#   docker run --cap-add SYS_NICE --ulimit rtprio=99 --ulimit memlock=-1 -p 8000:8000 -p 8080:8080 ...
+# Without them it runs at normal priority, says so in its log and in GET /api/health
+# (rig.scheduler "SCHED_OTHER"), and its deadlines may slip on a busy host.
 # The numba kernels' cache goes to /tmp: the installed package is not writable by the
 # service user, who has no home either. The rig's tick kernel is compiled into it at
 # build time, so a container's first start does not spend 15 s compiling.

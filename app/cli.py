@@ -75,6 +75,17 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--data-dir", help="database, token and recordings (default ./data)")
     serve.add_argument("--token", help="API token (default: EXOWORLDS_TOKEN, else generated)")
     serve.add_argument("--no-viewer", action="store_true", help="do not start the 3D viewer")
+    serve.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="SCHED_FIFO priority of the rig process, 1-99 (default 80)",
+    )
+    serve.add_argument(
+        "--rt-cpus",
+        metavar="LIST",
+        help="CPUs the rig process may run on, e.g. 1 or 0,1 (default: any)",
+    )
     return parser
 
 

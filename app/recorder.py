@@ -163,7 +163,7 @@ class Recorder:
             self._file.close()
             self._file = None
             record, self._record = self._record, None
-            return self._store.finish_recording(record.id, self._rows)
+            return self._store.finish_recording(record.id, self._rows, self.lost_samples)
 
     def _write_pending(self) -> None:
         queue = self._queue

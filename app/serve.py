@@ -3,9 +3,7 @@
 import sys
 
 import uvicorn
-from pydantic import ValidationError
 
-from app.auth import TokenError
 from app.main import create_app
 from app.settings import Settings
 
@@ -13,6 +11,18 @@ from app.settings import Settings
 # default). The rig runs in its own process, but the heartbeat it watches is written by
 # a thread here: a short interval keeps a busy request thread from delaying it.
 GIL_SWITCH_INTERVAL_S = 0.0005
+
+
+def _cpus(text: str | None) -> list[int] | None:
+    """``"0,1"`` as [0, 1]; Settings checks what a number cannot be."""
+    if text is None:
+        return None
+    try:
+        return [int(part) for part in text.split(",")]
+    except ValueError:
+        raise ValueError(
+            f"--rt-cpus: a comma-separated list of CPU numbers, got {text!r}"
+        ) from None
 
 
 def settings_from_args(args) -> Settings:
@@ -23,6 +33,8 @@ def settings_from_args(args) -> Settings:
         "viewer_port": args.viewer_port,
         "data_dir": args.data_dir,
         "token": args.token,
+        "rt_priority": args.rt_priority,
+        "rt_cpus": _cpus(args.rt_cpus),
     }
     overrides = {key: value for key, value in given.items() if value is not None}
     if args.no_viewer:
@@ -33,7 +45,7 @@ def settings_from_args(args) -> Settings:
 def run(args) -> int:
     try:
         app = create_app(settings := settings_from_args(args))
-    except (TokenError, ValidationError) as error:
+    except ValueError as error:  # a TokenError, a ValidationError, a bad --rt-cpus
         print(f"exoworlds serve: error: {error}", file=sys.stderr)
         return 2
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)

@@ -6,6 +6,7 @@ default.
 """
 
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -46,8 +47,8 @@ class Settings(BaseSettings):
         80, ge=1, le=99, description="SCHED_FIFO priority of the rig process, where permitted"
     )
     rt_lock_memory: bool = Field(True, description="mlockall the rig process, where permitted")
-    rt_cpus: list[int] | None = Field(
-        None, description="CPUs the rig process may run on (e.g. [1]); default: any"
+    rt_cpus: list[Annotated[int, Field(ge=0)]] | None = Field(
+        None, min_length=1, description="CPUs the rig process may run on (e.g. [1]); default: any"
     )
     host_timeout_ms: float = Field(
         100.0,

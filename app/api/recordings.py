@@ -28,6 +28,10 @@ class RecordingOut(BaseModel):
     started_at: datetime
     stopped_at: datetime | None
     n_samples: int | None
+    lost_samples: int = Field(
+        description="samples that never reached the file (the server read the rig's ring "
+        "too late); 0 for a complete recording"
+    )
     csv_url: str
 
 
@@ -39,6 +43,7 @@ def _out(record: RecordingRecord) -> RecordingOut:
         started_at=record.started_at,
         stopped_at=record.stopped_at,
         n_samples=record.n_samples,
+        lost_samples=record.lost_samples,
         csv_url=f"/api/recordings/{record.id}.csv",
     )
 

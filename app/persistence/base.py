@@ -20,7 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import URL, Engine, create_engine, event, make_url
+from sqlalchemy import URL, Engine, create_engine, event, inspect, make_url, text
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.persistence.models import Base
@@ -113,8 +113,17 @@ class StoreBase:
         return self._data_dir
 
     def create_all(self) -> None:
-        """Create the tables that do not exist yet, and the recordings folder."""
+        """Create the tables that do not exist yet, and the recordings folder; add the
+        columns a database made by an earlier version lacks."""
         Base.metadata.create_all(self._engine)
+        with self._engine.begin() as connection:
+            columns = {c["name"] for c in inspect(connection).get_columns("recordings")}
+            if "lost_samples" not in columns:
+                connection.execute(
+                    text(
+                        "ALTER TABLE recordings ADD COLUMN lost_samples INTEGER NOT NULL DEFAULT 0"
+                    )
+                )
         (self._data_dir / RECORDINGS_DIR).mkdir(parents=True, exist_ok=True)
 
     def close(self) -> None:

@@ -38,12 +38,16 @@ class LogsMixin(StoreBase):
             db.add(row)
         return _recording_record(row)
 
-    def finish_recording(self, recording_id: int, n_samples: int) -> RecordingRecord:
-        """Mark the recording stopped now with ``n_samples`` rows written.
+    def finish_recording(
+        self, recording_id: int, n_samples: int, lost_samples: int = 0
+    ) -> RecordingRecord:
+        """Mark the recording stopped now with ``n_samples`` rows written and
+        ``lost_samples`` missing.
 
         NotFoundError for an unknown id; ConflictError if it was already finished.
         """
         n_samples = check.check_int("n_samples", n_samples, 0, 2**63 - 1)
+        lost_samples = check.check_int("lost_samples", lost_samples, 0, 2**63 - 1)
         with self._writing() as db:
             row = db.scalar(select(Recording).where(Recording.id == recording_id).with_for_update())
             if row is None:
@@ -52,6 +56,7 @@ class LogsMixin(StoreBase):
                 raise ConflictError(f"recording {recording_id} was already finished")
             row.stopped_at = utc_now()
             row.n_samples = n_samples
+            row.lost_samples = lost_samples
             return _recording_record(row)
 
     def get_recording(self, recording_id: int) -> RecordingRecord | None:
@@ -96,7 +101,13 @@ class LogsMixin(StoreBase):
 
 def _recording_record(row: Recording) -> RecordingRecord:
     return RecordingRecord(
-        row.id, row.label, row.sample_rate_hz, row.started_at, row.stopped_at, row.n_samples
+        row.id,
+        row.label,
+        row.sample_rate_hz,
+        row.started_at,
+        row.stopped_at,
+        row.n_samples,
+        row.lost_samples,
     )
 
 

@@ -155,6 +155,8 @@ class Recording(Base):
     started_at: Mapped[datetime]
     stopped_at: Mapped[datetime | None]
     n_samples: Mapped[int | None]
+    # Samples gone from the rig's ring before the server read them (0: complete).
+    lost_samples: Mapped[int] = mapped_column(default=0, server_default="0")
 
 
 class SafetyEventRow(Base):

@@ -137,7 +137,8 @@ class BlindSessionRecord:
 class RecordingRecord:
     """Metadata of a telemetry recording; the samples are a CSV file in the data directory.
 
-    ``stopped_at`` and ``n_samples`` are None while the recording is still running.
+    ``stopped_at`` and ``n_samples`` are None while the recording is still running;
+    ``lost_samples`` counts the samples that never reached the file (0: complete).
     """
 
     id: int
@@ -146,6 +147,7 @@ class RecordingRecord:
     started_at: datetime
     stopped_at: datetime | None
     n_samples: int | None
+    lost_samples: int = 0
 
     @property
     def csv_path(self) -> str:
