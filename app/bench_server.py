@@ -53,6 +53,13 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
+def steal_s() -> float:
+    """CPU time the hypervisor took from this virtual machine so far (s), from /proc/stat:
+    a guest cannot meet a deadline while its virtual CPU is not running at all."""
+    fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
 def _descendants(pid: int) -> list[int]:
     """Every process below ``pid``, from /proc."""
     children: dict[int, list[int]] = {}
@@ -149,7 +156,10 @@ def bench_server(duration_s: float, browsers: int) -> dict:
         tmp = Path(tmp)
         server = start_server(tmp / "data", port, viewer_port, token, tmp / "server.log")
         try:
-            return _measure(server, port, token, duration_s, browsers, tmp)
+            result = _measure(server, port, token, duration_s, browsers, tmp)
+            if result["faults"] or not result["rig_alive_at_end"]:
+                result["server_log_tail"] = (tmp / "server.log").read_text().splitlines()[-30:]
+            return result
         finally:
             server.send_signal(signal.SIGTERM)
             try:
@@ -171,6 +181,7 @@ def _measure(server, port: int, token: str, duration_s: float, n_browsers: int, 
         browsers = Browsers(n_browsers, f"{base}/?token={token}", tmp / "chromium")
         try:
             before = client.get("/api/health").json()
+            stolen_before = steal_s()
             events_before = len(client.get("/api/safety-events", params={"limit": 1000}).json())
             stop, frames = threading.Event(), [0]
             ws_url = f"ws://127.0.0.1:{port}/api/telemetry?token={token}&rate_hz={TELEMETRY_HZ}"
@@ -195,6 +206,7 @@ def _measure(server, port: int, token: str, duration_s: float, n_browsers: int, 
             stop.set()
             listener.join(5.0)
             after = client.get("/api/health").json()
+            stolen = steal_s() - stolen_before
             events = client.get("/api/safety-events", params={"limit": 1000}).json()
             rss = {
                 "server": rss_mb(server.pid),
@@ -211,12 +223,16 @@ def _measure(server, port: int, token: str, duration_s: float, n_browsers: int, 
         "duration_s": round(elapsed, 1),
         "browsers": n_browsers,
         "scheduler": after.get("rig", {}).get("scheduler"),
+        "rig_alive_at_end": after.get("rig", {}).get("alive", True),
+        "rig_exit": after.get("rig", {}).get("exit"),
+        "vm_steal_s": round(stolen, 2),
         "faults": len(faults),
         "fault_causes": sorted({e["cause"] for e in faults})[:5],
         "overruns": loop["overruns"] - before["loop"]["overruns"],
         "dropped_ticks": loop["dropped_ticks"] - before["loop"]["dropped_ticks"],
         "tick_rate_hz": (loop["ticks"] - before["loop"]["ticks"]) / elapsed,
         "worst_tick_late_ms": loop["worst_tick_late_ms"],
+        "worst_heartbeat_age_ms": loop.get("worst_heartbeat_age_ms"),
         "p99_tick_late_ms": loop.get("p99_tick_late_ms"),
         "p999_tick_late_ms": loop.get("p999_tick_late_ms"),
         "estop_latency_ms": estops["latency_ms"],

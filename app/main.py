@@ -1,8 +1,8 @@
 """``create_app(settings)``: the FastAPI app, its lifespan and its routes.
 
-The lifespan opens the store (creating tables), starts the runtime (crash recovery, the
-1 kHz loop, housekeeping) and installs the blinding log filter; on shutdown it stops
-them in reverse order. Nothing starts at import time, so each test builds its own app.
+The lifespan opens the store (creating tables), installs the blinding log filter, starts
+the runtime (crash recovery, the rig process, housekeeping) and the viewer; on shutdown
+it stops them in reverse order. Nothing starts at import time, so each test builds its own app.
 """
 
 import gc
@@ -70,26 +70,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # compiled core, which holds the GIL for ~100 ms: long enough to delay the rig's
         # heartbeat and every other request. Build them now.
         app.openapi()
-        # Before gc.freeze, so viser's start-up objects are frozen with the rest.
+        log_filter = redactor.log_filter()
+        for name in REDACTED_LOGGERS:
+            logging.getLogger(name).addFilter(log_filter)
+        runtime.start()  # the rig process first: the viewer draws from its ticks
         viewer = None
         if settings.viewer:
             viewer = Viewer(runtime, host=settings.host, port=settings.viewer_port)
             try:
                 viewer.start()
             except Exception:
+                runtime.stop()
                 store.close()
                 raise
         app.state.viewer = viewer
         # A full garbage collection walks every object in the process (numpy, scipy,
-        # SQLAlchemy, FastAPI: ~80 ms here, GIL held) and can start at any allocation,
-        # delaying the heartbeat the rig watches. Freezing what exists after start-up
-        # keeps it out of every later collection, so a collection only walks what was
-        # allocated since.
+        # SQLAlchemy, FastAPI, viser: ~80 ms here, GIL held) and can start at any
+        # allocation, delaying the heartbeat the rig watches. Freezing what exists after
+        # start-up keeps it out of every later collection, so a collection only walks
+        # what was allocated since.
         gc.freeze()
-        log_filter = redactor.log_filter()
-        for name in REDACTED_LOGGERS:
-            logging.getLogger(name).addFilter(log_filter)
-        runtime.start()
         app.state.runtime = runtime
         try:
             yield

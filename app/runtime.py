@@ -177,9 +177,6 @@ class Runtime:
 
     def _start_rig(self) -> None:
         """A fresh rig process (Earth, standing, IDLE) in place of the current one."""
-        self._worlds, self._world_ids = [], {}
-        self._world = PRESETS[self._config.world]
-        self._number(self._world)
         host = RigHost(
             self._config,
             self._realtime,
@@ -188,7 +185,11 @@ class Runtime:
             on_exit=self._rig_exited,
         )
         host.start()
-        self._host, self._cursor, self._snapshot_key = host, 0, None
+        # Swapped together once the new rig runs: a reader never pairs the new rig's
+        # world numbers with the old one's slots.
+        earth = PRESETS[self._config.world]
+        self._host, self._worlds, self._world_ids = host, [earth], {earth: 0}
+        self._world, self._cursor, self._snapshot_key = earth, 0, None
         self._walking_speed = self._config.walking_speed_m_s
 
     def _number(self, env: Environment) -> int:

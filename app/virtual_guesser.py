@@ -36,11 +36,11 @@ class VirtualGuesser:
         self._pool: ProcessPoolExecutor | None = None
 
     def start(self) -> None:
-        """Start the worker process, before the control loop runs.
+        """Start the worker process, with the server.
 
         Familiarization is seconds of numpy: in this process it would hold the GIL away
-        from the 1 kHz loop thread, and even starting a process later (forking a large
-        server) stalls the loop past its watchdog. So one worker is started up front.
+        from the requests and the heartbeat the rig watches, and starting a process later
+        (forking a large server) would stall them too. So one worker is started up front.
         """
         context = multiprocessing.get_context("spawn")
         # At the lowest priority, so it never takes a core from the control loop.

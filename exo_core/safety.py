@@ -151,7 +151,7 @@ class SafetyLimits:
     grf_plausible_min_n: float = -50.0
     grf_plausible_max_n: float = 5000.0
     sensor_stale_frames: int = 2
-    tick_overrun_max_s: float = 0.020
+    tick_overrun_max_s: float = 0.005
     ramp_time_s: float = 0.2
     stop_mode: Literal["zero", "damping"] = "zero"
     damping_nm_s_rad: float = 2.0

@@ -34,6 +34,10 @@ class LoopOut(BaseModel):
         description="controller ticks skipped after a late wake-up (the robot coasted)"
     )
     tick_cost_us: float = Field(description="mean cost of one tick, its publishing included")
+    worst_heartbeat_age_ms: float = Field(
+        description="the stalest heartbeat of the server the rig has seen (it stops itself "
+        "past rig.host_timeout_ms)"
+    )
 
 
 class RigOut(BaseModel):

@@ -19,8 +19,9 @@ The loop, each period:
    Beyond ``MAX_COAST_S`` the rest is dropped without simulating it (the clock is
    rebased), so a process stopped for minutes does not replay them;
 2. apply a requested e-stop (a shared counter the server raises; it needs no channel);
-3. check the server's heartbeat: older than the host timeout, or the command pipe
-   closed, and the rig stops as an e-stop does (cause "host lost"), then exits;
+3. check the server's heartbeat (a counter it advances every 10 ms): unchanged for
+   longer than the host timeout, or the command pipe closed, and the rig stops as an
+   e-stop does (cause "host lost"), then exits;
 4. tick, publish the tick into the shared ring, update the statistics;
 5. send the replies to the commands applied before this tick (so a reply is seen only
    once a published tick shows its effect), then apply the commands waiting, a few per
@@ -63,7 +64,6 @@ GC_SLACK_NS = 500_000  # a collection runs only with this much time to the next 
 RATE_WINDOW_NS = 1_000_000_000
 STOP_TIMEOUT_S = 2.0  # the longest a stop waits for the torque to reach zero
 ZERO_TORQUE_NM = 1e-3
-SWITCH_INTERVAL_S = 0.0002  # the loop thread gets the GIL back from the sender this fast
 
 EXIT_STOPPED = 0  # asked to stop by the server
 EXIT_HOST_LOST = 3  # the server died or stopped its heartbeat
@@ -85,7 +85,6 @@ def main(
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     stop_asked = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop_asked.set())
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
     shared = SharedRig.attach(Path(shm_path))
     rig = Rig(config)
     obtained = realtime.obtain(options)
@@ -171,6 +170,8 @@ class RigLoop:
         self._status_gen = shared.write_cause(None)
         self._estop_seen = shared["estop_requests"]
         self._stall_s = 0.0
+        self._worst_heartbeat_age = 0
+        self._beats, self._beat_at = shared["heartbeats"], time.monotonic_ns()
         self._replies: list[tuple] = []
         self._stopping: tuple[str, int, int] | None = None  # (why, exit code, since ns)
         self._ops: dict[str, Callable[..., Any]] = {
@@ -200,8 +201,7 @@ class RigLoop:
         shared["start_ns"] = start
         shared["period_ns"] = period
         shared["phase"] = 1  # running
-        n = 0  # the next deadline's index
-        tick = 0  # ticks published (coasted ones included): the next slot
+        n = 0  # the next deadline's index, and the next slot (coasted ticks have theirs)
         ticks = overruns = dropped = cost_sum = worst_late = 0
         window_start, window_ticks = start, 0
         last_gc = start
@@ -217,18 +217,18 @@ class RigLoop:
                 coasted = min(missed, max_coast)
                 for _ in range(coasted):
                     rig.coast(1)
-                    self._publish(tick, now)
-                    tick += 1
-                start += (missed - coasted) * period  # beyond MAX_COAST_S: rebased
-                n += missed
+                    self._publish(n, now)
+                    n += 1
+                if missed > coasted:  # beyond MAX_COAST_S: the clock is rebased
+                    start += (missed - coasted) * period
+                    shared["start_ns"] = start
                 dropped += missed
             if header[_ESTOP_REQUESTS] != self._estop_seen:
-                self._apply_estop(tick)
+                self._apply_estop(n)
             if self._stopping is None:
                 self._check_host(now)
             rig.tick(tick_late_s=late / 1e9)
-            self._publish(tick, now)
-            tick += 1
+            self._publish(n, now)
             n += 1
             ticks += 1
             finished = clock()
@@ -332,8 +332,15 @@ class RigLoop:
         shared["estop_applied"] = number
 
     def _check_host(self, now: int) -> None:
+        """The heartbeat is a counter: its age is the time since it last moved."""
         shared = self._shared
-        age = now - shared["heartbeat_ns"]
+        beats = shared["heartbeats"]
+        if beats != self._beats:
+            self._beats, self._beat_at = beats, now
+        age = now - self._beat_at
+        if age > self._worst_heartbeat_age:
+            self._worst_heartbeat_age = age
+            shared["worst_heartbeat_age_ns"] = age
         if age > shared["host_timeout_ns"]:
             self._host_lost(f"no heartbeat from the server for {age / 1e6:.0f} ms")
 

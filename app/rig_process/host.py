@@ -12,16 +12,16 @@ Three channels cross the process boundary (see :mod:`app.rig_process.shared` and
 
 One thread here reads the reply pipe and watches the process: when the rig dies, every
 waiting call fails at once with :class:`RigUnavailable` (HTTP 503) and ``on_exit``
-tells the runtime. Another writes the heartbeat. The rig is started with the
-``forkserver`` method, whose server has the rig's modules and compiled tick loaded, so a
-(re)start takes milliseconds and forks no thread of the web server.
+tells the runtime. The heartbeat (:mod:`app.rig_process.heartbeat`) beats without the
+interpreter's lock. The rig is started with the ``forkserver`` method, whose server has
+the rig's modules and compiled tick loaded, so a (re)start takes milliseconds and forks
+no thread of the web server.
 """
 
 import contextlib
 import itertools
 import logging
 import multiprocessing
-import os
 import signal
 import threading
 import time
@@ -30,8 +30,10 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait
 
 from app.rig_process import child
+from app.rig_process.heartbeat import Heartbeat
 from app.rig_process.realtime import Obtained, RealtimeOptions
 from app.rig_process.shared import (
+    HEADER,
     PHASES,
     SAFETY_STATES,
     SLOT,
@@ -45,12 +47,10 @@ from exo_core.safety import SafetyEvent, SafetyTransitionError
 
 log = logging.getLogger("exoworlds")
 
-HEARTBEAT_PERIOD_S = 0.01
 START_TIMEOUT_S = 60.0  # a first start on a fresh machine compiles the tick kernel
 CALL_TIMEOUT_S = 5.0
 STOP_TIMEOUT_S = 5.0
 FRESH_WITHIN_NS = 5_000_000  # a slot older than this is not fresh (the rig is stalled)
-HEARTBEAT_NICENESS = -5
 
 _context = multiprocessing.get_context("forkserver")
 _context.set_forkserver_preload(["app.rig_process.preload"])
@@ -83,6 +83,7 @@ class LoopStats:
     overruns: int
     dropped_ticks: int
     tick_cost_us: float
+    worst_heartbeat_age_ms: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,7 +165,7 @@ class RigHost:
         self._ids = itertools.count()
         self._estop_lock = threading.Lock()
         self._ready = threading.Event()
-        self._stop_heartbeat = threading.Event()
+        self._heartbeat: Heartbeat | None = None
         self._threads: list[threading.Thread] = []
         self.obtained: Obtained | None = None
         self.exit_code: int | None = None
@@ -176,9 +177,11 @@ class RigHost:
         """Start the process and return once its loop runs (RuntimeError if it cannot)."""
         shared = self._shared = SharedRig.create()
         shared["host_timeout_ns"] = self._host_timeout_ns
-        shared["heartbeat_ns"] = time.monotonic_ns()
-        heartbeat = threading.Thread(target=self._beat, name="exoworlds-heartbeat", daemon=True)
-        heartbeat.start()
+        heartbeats = HEADER["heartbeats"]
+        self._heartbeat = Heartbeat(
+            shared.header[heartbeats : heartbeats + 1], self._options.priority
+        )
+        self._heartbeat.start()
         commands_in, commands_out = _context.Pipe(duplex=False)
         replies_in, replies_out = _context.Pipe(duplex=False)
         self._process = _context.Process(
@@ -195,7 +198,7 @@ class RigHost:
         self._commands, self._replies = commands_out, replies_in
         reader = threading.Thread(target=self._read, name="exoworlds-rig-reader", daemon=True)
         reader.start()
-        self._threads = [heartbeat, reader]
+        self._threads = [reader]
         if not self._ready.wait(START_TIMEOUT_S) or self.exit_code is not None:
             self.stop()
             raise RuntimeError(
@@ -237,7 +240,9 @@ class RigHost:
                 log.error("rig process %d did not stop; killing it", process.pid)
                 process.kill()
                 process.join(STOP_TIMEOUT_S)
-        self._stop_heartbeat.set()
+        if self._heartbeat is not None:
+            self._heartbeat.stop()
+            self._heartbeat = None  # it holds a view of the mapping, which must close
         for thread in self._threads:
             thread.join(STOP_TIMEOUT_S)
         for conn in (self._commands, self._replies):
@@ -327,7 +332,7 @@ class RigHost:
     def stats(self) -> LoopStats:
         shared = self._shared
         if shared is None:
-            return LoopStats(False, 1000.0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0.0)
+            return LoopStats(False, 1000.0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0.0, 0.0)
         period = shared["period_ns"] or 1_000_000
         ticks = shared["ticks"]
         now = time.monotonic_ns()
@@ -350,16 +355,10 @@ class RigHost:
             overruns=shared["overruns"],
             dropped_ticks=shared["dropped"],
             tick_cost_us=shared["cost_sum_ns"] / ticks / 1e3 if ticks else 0.0,
+            worst_heartbeat_age_ms=shared["worst_heartbeat_age_ns"] / 1e6,
         )
 
     # -- threads ----------------------------------------------------------------------
-
-    def _beat(self) -> None:
-        with contextlib.suppress(OSError):  # ahead of the request threads, for the GIL
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), HEARTBEAT_NICENESS)
-        shared = self._shared
-        while not self._stop_heartbeat.wait(HEARTBEAT_PERIOD_S):
-            shared["heartbeat_ns"] = time.monotonic_ns()
 
     def _read(self) -> None:
         process, replies = self._process, self._replies

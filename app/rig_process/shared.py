@@ -57,7 +57,7 @@ SAFETY_STATES = ("IDLE", "ACTIVE", "FAULT", "ESTOP")  # SafetyState names, by co
 
 HEADER_FIELDS: tuple[str, ...] = (
     "head",  # ticks published so far (the newest complete slot is head - 1)
-    "heartbeat_ns",  # server: time.monotonic_ns() of its latest heartbeat
+    "heartbeats",  # server: beats so far, one every 10 ms (app.rig_process.heartbeat)
     "estop_requests",  # server: e-stops requested so far
     "estop_request_ns",  # server: when the latest was requested
     "estop_request_head",  # server: head when it was requested
@@ -82,6 +82,7 @@ HEADER_FIELDS: tuple[str, ...] = (
     "cause_len",  # rig: bytes of the cause, -1 for none
     "estop_cause_len",  # server: bytes of the requested e-stop's cause
     "host_timeout_ns",  # server: how stale a heartbeat the rig tolerates
+    "worst_heartbeat_age_ns",  # rig: the stalest heartbeat it has seen
 )
 HEADER = {name: i for i, name in enumerate(HEADER_FIELDS)}
 HEADER_WORDS = 32

@@ -22,3 +22,30 @@ def test_bench_tick_reports_the_tick_beside_mujoco():
     assert result["compiled_share"] == 1.0  # walking in water, nothing makes Python tick
     assert result["python_tick_median_us"] > result["tick_median_us"]
     assert {"paced_tick_median_us", "paced_mujoco_step_median_us"} <= set(result)
+
+
+def test_bench_server_reports_the_rig_under_a_console_tab():
+    """The keys a therapist's laptop is judged by (the figures themselves are the
+    benchmark's, not this test's: a busy machine must not fail the suite)."""
+    out = subprocess.run(
+        [
+            sys.executable, "-m", "app.cli", "bench", "server",
+            "--browsers", "1", "--duration", "8", "--json",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )  # fmt: skip
+    result = json.loads(out.stdout)
+    keys = {
+        "faults", "overruns", "worst_tick_late_ms", "p99_tick_late_ms", "p999_tick_late_ms",
+        "estop_latency_ms", "estop_latency_ticks", "telemetry_hz", "viewer_hz", "rest_p99_ms",
+    }  # fmt: skip
+    assert keys <= set(result)
+    assert result["browsers"] == 1 and result["requests"] >= 700
+    assert result["estop_latency_ticks"] >= 1 and result["estop_latency_ms"] >= 0.0
+    assert result["p999_tick_late_ms"] >= result["p99_tick_late_ms"] >= 0.0
+    assert result["telemetry_hz"] > 0 and result["viewer_hz"] > 0
+    assert set(result["rss_mb"]) == {"server", "rig", "browsers"}
+    assert all(value > 0 for value in result["rss_mb"].values())

@@ -137,3 +137,26 @@ def test_the_rig_stops_itself_when_the_heartbeat_stops(serve):
     )
     assert health["rig"]["exit"] == "stopped: host lost"
     assert re.search(r"host lost: no heartbeat from the server for \d+ ms", server.output())
+
+
+def test_a_rig_stopped_for_seconds_drops_the_ticks_and_does_not_replay_them(client):
+    """The catch-up logic of the docs: once the loop wakes 1.5 s late, the missed ticks
+    are dropped and counted, the robot coasts through the first second of them (beyond
+    that the clock is rebased), the watchdog faults, and the loop is on time again."""
+    start_walking(client)
+    pid = client.get("/api/health").json()["rig"]["pid"]
+    before = client.get("/api/health").json()["loop"]
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(1.5)
+    os.kill(pid, signal.SIGCONT)
+    wait_for(lambda: client.get("/api/state").json()["safety_state"] == "fault")
+    time.sleep(0.2)
+    health = client.get("/api/health").json()
+    loop = health["loop"]
+    assert health["rig"]["alive"]  # 1.5 s without ticks is no reason to exit
+    assert loop["dropped_ticks"] - before["dropped_ticks"] >= 1400
+    assert loop["worst_tick_late_ms"] >= 1400
+    assert loop["sim_lag_ms"] < 5.0 and loop["running"]
+    assert loop["rate_hz"] > 0
+    faults = [e for e in client.get("/api/safety-events").json() if e["to_state"] == "fault"]
+    assert faults[0]["cause"].startswith("tick overrun")

@@ -112,7 +112,7 @@ def test_defaults_are_the_specified_limits():
     assert lim.loadcell_torque_plausible_max_nm == 200.0
     assert (lim.grf_plausible_min_n, lim.grf_plausible_max_n) == (-50.0, 5000.0)
     assert lim.sensor_stale_frames == 2
-    assert lim.tick_overrun_max_s == 0.020
+    assert lim.tick_overrun_max_s == 0.005
     assert lim.ramp_time_s == 0.2
     assert lim.stop_mode == "zero"
     assert lim.damping_nm_s_rad == 2.0
@@ -483,11 +483,11 @@ def test_implausible_reading_faults_and_a_plausible_one_does_not(field, bad, ok,
 def test_tick_overrun_faults():
     rig = Rig()
     rig.sup.activate(0.0)
-    rig.tick(tick_late_s=0.0199)
+    rig.tick(tick_late_s=0.0049)
     assert rig.sup.state is SafetyState.ACTIVE
-    rig.tick(tick_late_s=0.0201)
+    rig.tick(tick_late_s=0.0051)
     assert rig.sup.state is SafetyState.FAULT
-    assert rig.sup.cause == "tick overrun: 20.1 ms late (limit 20.0 ms)"
+    assert rig.sup.cause == "tick overrun: 5.1 ms late (limit 5.0 ms)"
     assert faults(rig.sup)[-1].joint is None
 
 
