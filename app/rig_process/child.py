@@ -229,6 +229,8 @@ class RigLoop:
                 self._check_host(now)
             rig.tick(tick_late_s=late / 1e9)
             self._publish(n, now)
+            if self._estop_seen != shared["estop_applied"]:
+                shared["estop_applied"] = self._estop_seen  # once a slot shows it
             n += 1
             ticks += 1
             finished = clock()
@@ -329,7 +331,6 @@ class RigLoop:
         self._estop_seen = number
         shared["estop_applied_ns"] = time.monotonic_ns()
         shared["estop_applied_tick"] = tick
-        shared["estop_applied"] = number
 
     def _check_host(self, now: int) -> None:
         """The heartbeat is a counter: its age is the time since it last moved."""
