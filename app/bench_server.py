@@ -78,7 +78,9 @@ def _descendants(pid: int) -> list[int]:
     return found
 
 
-def start_server(data_dir: Path, port: int, viewer_port: int, token: str, log: Path):
+def start_server(
+    data_dir: Path, port: int, viewer_port: int, token: str, log: Path, rt_cpus: str | None
+):
     """``exoworlds serve`` on ``port``; returns once ``/api/health`` answers."""
     command = [
         sys.executable, "-m", "app.cli", "serve",
@@ -87,6 +89,8 @@ def start_server(data_dir: Path, port: int, viewer_port: int, token: str, log: P
         "--data-dir", str(data_dir),
         "--token", token,
     ]  # fmt: skip
+    if rt_cpus is not None:
+        command += ["--rt-cpus", rt_cpus]
     with log.open("wb") as out:
         server = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
@@ -113,7 +117,7 @@ def _telemetry(url: str, stop: threading.Event, frames: list[int]) -> None:
 class Browsers:
     """``n`` tabs of one headless Chromium on the console, each with its 3D view on."""
 
-    def __init__(self, n: int, console_url: str, profile: Path):
+    def __init__(self, n: int, console_url: str, profile: Path, cpus: set[int] | None):
         self._driver = self._context = None
         self.pids: list[int] = []
         if n == 0:
@@ -129,6 +133,9 @@ class Browsers:
                 f"--browsers needs Chromium at {CHROMIUM} (apt-get install chromium)"
             )
         self._driver = sync_playwright().start()
+        if cpus is not None:  # Chromium inherits the driver's affinity
+            for pid in _descendants(os.getpid()):
+                os.sched_setaffinity(pid, cpus)
         self._context = self._driver.chromium.launch_persistent_context(
             str(profile), executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
             viewport={"width": 1366, "height": 768},
@@ -149,14 +156,23 @@ class Browsers:
             self._driver.stop()
 
 
-def bench_server(duration_s: float, browsers: int) -> dict:
+def _cpu_set(text: str | None) -> set[int] | None:
+    return None if text is None else {int(part) for part in text.split(",")}
+
+
+def bench_server(
+    duration_s: float, browsers: int, rt_cpus: str | None = None, browser_cpus: str | None = None
+) -> dict:
     token = secrets.token_urlsafe(24)
     port, viewer_port = free_port(), free_port()
     with tempfile.TemporaryDirectory(prefix="exoworlds-bench-") as tmp:
         tmp = Path(tmp)
-        server = start_server(tmp / "data", port, viewer_port, token, tmp / "server.log")
+        log = tmp / "server.log"
+        server = start_server(tmp / "data", port, viewer_port, token, log, rt_cpus)
         try:
-            result = _measure(server, port, token, duration_s, browsers, tmp)
+            cpus = _cpu_set(browser_cpus)
+            result = _measure(server, port, token, duration_s, browsers, cpus, tmp)
+            result["rt_cpus"], result["browser_cpus"] = rt_cpus, browser_cpus
             if result["faults"] or not result["rig_alive_at_end"]:
                 result["server_log_tail"] = (tmp / "server.log").read_text().splitlines()[-30:]
             return result
@@ -169,7 +185,7 @@ def bench_server(duration_s: float, browsers: int) -> dict:
                 server.wait()
 
 
-def _measure(server, port: int, token: str, duration_s: float, n_browsers: int, tmp: Path):
+def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Path) -> dict:
     base = f"http://127.0.0.1:{port}"
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=base, headers=headers, timeout=5.0) as client:
@@ -178,7 +194,8 @@ def _measure(server, port: int, token: str, duration_s: float, n_browsers: int, 
             raise RuntimeError(f"the server refused to start walking: {walking.text}")
         client.put("/api/session/environment", json={"environment": "honey"}).raise_for_status()
         rig_pid = client.get("/api/health").json().get("rig", {}).get("pid")
-        browsers = Browsers(n_browsers, f"{base}/?token={token}", tmp / "chromium")
+        console = f"{base}/?token={token}"
+        browsers = Browsers(n_browsers, console, tmp / "chromium", browser_cpus)
         try:
             before = client.get("/api/health").json()
             stolen_before = steal_s()
@@ -272,7 +289,7 @@ def _estops(client: httpx.Client) -> dict:
 
 
 def run(args) -> int:
-    result = bench_server(args.duration, args.browsers)
+    result = bench_server(args.duration, args.browsers, args.rt_cpus, args.browser_cpus)
     if args.json:
         print(json.dumps(result, indent=2))
     else:

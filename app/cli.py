@@ -46,6 +46,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="N",
         help="server: headless Chromium tabs on the console with its 3D view open",
     )
+    bench.add_argument(
+        "--rt-cpus", metavar="LIST", help="server: CPUs for the rig process (serve --rt-cpus)"
+    )
+    bench.add_argument(
+        "--browser-cpus", metavar="LIST", help="server: CPUs the browsers may run on"
+    )
 
     simulate = sub.add_parser("simulate", help="closed-loop runs of the virtual subject")
     simulate.add_argument("--env", default="all", metavar="NAME|all", help="world slug or all")

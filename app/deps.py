@@ -17,12 +17,12 @@ from app.runtime import Runtime
 
 # auto_error=False: a missing or malformed header gets our 401 with a readable detail,
 # not FastAPI's 403; the scheme still appears in the OpenAPI document.
-_bearer = HTTPBearer(auto_error=False, description="the console's API token")
+bearer = HTTPBearer(auto_error=False, description="the console's API token")
 
 
 def require_token(
     request: Request,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
 ) -> None:
     """401 unless the request carries ``Authorization: Bearer <token>``."""
     presented = None if credentials is None else credentials.credentials

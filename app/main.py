@@ -27,10 +27,11 @@ from app.api import (
     telemetry,
 )
 from app.api import errors as api_errors
+from app.api.guards import ApiGuard
 from app.auth import resolve_token
 from app.deps import require_token
 from app.persistence import Store
-from app.redaction import Redactor
+from app.redaction import Redactor, TokenFilter
 from app.rig_process.realtime import RealtimeOptions
 from app.runtime import Runtime
 from app.settings import Settings
@@ -38,7 +39,8 @@ from app.viewer import Viewer
 from app.viewer import router as viewer_router
 
 STATIC_DIR = Path(__file__).parent / "static"
-# Loggers whose lines an operator sees: ours, and uvicorn's (its access log names paths).
+# Loggers whose lines an operator sees: ours, and uvicorn's (its access log names paths
+# and queries): each is blinded during a trial and never shows the token.
 REDACTED_LOGGERS = ("exoworlds", "uvicorn.access", "uvicorn.error")
 
 
@@ -70,9 +72,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # compiled core, which holds the GIL for ~100 ms: long enough to delay the rig's
         # heartbeat and every other request. Build them now.
         app.openapi()
-        log_filter = redactor.log_filter()
+        log_filters = (TokenFilter(token), redactor.log_filter())
         for name in REDACTED_LOGGERS:
-            logging.getLogger(name).addFilter(log_filter)
+            for log_filter in log_filters:
+                logging.getLogger(name).addFilter(log_filter)
         runtime.start()  # the rig process first: the viewer draws from its ticks
         viewer = None
         if settings.viewer:
@@ -99,7 +102,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             runtime.stop()
             store.close()
             for name in REDACTED_LOGGERS:
-                logging.getLogger(name).removeFilter(log_filter)
+                for log_filter in log_filters:
+                    logging.getLogger(name).removeFilter(log_filter)
 
     app = FastAPI(
         title="exoworlds",
@@ -110,6 +114,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.token = token
     api_errors.install(app)
+    app.add_middleware(ApiGuard)
     app.include_router(health.router)
     app.include_router(telemetry.router)  # checks its query token itself
     guarded = [Depends(require_token)]

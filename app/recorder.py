@@ -59,16 +59,27 @@ def header() -> list[str]:
     return names
 
 
+# Below this a number is noise of the integration (a torque of 1e-323 Nm): written as 0,
+# since denormals trip up readers that flush them (and say nothing a 0 would not).
+_SMALLEST = 1e-300
+
+
+def _number(value: float) -> str:
+    return "0.0" if abs(value) < _SMALLEST else repr(value)
+
+
 def _row(snap: Any) -> list[Any]:
     row: list[Any] = []
     for name, _ in _COLUMNS:
         value = getattr(snap, name)
         if isinstance(value, tuple):
-            row += [repr(v) for v in value]
+            row += [_number(v) for v in value]
         elif isinstance(value, float):
-            row.append(repr(value))
+            row.append(_number(value))
         elif isinstance(value, bool):
             row.append(int(value))
+        elif name == "safety_state":
+            row.append(value.lower())  # as the API names states: "active", "fault"
         else:
             row.append("" if value is None else value)
     return row

@@ -205,6 +205,32 @@ class Redactor:
         return _RedactingFilter(self)
 
 
+TOKEN_HIDDEN = "[token]"
+_TOKEN_QUERY = re.compile(r"(?<=[?&]token=)[^&#\s\"']*")
+
+
+class TokenFilter(logging.Filter):
+    """Takes the API token out of every log record, blinded or not: uvicorn's access
+    log prints each request's path with its query, and the console and the telemetry
+    WebSocket bring the token as ``?token=``, so ``docker logs`` would carry it."""
+
+    def __init__(self, token: str):
+        super().__init__()
+        self._token = token
+
+    def _scrub(self, text: str) -> str:
+        return _TOKEN_QUERY.sub(TOKEN_HIDDEN, text).replace(self._token, TOKEN_HIDDEN)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.name == ACCESS_LOGGER and isinstance(record.args, tuple):
+            record.args = tuple(self._scrub(a) if isinstance(a, str) else a for a in record.args)
+            return True
+        message = record.getMessage()
+        if "token=" in message or self._token in message:
+            record.msg, record.args = self._scrub(message), None
+        return True
+
+
 class _RedactingFilter(logging.Filter):
     def __init__(self, redactor: Redactor):
         super().__init__()

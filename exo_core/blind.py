@@ -14,6 +14,7 @@ Worlds are identified by their slugs. The eight presets are :data:`DEFAULT_WORLD
 custom worlds bring other slugs, so every function takes the list of labels explicitly.
 """
 
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from numbers import Integral
@@ -37,6 +38,8 @@ DEFAULT_WORLDS: tuple[str, ...] = (
 """Slugs of the eight preset worlds, in the paper's order (fluids, then gravities)."""
 
 MAX_REPEATS = 50
+# More choices than a subject can hold apart; the bound also keeps every check linear.
+MAX_WORLDS = 64
 """Most blocks one schedule may hold; far beyond what a subject can walk in a session."""
 
 
@@ -62,9 +65,9 @@ def _check_labels(values: Iterable[str], field: str) -> tuple[str, ...]:
                 field, f"entry {position} is {label!r}; each entry must be a non-empty slug"
             )
     labels = tuple(str(label) for label in labels)
-    if len(labels) < 2:
-        raise ParameterError(field, f"needs at least 2 distinct worlds, got {len(labels)}")
-    duplicates = sorted({label for label in labels if labels.count(label) > 1})
+    if not 2 <= len(labels) <= MAX_WORLDS:
+        raise ParameterError(field, f"needs 2 to {MAX_WORLDS} distinct worlds, got {len(labels)}")
+    duplicates = sorted(label for label, n in Counter(labels).items() if n > 1)
     if duplicates:
         raise ParameterError(field, f"must not repeat a world; repeated: {duplicates}")
     return labels

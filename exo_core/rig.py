@@ -333,13 +333,16 @@ class Rig:
 
     def reset(self) -> None:
         """Leave FAULT or ESTOP (see SafetySupervisor.reset); refused while a simulated
-        fault is still injected, since the drives would be re-armed onto it."""
+        fault is still injected, since the drives would be re-armed onto it. The subject
+        stands afterwards: IDLE renders nothing, so walking on would be walking unaided
+        (start walking again to go on)."""
         if self.robot.faults:
             kinds = ", ".join(sorted({kind for kind, _ in self.robot.faults}))
             raise SafetyTransitionError(
                 f"reset refused: simulated faults still injected ({kinds}); clear them first"
             )
         self.safety.reset(self.t_s)
+        self.robot.subject.walking = False
 
     def set_walking_speed(self, speed_m_s: float) -> None:
         if not (isinstance(speed_m_s, int | float) and SPEED_MIN_M_S <= speed_m_s <= SPEED_MAX_M_S):

@@ -431,9 +431,13 @@ class SafetySupervisor:
     def estop(self, t_s: float, cause: str = "operator") -> None:
         """Any state -> ESTOP (latched); the next ``filter`` call already ignores the command.
 
-        Pressing it again while in ESTOP changes nothing and keeps the first cause.
+        Pressing it again while in ESTOP changes nothing and keeps the first cause; the
+        press is still logged (ESTOP -> ESTOP), since the safety log is the audit of what
+        the operator did.
         """
         if self._state is SafetyState.ESTOP:
+            state = SafetyState.ESTOP
+            self._record(SafetyEvent(t_s, "transition", state, state, None, f"again: {cause}"))
             return
         self._cause = cause
         self._transition(t_s, "transition", SafetyState.ESTOP, cause, None)

@@ -61,6 +61,7 @@ def gone(pid: int) -> bool:
     return "State:\tZ" in status
 
 
-def rig_pid(base: str) -> int:
+def rig_pid(base: str, token: str) -> int:
     """The pid of a running server's rig process (from its health)."""
-    return httpx.get(f"{base}/api/health", timeout=5.0).json()["rig"]["pid"]
+    auth = {"Authorization": f"Bearer {token}"}
+    return httpx.get(f"{base}/api/health", headers=auth, timeout=5.0).json()["rig"]["pid"]

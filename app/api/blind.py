@@ -16,7 +16,7 @@ from app.deps import RedactorDep, RuntimeDep, StoreDep
 from app.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
 from app.persistence.records import SESSION_FINISHED
 from app.redaction import Redactor
-from exo_core.blind import DEFAULT_WORLDS, score
+from exo_core.blind import DEFAULT_WORLDS, MAX_WORLDS, score
 from exo_core.environments import PRESET_ORDER
 
 router = APIRouter(tags=["blind"])
@@ -27,7 +27,9 @@ TrialN = Annotated[int, Path(ge=0, le=ID_MAX, description="trial number, from 0"
 class BlindSessionIn(Model):
     subject_id: BodyId
     environments: list[Text] = Field(
-        list(DEFAULT_WORLDS), description="world slugs offered (at least 2, distinct)"
+        list(DEFAULT_WORLDS),
+        max_length=MAX_WORLDS,
+        description=f"world slugs offered (2 to {MAX_WORLDS}, distinct)",
     )
     repeats: int = Field(1, description="blocks of permuted worlds, 1 to 50")
     seed: int | None = Field(

@@ -3,7 +3,7 @@
 from fastapi import APIRouter, Response, status
 from pydantic import Field
 
-from app.api.schemas import EnvironmentOut, Model, Text, errors
+from app.api.schemas import PAGE_MAX, EnvironmentOut, Limit, Model, Offset, Text, errors
 from app.deps import RedactorDep, RuntimeDep, StoreDep
 from app.persistence import ConflictError, NotFoundError
 from exo_core.environments import PRESETS
@@ -22,8 +22,14 @@ class EnvironmentIn(Model):
 
 
 @router.get("/api/environments", response_model=list[EnvironmentOut], responses=errors())
-def list_environments(store: StoreDep, redactor: RedactorDep) -> list[EnvironmentOut]:
-    worlds = [*PRESETS.values(), *(record.to_environment() for record in store.list_worlds())]
+def list_environments(
+    store: StoreDep, redactor: RedactorDep, limit: Limit = PAGE_MAX, offset: Offset = 0
+) -> list[EnvironmentOut]:
+    """The presets, then the custom worlds in the order they were defined, a page at a time."""
+    presets = list(PRESETS.values())[offset : offset + limit]
+    custom_offset = max(0, offset - len(PRESETS))
+    custom = store.list_worlds(limit=limit - len(presets), offset=custom_offset)
+    worlds = [*presets, *(record.to_environment() for record in custom)]
     return [EnvironmentOut(**redactor.environment(env)) for env in worlds]
 
 

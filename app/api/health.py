@@ -1,18 +1,21 @@
 """``GET /api/health``: the rig process, its loop's timing and the safety state; the one
 route without a token.
 
-A monitor (or the Docker health check) must reach it without the secret; it reveals
-nothing a blinded trial hides (causes pass the redactor).
+A monitor (or the Docker health check) must reach it without the secret, and gets
+liveness alone; with the token it has the rig, the loop and the safety state, which
+reveal nothing a blinded trial hides (causes pass the redactor).
 """
 
 from dataclasses import asdict
-from typing import Literal
+from typing import Annotated, Literal
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials
 from pydantic import BaseModel, Field
 
 from app.api.schemas import SafetyEventOut, SafetyOut
-from app.deps import RuntimeDep
+from app.auth import token_matches
+from app.deps import RuntimeDep, bearer
 from app.redaction import Redactor
 from app.runtime import Runtime
 
@@ -79,12 +82,29 @@ def safety_view(runtime: Runtime, redactor: Redactor) -> SafetyOut:
     return SafetyOut(state=state, cause=redactor.text(cause), last_event=last)
 
 
-@router.get("/api/health", response_model=HealthOut)
-def health(runtime: RuntimeDep) -> HealthOut:
+class LivenessOut(BaseModel):
+    status: Literal["ok", "rig_stopped"] = Field(
+        description="the server answers; rig_stopped once the rig process has stopped"
+    )
+
+
+@router.get("/api/health", response_model=HealthOut | LivenessOut)
+def health(
+    request: Request,
+    runtime: RuntimeDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+) -> HealthOut | LivenessOut:
+    """Liveness for anyone (a monitor, the container's health check); the rig, its
+    loop's timing and the safety state only with the token: the last safety event's
+    cause can say more than a monitor needs."""
     redactor = runtime.redactor
     rig = runtime.rig_status()
+    status = "ok" if rig["alive"] else "rig_stopped"
+    presented = None if credentials is None else credentials.credentials
+    if not token_matches(request.app.state.token, presented):
+        return LivenessOut(status=status)
     return HealthOut(
-        status="ok" if rig["alive"] else "rig_stopped",
+        status=status,
         rig=RigOut(**rig),
         loop=LoopOut(**asdict(runtime.loop_stats())),
         safety=safety_view(runtime, redactor),

@@ -3,8 +3,8 @@
 from datetime import datetime
 from typing import Annotated, Literal
 
-from fastapi import Path
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from fastapi import Path, Query
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
 ID_MAX = 2**63 - 1  # the largest id a signed 64-bit column holds; larger cannot exist
 
@@ -22,7 +22,16 @@ def _storable(text: str) -> str:
 
 
 Text = Annotated[str, AfterValidator(_storable)]
-RecordId = Annotated[int, Path(ge=0, le=ID_MAX, description="record id")]
+
+
+def _digits(value: object) -> object:
+    """An id in a path is written in digits: ``1.0`` or ``1e0`` is no id."""
+    if isinstance(value, str) and not (value.isascii() and value.isdigit()):
+        raise ValueError(f"must be a record id written in digits, got {value[:40]!r}")
+    return value
+
+
+RecordId = Annotated[int, BeforeValidator(_digits), Path(ge=0, le=ID_MAX, description="record id")]
 BodyId = Annotated[int, Field(ge=0, le=ID_MAX)]
 
 # A list of two, not a tuple: FastAPI writes tuples in a form OpenAPI 3.1 validators reject.
@@ -121,3 +130,8 @@ class StateOut(BaseModel):
     fresh: bool = Field(
         description="the rig ticked within the last 5 ms; false for a stalled or stopped rig"
     )
+
+
+PAGE_MAX = 1000
+Limit = Annotated[int, Query(ge=1, le=PAGE_MAX, description=f"at most this many, 1-{PAGE_MAX}")]
+Offset = Annotated[int, Query(ge=0, le=ID_MAX, description="skip this many first")]

@@ -5,7 +5,7 @@ from datetime import datetime
 from fastapi import APIRouter, status
 from pydantic import BaseModel, Field
 
-from app.api.schemas import Model, RecordId, Text, errors
+from app.api.schemas import PAGE_MAX, Limit, Model, Offset, RecordId, Text, errors
 from app.deps import StoreDep
 from app.persistence import NotFoundError, SubjectRecord
 
@@ -50,8 +50,9 @@ def create_subject(body: SubjectIn, store: StoreDep) -> SubjectOut:
 
 
 @router.get("/api/subjects", response_model=list[SubjectOut], responses=errors())
-def list_subjects(store: StoreDep) -> list[SubjectOut]:
-    return [_out(record) for record in store.list_subjects()]
+def list_subjects(store: StoreDep, limit: Limit = PAGE_MAX, offset: Offset = 0) -> list[SubjectOut]:
+    """Subjects in the order they were registered, a page at a time."""
+    return [_out(record) for record in store.list_subjects(limit=limit, offset=offset)]
 
 
 @router.get("/api/subjects/{subject_id}", response_model=SubjectOut, responses=errors(404))

@@ -57,10 +57,10 @@ class CatalogMixin(StoreBase):
             row = db.get(Subject, subject_id)
             return None if row is None else _subject_record(row)
 
-    def list_subjects(self) -> list[SubjectRecord]:
-        """All subjects, in the order they were registered."""
+    def list_subjects(self, limit: int | None = None, offset: int = 0) -> list[SubjectRecord]:
+        """Subjects in the order they were registered (``limit`` of them from ``offset``)."""
         with self._reading() as db:
-            rows = db.scalars(select(Subject).order_by(Subject.id))
+            rows = db.scalars(select(Subject).order_by(Subject.id).limit(limit).offset(offset))
             return [_subject_record(row) for row in rows]
 
     # --- custom worlds -------------------------------------------------------------
@@ -121,10 +121,12 @@ class CatalogMixin(StoreBase):
             row = db.scalar(select(World).where(World.slug == slug, World.deleted_at.is_(None)))
             return None if row is None else _world_record(row)
 
-    def list_worlds(self) -> list[WorldRecord]:
-        """The custom worlds not deleted, in the order they were defined."""
+    def list_worlds(self, limit: int | None = None, offset: int = 0) -> list[WorldRecord]:
+        """The custom worlds not deleted, in the order they were defined (``limit`` of them
+        from ``offset``)."""
         with self._reading() as db:
-            rows = db.scalars(select(World).where(World.deleted_at.is_(None)).order_by(World.id))
+            live = select(World).where(World.deleted_at.is_(None)).order_by(World.id)
+            rows = db.scalars(live.limit(limit).offset(offset))
             return [_world_record(row) for row in rows]
 
     def delete_world(self, slug: str) -> bool:

@@ -35,6 +35,7 @@ from exo_core.errors import ParameterError
 # A presentation shorter than a stride or two cannot be felt while walking; one longer
 # than ten minutes is a walking session, not a trial.
 TRIAL_DURATION_RANGE_S = (1.0, 600.0)
+UNKNOWN_SHOWN = 5
 SEED_MAX = 2**63 - 1  # the largest seed a signed 64-bit column holds
 
 
@@ -85,9 +86,11 @@ class BlindSessionsMixin(StoreBase):
             )
             unknown = [slug for slug in custom if slug not in found]
             if unknown:
+                shown = unknown[:UNKNOWN_SHOWN]  # a request's junk is not echoed whole
+                more = f" and {len(unknown) - len(shown)} more" if len(unknown) > len(shown) else ""
                 raise ParameterError(
                     "worlds",
-                    f"unknown worlds {unknown}; use preset slugs {list(PRESETS)} "
+                    f"unknown worlds {shown}{more}; use preset slugs {list(PRESETS)} "
                     "or the slug of a custom world",
                 )
             row = BlindSession(

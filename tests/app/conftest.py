@@ -68,7 +68,8 @@ class Server:
             self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
         self.client = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
-        self.rig_pid = rig_pid(self.base)
+        self.token = token or (data_dir / "token").read_text().strip()
+        self.rig_pid = rig_pid(self.base, self.token)
 
     def _up(self) -> bool:
         return server_up(self.process, self.base, self.log)

@@ -36,8 +36,9 @@ def test_every_route_but_health_refuses_without_the_token(settings, headers):
         assert len(routes) >= 30
         for method, path in routes:
             response = client.request(method, path, headers=headers, json={})
-            if path == "/api/health":
+            if path == "/api/health":  # liveness alone without the token
                 assert response.status_code == 200
+                assert response.json() == {"status": "ok"}
                 continue
             assert response.status_code == 401, (method, path, response.text)
             assert "token" in response.json()["detail"]

@@ -69,7 +69,7 @@ def test_fault_latches_within_two_ticks_and_ramps_down(client, fault, ticks, ram
 
     rows = _recorded(client, recording.json()["id"])
     after = [r for r in rows if float(r["t_s"]) >= t_injected]
-    assert after[-1]["safety_state"] == "FAULT"
+    assert after[-1]["safety_state"] == "fault"
     for joint, step_max in zip(("hip", "knee"), STEP_MAX_NM, strict=True):
         torque = [float(r[f"tau_motor_{joint}_nm"]) for r in after]
         steps = [abs(b - a) for a, b in itertools.pairwise(torque)]

@@ -7,6 +7,14 @@ import itertools
 from tests.app.conftest import start_walking, wait_for
 
 
+def _numbers(row: list[str]):
+    for value in row:
+        try:
+            yield float(value)
+        except ValueError:
+            continue
+
+
 def test_recording_at_250_hz_has_units_and_every_sample(client):
     start_walking(client)
     started = client.post("/api/recordings/start", json={"label": "walk in water"})
@@ -36,6 +44,12 @@ def test_recording_at_250_hz_has_units_and_every_sample(client):
     ):
         assert column in header
     assert len(rows) - 1 == stopped["n_samples"]
+    assert stopped["lost_samples"] == 0  # the ring holds 8 s: nothing was lost
+    states = {row[header.index("safety_state")] for row in rows[1:]}
+    assert states == {"active"}  # as the API names states
+    numbers = [number for row in rows[1:] for number in _numbers(row)]
+    assert len(numbers) > 1000
+    assert not [v for v in numbers if 0.0 < abs(v) < 1e-300]  # no denormals
     times = [float(row[0]) for row in rows[1:]]
     steps = {round(b - a, 6) for a, b in itertools.pairwise(times)}
     assert steps == {0.004}  # every fourth tick of the 1 kHz loop, none missed

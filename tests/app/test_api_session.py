@@ -100,6 +100,20 @@ def test_estop_latches_until_reset(client):
     again = client.post("/api/estop/reset")
     assert again.status_code == 409 and "only FAULT or ESTOP" in again.json()["detail"]
     assert client.post("/api/estop").json()["cause"] == "operator"  # no body: the default
+    assert client.post("/api/estop", json={"cause": "pressed twice"}).status_code == 200
+    causes = [e["cause"] for e in client.get("/api/safety-events").json()]
+    assert causes[0] == "again: pressed twice"  # a second press is logged, state unchanged
+    assert client.get("/api/state").json()["safety_cause"] == "operator"
+
+
+def test_after_a_fault_and_its_reset_the_subject_stands(client):
+    start_walking(client)
+    client.post("/api/sim/faults", json={"type": "loadcell_nan", "joint": "hip"})
+    wait_for(lambda: client.get("/api/state").json()["safety_state"] == "fault")
+    client.delete("/api/sim/faults")
+    wait_for(lambda: client.post("/api/estop/reset").status_code == 200, what="reset")
+    session = client.get("/api/session").json()
+    assert session["safety_state"] == "idle" and session["walking"] is False
 
 
 @pytest.mark.parametrize(

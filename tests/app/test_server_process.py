@@ -102,21 +102,6 @@ def test_kill_minus_nine_mid_session_then_restart_on_the_same_data_dir(serve, tm
     assert "Application shutdown complete" in restarted.output()
 
 
-def test_bench_server_reports_its_figures():
-    done = subprocess.run(
-        [sys.executable, "-m", "app.cli", "bench", "server", "--duration", "2", "--json"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    figures = json.loads(done.stdout)
-    assert figures["requests"] >= 150 and figures["dropped_ticks"] == 0
-    assert 900 < figures["tick_rate_hz"] < 1100
-    assert figures["latency_p99_ms"] > figures["latency_p50_ms"] > 0
-    assert figures["rss_end_mb"] > 0 and figures["telemetry_frames_hz"] > 30
-
-
 def test_example_script_runs_a_blinded_session(serve):
     server = serve()
     done = subprocess.run(

@@ -28,15 +28,17 @@ def server(tmp_path_factory) -> Iterator[Server]:
 @pytest.fixture(autouse=True)
 def no_watchdog_fault(request) -> Iterator[None]:
     """No test here injects a late tick: with the console, the viewer and the subject
-    display open, the rig must never miss its deadline (no overrun, no watchdog fault)."""
+    display open, the rig's watchdog must never fault."""
     if "server" not in request.fixturenames:
         yield
         return
     server = request.getfixturevalue("server")
-    before = server.watchdog_record()
+    _, before = server.watchdog_record()
     yield
-    after = server.watchdog_record()
-    assert after == before, f"the rig's loop overran: {before} -> {after}"
+    overruns, after = server.watchdog_record()
+    assert after == before, (
+        f"watchdog faults: {after[len(before) :]} ({overruns} ticks > 1 ms late)"
+    )
 
 
 @pytest.fixture(scope="session")

@@ -311,7 +311,14 @@ def test_estop_is_reachable_from_any_state(start):
         "therapist button",
     )
     rig.sup.estop(0.6, cause="second press")
-    assert rig.sup.cause == "therapist button"
+    assert rig.sup.cause == "therapist button"  # the first cause stays
+    again = rig.sup.events[-1]  # but the press is in the log
+    assert (again.t_s, again.from_state, again.to_state, again.cause) == (
+        0.6,
+        SafetyState.ESTOP,
+        SafetyState.ESTOP,
+        "again: second press",
+    )
 
 
 def test_external_fault_latches_and_activate_is_refused():
