@@ -102,9 +102,16 @@ def decimation(sample_rate_hz: Any) -> int:
 class Recorder:
     """At most one recording at a time; see the module docstring for the threads."""
 
-    def __init__(self, store: Store, pull: Callable[[], None] = lambda: None):
+    def __init__(
+        self,
+        store: Store,
+        pull: Callable[[], None] = lambda: None,
+        head: Callable[[], int] = lambda: 0,
+    ):
         self._store = store
         self._pull = pull
+        self._head = head
+        self._first_tick = 0
         self.lost_samples = 0
         self._lock = threading.Lock()
         self._queue: deque[Any] | None = None
@@ -124,10 +131,11 @@ class Recorder:
         """Ticks per sample of the recording in progress."""
         return self._every
 
-    def offer(self, snapshot: Any) -> None:
-        """A sample tick's snapshot (the runtime offers every ``every``-th tick)."""
+    def offer(self, snapshot: Any, tick: int) -> None:
+        """A sample tick's snapshot (the runtime offers every ``every``-th tick); ticks
+        from before the recording started are not its own."""
         queue = self._queue
-        if queue is not None:
+        if queue is not None and tick >= self._first_tick:
             queue.append(snapshot)
 
     def lose(self, ticks: int) -> None:
@@ -151,6 +159,7 @@ class Recorder:
             self._file.flush()
             self._rows = 0
             self.lost_samples = 0
+            self._first_tick = self._head()
             self._every = every
             self._record = record
             self._queue = deque()

@@ -108,7 +108,7 @@ class Runtime:
     ):
         self.store = store
         self.redactor = redactor
-        self.recorder = Recorder(store, pull=self._read_ring)
+        self.recorder = Recorder(store, pull=self._read_ring, head=lambda: self._host.head)
         limits = SafetyLimits(tick_overrun_max_s=tick_overrun_s)
         self._config = RigConfig(seed=seed, limits=limits)
         self._realtime = realtime
@@ -166,12 +166,12 @@ class Runtime:
         """Stop recording, ticking and housekeeping; store the last safety events."""
         if self.recorder.current is not None:
             self.recorder.stop()
-        if self._host is not None:
-            self._host.stop()
         self._stop.set()
         if self._housekeeper is not None:
             self._housekeeper.join(5.0)
             self._housekeeper = None
+        if self._host is not None:
+            self._host.stop()
         self._store_events()
         self._virtual.stop()
 
@@ -545,7 +545,8 @@ class Runtime:
                 recorder.lose(read.lost)
                 for row in rows[rows[:, SLOT["tick"]] % recorder.every == 0]:
                     slug = self._worlds[int(row[SLOT["world_id"]])].slug
-                    recorder.offer(snapshot_from(row, self._config, slug, None))
+                    snapshot = snapshot_from(row, self._config, slug, None)
+                    recorder.offer(snapshot, int(row[SLOT["tick"]]))
             if self._virtual.collecting and len(rows):
                 muscle = rows[:, [SLOT["tau_muscle_hip"], SLOT["tau_muscle_knee"]]]
                 self._virtual.offer(rows[:, SLOT["gait_phase"]], muscle)

@@ -249,9 +249,10 @@ class RigHost:
             if conn is not None:
                 conn.close()
         if self._shared is not None:
+            # Unlinked, not closed: a reader may still hold this host's mapping (a
+            # request that began before a fresh rig replaced this one); it goes with
+            # the last reference.
             self._shared.unlink()
-            self._shared.close()
-            self._shared = None
 
     @property
     def alive(self) -> bool:
@@ -315,6 +316,11 @@ class RigHost:
         """The newest tick's slot (a float64 row of SLOT_FIELDS), or None."""
         return None if self._shared is None else self._shared.latest()
 
+    @property
+    def head(self) -> int:
+        """Ticks published so far: the index of the next one."""
+        return self._shared["head"]
+
     def read_from(self, first: int) -> RingRead:
         return self._shared.read_from(first)
 
@@ -327,7 +333,7 @@ class RigHost:
 
     @property
     def phase(self) -> str:
-        return "stopped" if self._shared is None else PHASES[self._shared["phase"]]
+        return PHASES[self._shared["phase"]]
 
     def stats(self) -> LoopStats:
         shared = self._shared
