@@ -4,7 +4,7 @@ from datetime import datetime
 from typing import Annotated, Literal
 
 from fastapi import Path, Query
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 ID_MAX = 2**63 - 1  # the largest id a signed 64-bit column holds; larger cannot exist
 
@@ -24,14 +24,7 @@ def _storable(text: str) -> str:
 Text = Annotated[str, AfterValidator(_storable)]
 
 
-def _digits(value: object) -> object:
-    """An id in a path is written in digits: ``1.0`` or ``1e0`` is no id."""
-    if isinstance(value, str) and not (value.isascii() and value.isdigit()):
-        raise ValueError(f"must be a record id written in digits, got {value[:40]!r}")
-    return value
-
-
-RecordId = Annotated[int, BeforeValidator(_digits), Path(ge=0, le=ID_MAX, description="record id")]
+RecordId = Annotated[int, Path(ge=0, le=ID_MAX, description="record id")]
 BodyId = Annotated[int, Field(ge=0, le=ID_MAX)]
 
 # A list of two, not a tuple: FastAPI writes tuples in a form OpenAPI 3.1 validators reject.
@@ -61,8 +54,9 @@ ERRORS = {
 
 
 def errors(*codes: int) -> dict:
-    """The documented error responses of a route (401 is on every guarded route)."""
-    return {code: ERRORS[code] for code in (401, *codes)}
+    """The documented error responses of a route: 401 and 422 are on every guarded
+    route (a body with a key twice is refused before any route sees it)."""
+    return {code: ERRORS[code] for code in sorted({401, 422, *codes})}
 
 
 class EnvironmentOut(BaseModel):

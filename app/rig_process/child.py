@@ -371,7 +371,7 @@ class RigLoop:
         rig.robot.deactivate()
         self._shared["phase"] = 4  # stopped
         print(
-            f"exoworlds rig: {why}; torque {truth.tau_motor1:.4f} / {truth.tau_motor2:.4f} Nm "
+            f"exoworlds rig: {why}; torque {truth.tau_motor1:.6f} / {truth.tau_motor2:.6f} Nm "
             f"after {(now - since) / 1e6:.0f} ms, drives off; rig process exits ({code})",
             file=sys.stderr,
             flush=True,

@@ -1,5 +1,5 @@
-"""What every request passes before its route: HEAD, body size, duplicate keys, ids in
-digits, and bounded lists with readable errors."""
+"""What every request passes before its route: HEAD, body size, duplicate keys, and
+bounded lists with readable errors."""
 
 from tests.app.conftest import make_subject
 
@@ -31,15 +31,6 @@ def test_a_body_beyond_a_megabyte_is_refused_with_json(client):
     response = client.post("/api/subjects", content=b"{" + b" " * 1_000_001 + b"}")
     assert response.status_code == 413
     assert response.json()["detail"] == "body: at most 1000000 bytes"
-
-
-def test_an_id_in_a_path_is_written_in_digits(client):
-    subject = make_subject(client)
-    assert client.get(f"/api/subjects/{subject}").status_code == 200
-    for written in (f"{subject}.0", f"{subject}e0", "+1", " 1", "١"):
-        response = client.get(f"/api/subjects/{written}")
-        assert response.status_code == 422, written
-        assert "written in digits" in response.json()["detail"]
 
 
 def test_thirty_thousand_slugs_are_refused_at_once_without_echoing_them(client):

@@ -155,7 +155,8 @@ def test_telemetry_refuses_a_rate_out_of_range(client):
 
 
 def test_health_reports_the_loop(client):
-    health = client.get("/api/health", headers={"Authorization": ""}).json()
+    assert client.get("/api/health", headers={"Authorization": ""}).json() == {"status": "ok"}
+    health = client.get("/api/health").json()  # the figures need the token
     assert health["status"] == "ok" and health["loop"]["running"] is True
     assert health["loop"]["target_rate_hz"] == 1000.0
     assert health["loop"]["dropped_ticks"] == 0

@@ -34,9 +34,9 @@ def test_bench_server_reports_the_rig_under_a_console_tab():
         ],
         capture_output=True,
         text=True,
-        check=True,
         timeout=300,
     )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout)
     keys = {
         "faults", "overruns", "worst_tick_late_ms", "p99_tick_late_ms", "p999_tick_late_ms",

@@ -309,7 +309,7 @@ def test_score_properties(case):
         ([("water",)], DEFAULT_WORLDS, "trials", "pair"),
         (["ab"], ["a", "b"], "trials", "pair"),
         ([("water", "water", "water")], DEFAULT_WORLDS, "trials", "pair"),
-        ([], ["water"], "labels", "at least 2"),
+        ([], ["water"], "labels", "needs 2 to 64"),
         ([], ["water", "water"], "labels", "repeated"),
         ([], "water", "labels", "single string"),
     ],
