@@ -1,6 +1,7 @@
 """What the browser tests share: the server under test, waiting, screenshots, the
 watch on each page's JavaScript errors, and the console's recurring gestures."""
 
+import os
 import re
 import subprocess
 import sys
@@ -14,6 +15,7 @@ from playwright.sync_api import BrowserContext, Page, Playwright, expect
 
 from tests.support import free_port, server_up, stop_process, wait_for
 
+VM_WATCHDOG_MS = 50.0
 TOKEN = "browser-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 ROOT = Path(__file__).resolve().parents[2]
@@ -52,8 +54,16 @@ class Server:
             "--token", TOKEN,
         ]  # fmt: skip
         data_dir.parent.mkdir(parents=True, exist_ok=True)
+        # Software WebGL makes this 2-core virtual machine's host take its CPUs away for
+        # 5-20 ms at a time (measured: steal time in /proc/stat, and an independent
+        # SCHED_FIFO probe waking as late); no scheduling inside the guest prevents it.
+        # The watchdog here sits above those stalls, and the tests still fail on any
+        # fault (see conftest.no_watchdog_fault); the product's default stays 5 ms.
+        env = {**os.environ, "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(VM_WATCHDOG_MS)}
         with self.log.open("wb") as out:
-            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
+            self.process = subprocess.Popen(
+                command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env
+            )
         self.api = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
 
