@@ -67,6 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 cpus=None if settings.rt_cpus is None else tuple(settings.rt_cpus),
             ),
             host_timeout_s=settings.host_timeout_ms / 1000.0,
+            drive_timeout_s=settings.drive_timeout_ms / 1000.0,
         )
         # FastAPI builds its routes and schemas lazily, on the first request, in pydantic's
         # compiled core, which holds the GIL for ~100 ms: long enough to delay the rig's

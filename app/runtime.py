@@ -23,6 +23,7 @@ complete or aborted. The scope is re-derived from the database at startup, so a 
 mid-session stays blinded.
 """
 
+import dataclasses
 import logging
 import math
 import threading
@@ -55,6 +56,7 @@ from app.rig_process.shared import SLOT
 from app.virtual_guesser import VirtualGuesser
 from exo_core.environments import PRESETS, Environment
 from exo_core.errors import ParameterError
+from exo_core.plant import ExoParameters
 from exo_core.rig import FAULT_KINDS, RigConfig, Snapshot
 from exo_core.safety import SafetyEvent, SafetyLimits
 
@@ -105,12 +107,14 @@ class Runtime:
         housekeeping_period_s: float = 0.02,
         realtime: RealtimeOptions = RealtimeOptions(),
         host_timeout_s: float = 0.1,
+        drive_timeout_s: float = 0.020,
     ):
         self.store = store
         self.redactor = redactor
         self.recorder = Recorder(store, pull=self._read_ring, head=lambda: self._host.head)
         limits = SafetyLimits(tick_overrun_max_s=tick_overrun_s)
-        self._config = RigConfig(seed=seed, limits=limits)
+        exo = dataclasses.replace(ExoParameters(), command_timeout_s=drive_timeout_s)
+        self._config = RigConfig(seed=seed, limits=limits, exo=exo)
         self._realtime = realtime
         self._host_timeout_s = host_timeout_s
         self._host: RigHost | None = None

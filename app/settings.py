@@ -43,6 +43,12 @@ class Settings(BaseSettings):
         le=200.0,
         description="a control tick this late is a safety FAULT (the watchdog)",
     )
+    drive_timeout_ms: float = Field(
+        20.0,
+        ge=5.0,
+        le=1000.0,
+        description="the simulated drives cut their torque after this long without a command",
+    )
     rt_priority: int = Field(
         80, ge=1, le=99, description="SCHED_FIFO priority of the rig process, where permitted"
     )

@@ -28,7 +28,7 @@ def server(tmp_path_factory) -> Iterator[Server]:
 @pytest.fixture(autouse=True)
 def no_watchdog_fault(request) -> Iterator[None]:
     """No test here injects a late tick: with the console, the viewer and the subject
-    display open, the rig's watchdog must never fault."""
+    display open, the rig must never fault (watchdog or drives)."""
     if "server" not in request.fixturenames:
         yield
         return

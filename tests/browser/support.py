@@ -15,7 +15,7 @@ from playwright.sync_api import BrowserContext, Page, Playwright, expect
 
 from tests.support import free_port, server_up, stop_process, wait_for
 
-VM_WATCHDOG_MS = 50.0
+VM_STALL_MS = 100.0
 TOKEN = "browser-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,12 +54,17 @@ class Server:
             "--token", TOKEN,
         ]  # fmt: skip
         data_dir.parent.mkdir(parents=True, exist_ok=True)
-        # Software WebGL makes this 2-core virtual machine's host take its CPUs away for
-        # 5-20 ms at a time (measured: steal time in /proc/stat, and an independent
-        # SCHED_FIFO probe waking as late); no scheduling inside the guest prevents it.
-        # The watchdog here sits above those stalls, and the tests still fail on any
-        # fault (see conftest.no_watchdog_fault); the product's default stays 5 ms.
-        env = {**os.environ, "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(VM_WATCHDOG_MS)}
+        # Software WebGL makes this 2-core virtual machine stall for 5-25 ms at a time
+        # (measured: steal time in /proc/stat, and an independent SCHED_FIFO probe
+        # waking as late); no scheduling inside the guest prevents it, and the rig
+        # would rightly stop for it (its watchdog, its drives' command timeout). Here
+        # both sit above those stalls, and the tests still fail on any fault (see
+        # conftest.no_watchdog_fault); the product's defaults stay 5 ms and 20 ms.
+        env = {
+            **os.environ,
+            "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(VM_STALL_MS),
+            "EXOWORLDS_DRIVE_TIMEOUT_MS": str(VM_STALL_MS),
+        }
         with self.log.open("wb") as out:
             self.process = subprocess.Popen(
                 command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env
@@ -82,7 +87,8 @@ class Server:
         """The loop's overruns so far and the watchdog faults in the safety log."""
         overruns = self.get("/api/health")["loop"]["overruns"]
         events = self.get("/api/safety-events?limit=1000")
-        causes = [e["cause"] for e in events if e["cause"].startswith("tick overrun")]
+        stalled = ("tick overrun", "hip drive does not follow", "knee drive does not follow")
+        causes = [e["cause"] for e in events if e["cause"].startswith(stalled)]
         return overruns, causes
 
     def make_idle(self) -> None:
