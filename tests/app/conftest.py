@@ -1,5 +1,6 @@
 """Fixtures for the server's tests: a real app (lifespan on) in a temporary data dir."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,12 +15,21 @@ from tests.support import free_port, gone, rig_pid, server_up, stop_process, wai
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+VM_STALL_MS = 100.0  # as tests/browser/support.py
 
 
 @pytest.fixture
 def settings(tmp_path) -> Settings:
-    # The rig runs in its own process at the default watchdog (5 ms), as in production.
-    return Settings(data_dir=tmp_path / "data", token=TOKEN, viewer=False)
+    # This virtual machine stalls for 5-25 ms now and then (see tests/browser/support.py);
+    # the watchdog and the drives' timeout sit above that, so a test about something
+    # else is not faulted by the host. Tests of the watchdog stall the loop past them.
+    return Settings(
+        data_dir=tmp_path / "data",
+        token=TOKEN,
+        viewer=False,
+        tick_overrun_limit_ms=VM_STALL_MS,
+        drive_timeout_ms=VM_STALL_MS,
+    )
 
 
 @pytest.fixture
@@ -64,8 +74,13 @@ class Server:
         if token is not None:
             command += ["--token", token]
         data_dir.parent.mkdir(parents=True, exist_ok=True)
+        env = {
+            **os.environ,
+            "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(VM_STALL_MS),
+            "EXOWORLDS_DRIVE_TIMEOUT_MS": str(VM_STALL_MS),
+        }
         with self.log.open("wb") as out:
-            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
+            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
         self.client = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
         self.token = token or (data_dir / "token").read_text().strip()

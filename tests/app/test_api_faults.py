@@ -33,10 +33,10 @@ def _inject(client, body):
     [
         ({"type": "loadcell_nan", "joint": "knee"}, 2, True),
         ({"type": "encoder_frozen", "joint": "hip"}, 2, True),
-        # The robot coasts through a 60 ms stall (sim time goes on); the first tick after
-        # it is 60 ms late. Past their 20 ms command timeout the drives disabled their
-        # torque on their own (test_a_stalled_loop_cannot_hold_torque).
-        ({"type": "loop_stall", "joint": "hip", "value": 60.0}, 62, False),
+        # The robot coasts through a 250 ms stall (sim time goes on); the first tick after
+        # it is 250 ms late, past the test watchdog. Past their command timeout the drives
+        # disabled their torque on their own (test_a_stalled_loop_cannot_hold_torque).
+        ({"type": "loop_stall", "joint": "hip", "value": 250.0}, 252, False),
         # A stuck drive shows a tick after its command, and the answer is to power the
         # drives off: their torque drops at once instead of following the ramp.
         ({"type": "actuator_stuck", "joint": "knee"}, 3, False),
@@ -85,7 +85,7 @@ def test_fault_latches_within_two_ticks_and_ramps_down(client, fault, ticks, ram
     start_walking(client)
 
 
-def test_a_stalled_loop_cannot_hold_torque(client):
+def test_a_stalled_loop_cannot_hold_torque(client, settings):
     """The drives' command timeout: no fresh command for 20 ms and the torque is off,
     well before the 500 ms stall ends and the watchdog can act."""
     start_walking(client)
@@ -101,7 +101,7 @@ def test_a_stalled_loop_cannot_hold_torque(client):
     rows = _recorded(client, recording.json()["id"])
     held = [r for r in rows if t_injected < float(r["t_s"]) <= t_injected + 0.5]
     assert len(held) >= 490  # the coasted ticks are published too
-    timeout_s = RigConfig().exo.command_timeout_s
+    timeout_s = settings.drive_timeout_ms / 1e3
     for row in held:
         torque = max(abs(float(row["tau_motor_hip_nm"])), abs(float(row["tau_motor_knee_nm"])))
         if float(row["t_s"]) > t_injected + timeout_s + 2 * TICK_S:
