@@ -169,6 +169,7 @@ class RigLoop:
         self._cause: str | None = None
         self._status_gen = shared.write_cause(None)
         self._estop_seen = shared["estop_requests"]
+        self._estop_unacked = False
         self._stall_s = 0.0
         self._worst_heartbeat_age = 0
         self._beats, self._beat_at = shared["heartbeats"], time.monotonic_ns()
@@ -229,8 +230,9 @@ class RigLoop:
                 self._check_host(now)
             rig.tick(tick_late_s=late / 1e9)
             self._publish(n, now)
-            if self._estop_seen != shared["estop_applied"]:
-                shared["estop_applied"] = self._estop_seen  # once a slot shows it
+            if self._estop_unacked:  # once a published slot shows it
+                shared["estop_applied"] = self._estop_seen
+                self._estop_unacked = False
             n += 1
             ticks += 1
             finished = clock()
@@ -240,7 +242,6 @@ class RigLoop:
             if late > worst_late:
                 worst_late = late
                 shared["worst_late_ns"] = late
-                shared["worst_lag_ns"] = late
             lateness[lateness_bin(late)] += 1
             if finished - window_start >= RATE_WINDOW_NS:
                 shared["rate_mhz"] = (ticks - window_ticks) * 10**12 // (finished - window_start)
@@ -329,6 +330,7 @@ class RigLoop:
         number = shared["estop_requests"]
         self._rig.estop(shared.estop_cause())
         self._estop_seen = number
+        self._estop_unacked = True
         shared["estop_applied_ns"] = time.monotonic_ns()
         shared["estop_applied_tick"] = tick
 

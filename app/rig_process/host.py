@@ -354,7 +354,7 @@ class RigHost:
             rate_hz=rate if running else 0.0,
             ticks=ticks,
             sim_lag_ms=lag / 1e6,
-            worst_sim_lag_ms=shared["worst_lag_ns"] / 1e6,
+            worst_sim_lag_ms=shared["worst_late_ns"] / 1e6,
             worst_tick_late_ms=shared["worst_late_ns"] / 1e6,
             p99_tick_late_ms=lateness_quantile_ms(histogram, 0.99),
             p999_tick_late_ms=lateness_quantile_ms(histogram, 0.999),

@@ -67,8 +67,7 @@ HEADER_FIELDS: tuple[str, ...] = (
     "ticks",  # rig: controller ticks run
     "overruns",  # rig: ticks started more than one period late
     "dropped",  # rig: controller ticks skipped (the plant coasted through them)
-    "worst_late_ns",
-    "worst_lag_ns",
+    "worst_late_ns",  # also the worst lag at a wake-up: the loop wakes for every tick
     "cost_sum_ns",  # rig: time spent in ticks, for the mean cost
     "rate_mhz",  # rig: controller ticks per second over the last second, in mHz
     "start_ns",
