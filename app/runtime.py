@@ -74,7 +74,7 @@ def _shown(text: str, limit: int = 40) -> str:
 __all__ = ["EstopResult", "LoopStats", "RigUnavailable", "Runtime"]
 
 LOOP_STALL = "loop_stall"
-STALL_RANGE_MS = (1.0, 1000.0)
+STALL_RANGE_MS = (1.0, 2000.0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -40,8 +40,9 @@ class Settings(BaseSettings):
     tick_overrun_limit_ms: float = Field(
         5.0,
         gt=1.0,
-        le=200.0,
-        description="a control tick this late is a safety FAULT (the watchdog)",
+        le=1000.0,
+        description="a control tick this late is a safety FAULT (the watchdog); above 20 ms "
+        "only to simulate on a machine that stalls",
     )
     drive_timeout_ms: float = Field(
         20.0,

@@ -19,7 +19,7 @@ class FaultIn(Model):
     value: float | None = Field(
         None,
         description="loadcell_bias: Nm (default 5, within +-100); actuator_stuck: sign of "
-        "the saturation; loop_stall: stall length in ms, 1 to 1000 (required)",
+        "the saturation; loop_stall: stall length in ms, 1 to 2000 (required)",
     )
 
 

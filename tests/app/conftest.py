@@ -11,24 +11,31 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from tests.support import free_port, gone, rig_pid, server_up, stop_process, wait_for
+from tests.support import (
+    STALL_TOLERANCE_MS,
+    STALL_TOLERANT_ENV,
+    free_port,
+    gone,
+    rig_pid,
+    server_up,
+    stop_process,
+    wait_for,
+)
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-VM_STALL_MS = 100.0  # as tests/browser/support.py
 
 
 @pytest.fixture
 def settings(tmp_path) -> Settings:
-    # This virtual machine stalls for 5-25 ms now and then (see tests/browser/support.py);
-    # the watchdog and the drives' timeout sit above that, so a test about something
-    # else is not faulted by the host. Tests of the watchdog stall the loop past them.
+    # The rig's timeouts sit above this machine's stalls (tests/support.py).
     return Settings(
         data_dir=tmp_path / "data",
         token=TOKEN,
         viewer=False,
-        tick_overrun_limit_ms=VM_STALL_MS,
-        drive_timeout_ms=VM_STALL_MS,
+        tick_overrun_limit_ms=STALL_TOLERANCE_MS,
+        drive_timeout_ms=STALL_TOLERANCE_MS,
+        host_timeout_ms=STALL_TOLERANCE_MS,
     )
 
 
@@ -74,11 +81,7 @@ class Server:
         if token is not None:
             command += ["--token", token]
         data_dir.parent.mkdir(parents=True, exist_ok=True)
-        env = {
-            **os.environ,
-            "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(VM_STALL_MS),
-            "EXOWORLDS_DRIVE_TIMEOUT_MS": str(VM_STALL_MS),
-        }
+        env = {**os.environ, **STALL_TOLERANT_ENV}
         with self.log.open("wb") as out:
             self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")

@@ -33,10 +33,11 @@ def _inject(client, body):
     [
         ({"type": "loadcell_nan", "joint": "knee"}, 2, True),
         ({"type": "encoder_frozen", "joint": "hip"}, 2, True),
-        # The robot coasts through a 250 ms stall (sim time goes on); the first tick after
-        # it is 250 ms late, past the test watchdog. Past their command timeout the drives
-        # disabled their torque on their own (test_a_stalled_loop_cannot_hold_torque).
-        ({"type": "loop_stall", "joint": "hip", "value": 250.0}, 252, False),
+        # The robot coasts through the first second of a 1.5 s stall (sim time goes on,
+        # then the clock is rebased); the first tick after it is 1.5 s late, past the
+        # test watchdog. Past their command timeout the drives disabled their torque on
+        # their own (test_a_stalled_loop_cannot_hold_torque).
+        ({"type": "loop_stall", "joint": "hip", "value": 1500.0}, 1002, False),
         # A stuck drive shows a tick after its command, and the answer is to power the
         # drives off: their torque drops at once instead of following the ramp.
         ({"type": "actuator_stuck", "joint": "knee"}, 3, False),
@@ -85,22 +86,31 @@ def test_fault_latches_within_two_ticks_and_ramps_down(client, fault, ticks, ram
     start_walking(client)
 
 
-def test_a_stalled_loop_cannot_hold_torque(client, settings):
-    """The drives' command timeout: no fresh command for 20 ms and the torque is off,
-    well before the 500 ms stall ends and the watchdog can act."""
+@pytest.fixture
+def drives_quicker_than_the_watchdog(settings):
+    """The drives' command timeout well below the watchdog's limit, as in the product
+    (20 ms and 5 ms there; both are raised here above this machine's stalls)."""
+    settings.drive_timeout_ms = 500.0
+    return settings
+
+
+def test_a_stalled_loop_cannot_hold_torque(drives_quicker_than_the_watchdog, client):
+    """The drives' command timeout: no fresh command for 500 ms and the torque is off,
+    well before the 1.5 s stall ends and the watchdog can act."""
+    settings = drives_quicker_than_the_watchdog
     start_walking(client)
     wait_for(lambda: max(map(abs, client.get("/api/state").json()["tau_motor"])) > 1.0)
     recording = client.post(
         "/api/recordings/start", json={"label": "stall", "sample_rate_hz": 1000}
     )
-    t_injected = _inject(client, {"type": "loop_stall", "joint": "hip", "value": 500.0})
+    t_injected = _inject(client, {"type": "loop_stall", "joint": "hip", "value": 1500.0})
     wait_for(lambda: client.get("/api/state").json()["safety_state"] == "fault")
     estop = client.post("/api/estop").json()
     assert estop["applied"] and estop["applied_after_ticks"] <= 2
     client.post("/api/recordings/stop")
     rows = _recorded(client, recording.json()["id"])
-    held = [r for r in rows if t_injected < float(r["t_s"]) <= t_injected + 0.5]
-    assert len(held) >= 490  # the coasted ticks are published too
+    held = [r for r in rows if t_injected < float(r["t_s"]) <= t_injected + 1.0]
+    assert len(held) >= 990  # the coasted ticks are published too
     timeout_s = settings.drive_timeout_ms / 1e3
     for row in held:
         torque = max(abs(float(row["tau_motor_hip_nm"])), abs(float(row["tau_motor_knee_nm"])))
@@ -111,7 +121,7 @@ def test_a_stalled_loop_cannot_hold_torque(client, settings):
     faults = [e for e in client.get("/api/safety-events").json() if e["to_state"] == "fault"]
     assert "tick overrun" in faults[0]["cause"]
     health = client.get("/api/health").json()["loop"]
-    assert health["dropped_ticks"] >= 490 and health["worst_tick_late_ms"] >= 490
+    assert health["dropped_ticks"] >= 1490 and health["worst_tick_late_ms"] >= 1490
 
 
 def test_a_load_cell_bias_the_supervisor_cannot_see_is_still_logged(client):

@@ -9,8 +9,8 @@ import time
 
 from app.runtime import Runtime
 from tests.app.conftest import start_walking
+from tests.support import STALL_TOLERANCE_MS, wait_for
 from tests.support import gone as _gone
-from tests.support import wait_for
 
 
 def test_health_reports_the_rig_process_and_its_scheduling(client):
@@ -22,7 +22,7 @@ def test_health_reports_the_rig_process_and_its_scheduling(client):
     if os.geteuid() == 0:  # root may use real-time scheduling and lock memory
         assert rig["scheduler"] == "SCHED_FIFO" and rig["priority"] == 80
         assert rig["memory_locked"] is True
-    assert rig["host_timeout_ms"] == 100.0
+    assert rig["host_timeout_ms"] == STALL_TOLERANCE_MS  # as the fixture set it
     for key in ("p99_tick_late_ms", "p999_tick_late_ms"):
         assert health["loop"][key] >= 0.0
 
@@ -122,8 +122,8 @@ def test_sigterm_stops_the_server_and_its_rig(serve):
 
 
 def test_the_rig_stops_itself_when_the_heartbeat_stops(serve):
-    """A server that hangs (SIGSTOP) is as lost as a dead one: after 100 ms without a
-    heartbeat the rig ramps down and exits; the server, resumed, says so."""
+    """A server that hangs (SIGSTOP) is as lost as a dead one: after its host timeout
+    without a heartbeat the rig ramps down and exits; the server, resumed, says so."""
     server = serve()
     assert server.client.post("/api/session/start").status_code == 200
     pid = server.client.get("/api/health").json()["rig"]["pid"]

@@ -13,9 +13,8 @@ import httpx
 import pytest
 from playwright.sync_api import BrowserContext, Page, Playwright, expect
 
-from tests.support import free_port, server_up, stop_process, wait_for
+from tests.support import STALL_TOLERANT_ENV, free_port, server_up, stop_process, wait_for
 
-VM_STALL_MS = 100.0
 TOKEN = "browser-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,17 +53,7 @@ class Server:
             "--token", TOKEN,
         ]  # fmt: skip
         data_dir.parent.mkdir(parents=True, exist_ok=True)
-        # Software WebGL makes this 2-core virtual machine stall for 5-25 ms at a time
-        # (measured: steal time in /proc/stat, and an independent SCHED_FIFO probe
-        # waking as late); no scheduling inside the guest prevents it, and the rig
-        # would rightly stop for it (its watchdog, its drives' command timeout). Here
-        # both sit above those stalls, and the tests still fail on any fault (see
-        # conftest.no_watchdog_fault); the product's defaults stay 5 ms and 20 ms.
-        env = {
-            **os.environ,
-            "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(VM_STALL_MS),
-            "EXOWORLDS_DRIVE_TIMEOUT_MS": str(VM_STALL_MS),
-        }
+        env = {**os.environ, **STALL_TOLERANT_ENV}  # see tests/support.py
         with self.log.open("wb") as out:
             self.process = subprocess.Popen(
                 command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env
@@ -116,10 +105,18 @@ class Server:
 
 
 def launch(driver: Playwright, profile: Path) -> BrowserContext:
-    """Debian's Chromium, headless, with a fresh profile."""
+    """Debian's Chromium, headless, with a fresh profile, at the lowest CPU priority.
+
+    A clinic's console runs on another computer; here the browser and its software
+    WebGL share two cores with the rig, and where the rig may not take real-time
+    priority (no CAP_SYS_NICE) niceness 19 is what keeps the browser from starving it.
+    """
+    launcher = profile.parent / f"{profile.name}-chromium"
+    launcher.write_text(f'#!/bin/sh\nexec nice -n 19 {CHROMIUM} "$@"\n')
+    launcher.chmod(0o700)
     return driver.chromium.launch_persistent_context(
         str(profile),
-        executable_path=CHROMIUM,
+        executable_path=str(launcher),
         args=CHROMIUM_ARGS,
         headless=True,
         viewport=VIEWPORT,
