@@ -759,6 +759,7 @@ class Kernel:
         robot._enc_seq, robot._lc_seq = int(v[S.ENC_SEQ]), int(v[S.LC_SEQ])
         robot._enc, robot._vel = [v[S.ENC1], v[S.ENC2]], [v[S.VEL1], v[S.VEL2]]
         robot._command = (v[S.CMD1], v[S.CMD2])
+        robot._command_age_s = 0.0  # every compiled tick wrote a fresh command
         robot.noise_at = int(v[S.NOISE_AT])
         robot._truth = truth_of(v)
         robot._frame = frame_of(v)

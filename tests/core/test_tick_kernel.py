@@ -136,6 +136,24 @@ def test_steady_walking_runs_compiled():
     assert compiled > 4900
 
 
+def test_short_stalls_between_compiled_ticks_never_add_up_to_a_drive_timeout():
+    """Each compiled tick sends the drives a fresh command, so the command's age starts
+    again from zero after it; stalls shorter than the timeout never cut the torque however
+    many there are (they once added up, and the 20th dropped tick of a session did)."""
+    rig = Rig(RigConfig())
+    rig.set_world(PRESETS["water"])
+    rig.start_walking()
+    timeout_ticks = round(rig.config.exo.command_timeout_s / rig.dt_s)
+    for _ in range(3 * timeout_ticks):
+        for _ in range(200):
+            rig.tick()
+        assert rig.ran_compiled
+        rig.coast(timeout_ticks // 2)
+        assert not rig.drives_timed_out
+    rig.coast(timeout_ticks + 1)  # one stall longer than the timeout does cut them
+    assert rig.drives_timed_out
+
+
 def test_reading_the_objects_brings_them_up_to_date():
     rig = Rig(RigConfig())
     rig.start_walking()
