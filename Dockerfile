@@ -1,7 +1,7 @@
 # The console's server: `exoworlds serve --host 0.0.0.0`, data on a volume, non-root.
 # The rig process asks for SCHED_FIFO (priority 80) and locked memory; a container gets
 # them only when run with
-#   docker run --cap-add SYS_NICE --ulimit rtprio=99 --ulimit memlock=-1 -p 8000:8000 -p 8080:8080 ...
+#   docker run --cap-add SYS_NICE --ulimit rtprio=99 --ulimit memlock=-1 -p 8000:8000 ...
 # Without them it runs at normal priority, says so in its log and in GET /api/health
 # (rig.scheduler "SCHED_OTHER"), and its deadlines may slip on a busy host.
 # The numba kernels' cache goes to /tmp: the installed package is not writable by the
@@ -30,8 +30,8 @@ RUN pip install . \
 
 USER exoworlds
 VOLUME /data
-# 8000: API and console; 8080: the 3D viewer.
-EXPOSE 8000 8080
+# The API, the console and the 3D viewer (at /viewer/): one port.
+EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=3s \
     CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/health', timeout=2)"
 

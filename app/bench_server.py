@@ -1,6 +1,6 @@
 """``exoworlds bench server``: the server under a therapist's load, measured from outside.
 
-Starts ``exoworlds serve`` as a subprocess (fresh data dir, free ports, the 3D viewer
+Starts ``exoworlds serve`` as a subprocess (fresh data dir, a free port, the 3D viewer
 on), starts walking in honey, opens ``--browsers`` headless Chromium tabs on the console
 with its 3D view showing (as a therapist leaves it), connects a telemetry WebSocket at
 50 Hz, sends 100 ``GET /api/state`` a second on absolute deadlines for ``--duration``
@@ -78,14 +78,11 @@ def _descendants(pid: int) -> list[int]:
     return found
 
 
-def start_server(
-    data_dir: Path, port: int, viewer_port: int, token: str, log: Path, rt_cpus: str | None
-):
+def start_server(data_dir: Path, port: int, token: str, log: Path, rt_cpus: str | None):
     """``exoworlds serve`` on ``port``; returns once ``/api/health`` answers."""
     command = [
         sys.executable, "-m", "app.cli", "serve",
         "--port", str(port),
-        "--viewer-port", str(viewer_port),
         "--data-dir", str(data_dir),
         "--token", token,
     ]  # fmt: skip
@@ -164,11 +161,11 @@ def bench_server(
     duration_s: float, browsers: int, rt_cpus: str | None = None, browser_cpus: str | None = None
 ) -> dict:
     token = secrets.token_urlsafe(24)
-    port, viewer_port = free_port(), free_port()
+    port = free_port()
     with tempfile.TemporaryDirectory(prefix="exoworlds-bench-") as tmp:
         tmp = Path(tmp)
         log = tmp / "server.log"
-        server = start_server(tmp / "data", port, viewer_port, token, log, rt_cpus)
+        server = start_server(tmp / "data", port, token, log, rt_cpus)
         try:
             cpus = _cpu_set(browser_cpus)
             result = _measure(server, port, token, duration_s, browsers, cpus, tmp)

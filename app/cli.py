@@ -77,7 +77,6 @@ def _parser() -> argparse.ArgumentParser:
     serve = sub.add_parser("serve", help="run the console's server with the rig at 1 kHz")
     serve.add_argument("--host", help="bind address (default 127.0.0.1)")
     serve.add_argument("--port", type=int, help="HTTP port (default 8000)")
-    serve.add_argument("--viewer-port", type=int, help="3D viewer port (default 8080)")
     serve.add_argument("--data-dir", help="database, token and recordings (default ./data)")
     serve.add_argument("--token", help="API token (default: EXOWORLDS_TOKEN, else generated)")
     serve.add_argument("--no-viewer", action="store_true", help="do not start the 3D viewer")

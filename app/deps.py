@@ -6,6 +6,7 @@ app is independent of every other's.
 """
 
 from typing import Annotated
+from urllib.parse import urlsplit
 
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -38,6 +39,19 @@ def require_token(
 def websocket_token_ok(websocket: WebSocket) -> bool:
     """Browsers cannot set headers on a WebSocket, so it brings the token as ``?token=``."""
     return token_matches(websocket.app.state.token, websocket.query_params.get("token"))
+
+
+def same_origin(websocket: WebSocket) -> bool:
+    """Whether a WebSocket comes from a page of this server (or from no page at all).
+
+    Browsers let any page open a WebSocket to any address and name that page in
+    ``Origin``; a script sends none. A page of another site (or a sandboxed ``null``
+    origin) is refused even if it got hold of the token.
+    """
+    origin = websocket.headers.get("origin")
+    if origin is None:
+        return True
+    return urlsplit(origin).netloc == websocket.headers.get("host", "")
 
 
 def _runtime(request: Request) -> Runtime:

@@ -15,6 +15,7 @@ from fastapi import Depends, FastAPI
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
+from app import viewer_gate
 from app.api import (
     analysis,
     blind,
@@ -80,7 +81,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         runtime.start()  # the rig process first: the viewer draws from its ticks
         viewer = None
         if settings.viewer:
-            viewer = Viewer(runtime, host=settings.host, port=settings.viewer_port)
+            viewer = Viewer(runtime)
             try:
                 viewer.start()
             except Exception:
@@ -118,6 +119,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(ApiGuard)
     app.include_router(health.router)
     app.include_router(telemetry.router)  # checks its query token itself
+    app.include_router(viewer_gate.router)  # as do the viewer's page and socket
     guarded = [Depends(require_token)]
     for module in (environments, session, safety, subjects, blind, recordings, analysis):
         app.include_router(module.router, dependencies=guarded)

@@ -30,7 +30,6 @@ def settings_from_args(args) -> Settings:
     given = {
         "host": args.host,
         "port": args.port,
-        "viewer_port": args.viewer_port,
         "data_dir": args.data_dir,
         "token": args.token,
         "rt_priority": args.rt_priority,

@@ -21,8 +21,7 @@ class Settings(BaseSettings):
 
     host: str = Field("127.0.0.1", description="address uvicorn binds; 0.0.0.0 only in a container")
     port: int = Field(8000, ge=0, le=65535, description="HTTP port of the API and console")
-    viewer: bool = Field(True, description="start the 3D viewer (its own server and port)")
-    viewer_port: int = Field(8080, ge=0, le=65535, description="port of the 3D viewer")
+    viewer: bool = Field(True, description="start the 3D viewer (served at /viewer/)")
     data_dir: Path = Field(Path("data"), description="database, token and recordings live here")
     database_url: str | None = Field(
         None, description="any SQLAlchemy URL; default: SQLite file in data_dir"

@@ -1,19 +1,24 @@
 """The live 3D viewer: the leg, the exoskeleton and the world, drawn by viser.
 
-viser runs its own server (its own thread, event loop and port; architecture §5). A
-second thread of ours redraws the scene at 30 Hz from the runtime's latest snapshot,
-each frame inside ``server.atomic()`` so a client never shows a thigh of one tick with
-the shank of another.
+viser runs its own server (its own thread and event loop; architecture §5) on a port of
+127.0.0.1 that only :mod:`app.viewer_gate` may use: browsers see the viewer at
+``/viewer/`` of the API's own origin, behind its token. A second thread of ours redraws
+the scene at 30 Hz from the runtime's latest snapshot, each frame inside
+``server.atomic()`` so a client never shows a thigh of one tick with the shank of
+another.
 
 Blinding: every frame is built from :meth:`app.redaction.Redactor.snapshot`, the same
 redacted view the REST API and the telemetry WebSocket send. The viewer never asks the
 runtime which world is rendered: while a blinded trial is on the view has no world, so
 the scene is neutral, its label reads "hidden" and only the total torque bars remain.
 
-View-only: the GUI panel holds read-outs and plots, no inputs. Every action on the robot
-goes through the authenticated REST API; the viewer has no token and needs none.
+View-only: the GUI panel holds read-outs and plots, no inputs, and the gate passes no
+message but the camera's from a browser. Every action on the robot goes through the
+authenticated REST API.
 """
 
+import contextlib
+import io
 import logging
 import math
 import threading
@@ -28,6 +33,7 @@ from pydantic import BaseModel, Field
 
 from app.api.schemas import errors
 from app.runtime import Runtime
+from app.viewer_gate import VIEWER_PATH, GateError, ViserLock, free_local_port
 from app.viewer_looks import look_for
 from app.viewer_scene import Scene
 from exo_core.body import PAPER_SUBJECT_HEIGHT_M
@@ -46,7 +52,7 @@ RATE_WINDOW_S = 1.0
 
 
 class ViewerError(RuntimeError):
-    """The viewer cannot run as configured; the message says what to change."""
+    """The viewer is not running; the message says so."""
 
 
 class Viewer:
@@ -56,12 +62,6 @@ class Viewer:
     ----------
     runtime : app.runtime.Runtime
         Source of the snapshots (read, never written) and of its redactor.
-    host : str
-        Address viser binds; the server's own host, so 127.0.0.1 unless deployed.
-    port : int
-        Port viser must bind. viser silently moves to the next free port when it is
-        taken; a console pointing at the configured port would then show nothing, so
-        :meth:`start` refuses instead. 0 lets the OS choose.
     rate_hz : float
         Redraw rate.
     """
@@ -70,15 +70,12 @@ class Viewer:
         self,
         runtime: Runtime,
         *,
-        host: str = "127.0.0.1",
-        port: int = 8080,
         rate_hz: float = UPDATE_RATE_HZ,
     ):
         self._runtime = runtime
-        self._host = host
-        self._port = port
         self._period = 1.0 / rate_hz
         self._server: viser.ViserServer | None = None
+        self._lock: ViserLock | None = None
         self._scene: Scene | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -95,15 +92,15 @@ class Viewer:
     # -- lifecycle --------------------------------------------------------------------
 
     def start(self) -> None:
-        """Bind viser, check its port, build the scene and start redrawing."""
-        server = viser.ViserServer(host=self._host, port=self._port, verbose=False)
-        bound = server.get_port()
-        if self._port and bound != self._port:
+        """Bind viser where only the gate reaches it, build the scene, start redrawing."""
+        # viser prints its own address, which is the gate's alone: not for the operator.
+        with contextlib.redirect_stdout(io.StringIO()):
+            server = viser.ViserServer(host="127.0.0.1", port=free_local_port(), verbose=False)
+        try:
+            self._lock = ViserLock(server)
+        except GateError:
             server.stop()
-            raise ViewerError(
-                f"viewer port {self._port} on {self._host} is in use (viser moved to "
-                f"{bound}); free it or start with --viewer-port PORT (or --no-viewer)"
-            )
+            raise
         server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="small")
         leg = RigConfig().leg
         _, theta, _, _ = self._gait.cycle(120)
@@ -112,7 +109,14 @@ class Viewer:
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="exoworlds-viewer", daemon=True)
         self._thread.start()
-        log.info("3D viewer on http://%s:%d", self._host, bound)
+        log.info("3D viewer at /viewer/ (viser on 127.0.0.1:%d, gate only)", server.get_port())
+
+    @property
+    def internal_url(self) -> str:
+        """Where the gate connects to viser, with the key viser's port demands."""
+        if self._server is None or self._lock is None:
+            raise ViewerError("the viewer is not running")
+        return self._lock.url(self._server.get_port())
 
     def stop(self) -> None:
         """Stop redrawing and close viser's server."""
@@ -133,7 +137,7 @@ class Viewer:
             raise ViewerError("the viewer is not running")
         return {
             "enabled": True,
-            "port": server.get_port(),
+            "url": VIEWER_PATH,
             "clients": len(server.get_clients()),
             "rate_hz": self._rate_hz,
             "frames": self._frames,
@@ -209,7 +213,7 @@ class ViewerNodeOut(BaseModel):
 
 class ViewerOut(BaseModel):
     enabled: bool = Field(description="false when the server runs with --no-viewer")
-    port: int | None = Field(description="viser's port, on the console's host")
+    url: str | None = Field(description="the viewer's page on this server (add ?token=)")
     clients: int = Field(description="browsers connected to the viewer now")
     rate_hz: float = Field(description="scene redraws per second, over the last second")
     frames: int
@@ -219,10 +223,10 @@ class ViewerOut(BaseModel):
 
 @router.get("/api/viewer", response_model=ViewerOut, responses=errors())
 def viewer_state(request: Request) -> ViewerOut:
-    """Where the 3D viewer listens and what its scene holds (as redacted as its frames)."""
+    """Where the 3D viewer is served and what its scene holds (as redacted as its frames)."""
     viewer: Viewer | None = getattr(request.app.state, "viewer", None)
     if viewer is None:
         return ViewerOut(
-            enabled=False, port=None, clients=0, rate_hz=0.0, frames=0, world_label=None, nodes=[]
+            enabled=False, url=None, clients=0, rate_hz=0.0, frames=0, world_label=None, nodes=[]
         )
     return ViewerOut(**viewer.state())

@@ -10,7 +10,7 @@ import time
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 
-from app.deps import websocket_token_ok
+from app.deps import same_origin, websocket_token_ok
 from app.settings import TELEMETRY_RATE_RANGE_HZ
 
 router = APIRouter(tags=["telemetry"])
@@ -33,6 +33,12 @@ async def telemetry(websocket: WebSocket) -> None:
     if not websocket_token_ok(websocket):
         # Refused before the handshake completes: the client sees HTTP 403.
         await websocket.close(code=status.WS_1008_POLICY_VIOLATION, reason="missing or wrong token")
+        return
+    if not same_origin(websocket):
+        await websocket.close(
+            code=status.WS_1008_POLICY_VIOLATION,
+            reason="telemetry is served to pages of this server's own origin only",
+        )
         return
     await websocket.accept()
     rate = _rate(websocket)

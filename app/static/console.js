@@ -282,7 +282,11 @@ async function loadViewer() {
       $("viewer-toggle").setAttribute("aria-pressed", "false");
       return;
     }
-    viewer.url = `${location.protocol}//${location.hostname}:${info.port}/`;
+    // Served by this server behind the token; viser's page is told where its socket is.
+    const token = encodeURIComponent(currentToken());
+    const scheme = location.protocol === "https:" ? "wss" : "ws";
+    const socket = `${scheme}://${location.host}/viewer/ws?token=${token}`;
+    viewer.url = `${info.url}?token=${token}&websocket=${encodeURIComponent(socket)}`;
     showViewer(localStorage.getItem(VIEWER_PREF) !== "off");
   } catch (error) {
     $("viewer-note").textContent = `The 3D viewer is not available: ${error.detail}`;
@@ -291,7 +295,7 @@ async function loadViewer() {
 
 $("viewer-toggle").addEventListener("click", () => showViewer($("viewer-toggle").getAttribute("aria-pressed") !== "true"));
 
-// Keys pressed inside the viewer (another origin) never reach this page, so Escape would
+// Keys pressed inside the viewer (its own document) never reach this page, so Escape would
 // not stop the robot there. The viewer is driven by the pointer, which needs no focus:
 // focus that lands in it comes straight back.
 window.addEventListener("blur", () => {

@@ -59,6 +59,33 @@ def test_telemetry_refuses_a_missing_or_wrong_token(client):
         assert refused.value.code == 1008
 
 
+def test_telemetry_refuses_pages_of_another_origin_even_with_the_token(client):
+    url = f"/api/telemetry?token={TOKEN}"
+    for origin in ("http://attacker.example", "null"):
+        with (
+            pytest.raises(WebSocketDisconnect) as refused,
+            client.websocket_connect(url, headers={"origin": origin}) as ws,
+        ):
+            ws.receive_json()
+        assert refused.value.code == 1008 and "origin" in refused.value.reason
+    # The console's own origin (the test client's host), and scripts that send none.
+    for headers in ({"origin": "http://testserver"}, {}):
+        with client.websocket_connect(url, headers=headers) as ws:
+            assert "t_s" in ws.receive_json()
+
+
+def test_a_server_without_the_viewer_says_so_at_its_address(client):
+    page = client.get(f"/viewer/?token={TOKEN}")
+    assert page.status_code == 404 and "--no-viewer" in page.json()["detail"]
+    with (
+        pytest.raises(WebSocketDisconnect) as refused,
+        client.websocket_connect(f"/viewer/ws?token={TOKEN}") as ws,
+    ):
+        ws.receive_bytes()
+    assert refused.value.code == 1008 and "--no-viewer" in refused.value.reason
+    assert client.get("/api/viewer").json()["url"] is None
+
+
 def test_generated_token_is_kept_private_and_reused(tmp_path):
     first = resolve_token(None, tmp_path)
     path = tmp_path / TOKEN_FILE

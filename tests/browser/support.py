@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 import pytest
@@ -38,17 +39,15 @@ EXPECTED_API_STATUS = re.compile(r"status of (401|404|409|422|503) ")
 
 
 class Server:
-    """``exoworlds serve`` on free ports of 127.0.0.1, with the viewer, in ``data_dir``."""
+    """``exoworlds serve`` on a free port of 127.0.0.1, with the viewer, in ``data_dir``."""
 
     def __init__(self, data_dir: Path):
         self.port = free_port()
-        self.viewer_port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.log = data_dir.parent / f"server-{self.port}.log"
         command = [
             sys.executable, "-m", "app.cli", "serve",
             "--port", str(self.port),
-            "--viewer-port", str(self.viewer_port),
             "--data-dir", str(data_dir),
             "--token", TOKEN,
         ]  # fmt: skip
@@ -63,6 +62,10 @@ class Server:
 
     def _up(self) -> bool:
         return server_up(self.process, self.base, self.log)
+
+    def output(self) -> str:
+        """What the server has logged so far."""
+        return self.log.read_text()
 
     def get(self, path: str) -> Any:
         response = self.api.get(path)
@@ -189,6 +192,27 @@ def viewer_nodes(server: Server) -> dict[str, dict]:
     return {node["name"]: node for node in server.get("/api/viewer")["nodes"]}
 
 
+def listening_ports(pid: int) -> set[int]:
+    """The TCP ports process ``pid`` listens on (its sockets' inodes in /proc/net/tcp)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        target = os.readlink(fd) if fd.is_symlink() else ""
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    ports = set()
+    for line in Path(f"/proc/{pid}/net/tcp").read_text().splitlines()[1:]:
+        fields = line.split()
+        if fields[3] == "0A" and fields[9] in inodes:  # 0A: LISTEN
+            ports.add(int(fields[1].split(":")[1], 16))
+    return ports
+
+
+def viewer_url(server: Server, token: str = TOKEN) -> str:
+    """The viewer's page as the console opens it: the token, and where its socket is."""
+    socket = f"ws://127.0.0.1:{server.port}/viewer/ws?token={token}"
+    return f"{server.base}/viewer/?token={token}&websocket={quote(socket, safe='')}"
+
+
 def open_viewer(page: Page, server: Server) -> Page:
     """The viewer in a tab of its own, connected, with viser's software-WebGL notice closed.
 
@@ -198,7 +222,7 @@ def open_viewer(page: Page, server: Server) -> Page:
     """
     # Smaller than the console: software WebGL's cost grows with the pixels drawn.
     page.set_viewport_size(VIEWER_VIEWPORT)
-    page.goto(f"http://127.0.0.1:{server.viewer_port}/")
+    page.goto(viewer_url(server))
     dismiss_software_webgl_notice(page)
     return page
 
@@ -223,7 +247,7 @@ class ViserProbe:
     browsers, still counts what was sent. Wire format: two 8-byte lengths, then
     zstd-compressed msgpack."""
 
-    def __init__(self, port: int):
+    def __init__(self, url: str, origin: str | None = None):
         import msgspec
         import viser
         import zstandard
@@ -232,9 +256,13 @@ class ViserProbe:
         self._decode = msgspec.msgpack.decode
         self._zstd = zstandard.ZstdDecompressor()
         self._socket = connect(
-            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+            url,
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+            origin=origin,
         )
         self.updates: dict[str, list[float]] = {}
+        self.kinds: dict[str, int] = {}  # every message type received, counted
 
     def receive_for(self, seconds: float) -> None:
         """Read frames until one was sent ``seconds`` after the first one read."""
@@ -249,6 +277,7 @@ class ViserProbe:
             if sent - first > seconds:
                 return
             for message in body["messages"]:
+                self.kinds[message["type"]] = self.kinds.get(message["type"], 0) + 1
                 if message["type"] in ("SetOrientationMessage", "SetPositionMessage"):
                     self.updates.setdefault(message["name"], []).append(sent)
         pytest.fail(f"the viewer sent less than {seconds:g} s of frames in {3 * seconds + 10:g} s")
@@ -259,6 +288,15 @@ class ViserProbe:
         if len(stamps) < 2:
             return 0.0
         return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+
+    def messages_of(self, kind: str) -> int:
+        return self.kinds.get(kind, 0)
+
+    def send(self, message: dict) -> None:
+        """Send a message as viser's client would (a msgpack map with its ``type``)."""
+        import msgspec
+
+        self._socket.send(msgspec.msgpack.encode(message))
 
     def close(self) -> None:
         self._socket.close()

@@ -4,20 +4,20 @@
 import json
 import math
 import re
-import socket
-import subprocess
-import sys
 import time
 
+import httpx
+import pytest
 from playwright.sync_api import expect
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from app.viewer_scene import NODE_NAMES
 from tests.browser.support import (
-    ROOT,
     SCREENSHOTS,
     TOKEN,
     ViserProbe,
     launch,
+    listening_ports,
     open_viewer,
     screenshot,
     viewer_nodes,
@@ -75,7 +75,7 @@ def test_two_browsers_are_served_by_the_viewer_while_the_loop_runs(
         browsers = wait_for(
             lambda: (n := server.get("/api/viewer")["clients"]) >= 2 and n, what="two viewers"
         )
-        probe = ViserProbe(server.viewer_port)
+        probe = ViserProbe(f"ws://127.0.0.1:{server.port}/viewer/ws?token={TOKEN}")
         probe.receive_for(1.0)  # the scene's backlog, then steady state
         probe.updates.clear()
         before, started = server.get("/api/health")["loop"], time.monotonic()
@@ -105,16 +105,49 @@ def test_two_browsers_are_served_by_the_viewer_while_the_loop_runs(
     assert figures["viewer_redraw_hz"] > 0 and figures["loop_rate_hz"] > 0, figures
 
 
-def test_a_taken_viewer_port_stops_the_server_with_the_reason(tmp_path):
-    """viser would quietly move to the next port, where the console would not look."""
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        port = taken.getsockname()[1]
-        command = [
-            sys.executable, "-m", "app.cli", "serve", "--port", "0",
-            "--viewer-port", str(port), "--data-dir", str(tmp_path / "data"), "--token", TOKEN,
-        ]  # fmt: skip
-        result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert result.returncode != 0
-    assert f"viewer port {port} on 127.0.0.1 is in use" in result.stdout + result.stderr
+def test_the_viewer_is_served_only_with_the_token_and_only_to_its_own_origin(server):
+    page = httpx.get(f"{server.base}/viewer/")
+    assert page.status_code == 401 and "token" in page.json()["detail"]
+    page = httpx.get(f"{server.base}/viewer/", params={"token": TOKEN})
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+
+    socket = f"ws://127.0.0.1:{server.port}/viewer/ws"
+    for url, origin in [
+        (socket, None),  # no token
+        (f"{socket}?token=wrong-token-0123456789", None),
+        (f"{socket}?token={TOKEN}", "http://attacker.example"),  # a page of another site
+        (f"{socket}?token={TOKEN}", "null"),  # a sandboxed frame
+    ]:
+        with pytest.raises(InvalidStatus) as refused:
+            ViserProbe(url, origin=origin)
+        assert refused.value.response.status_code == 403, (url, origin)
+
+    # The console's own origin, with the token: the scene arrives.
+    probe = ViserProbe(f"{socket}?token={TOKEN}", origin=server.base)
+    probe.receive_for(0.5)
+    probe.close()
+
+
+def test_viser_s_own_port_refuses_everyone_but_the_gate(server):
+    ports = listening_ports(server.process.pid) - {server.port}
+    assert len(ports) == 1, ports  # the API's port and viser's, nothing else
+    probe = ViserProbe(f"ws://127.0.0.1:{ports.pop()}/")
+    with pytest.raises(ConnectionClosed) as closed:
+        probe.receive_for(2.0)
+    assert closed.value.rcvd.code == 1008 and "/viewer/ws" in closed.value.rcvd.reason
+    assert "refused a connection to viser's port" in server.output()
+
+
+def test_a_share_request_opens_no_tunnel(server):
+    """viser would answer a ShareUrlRequest by opening a public tunnel to the scene; the
+    gate drops it (and viser's handler for it is gone), so no answer ever comes."""
+    probe = ViserProbe(f"ws://127.0.0.1:{server.port}/viewer/ws?token={TOKEN}")
+    probe.receive_for(0.5)
+    for kind in ("ShareUrlRequest", "ShareUrlDisconnect", "GuiUpdateMessage"):
+        probe.send({"type": kind})
+    probe.receive_for(1.5)
+    probe.close()
+    log = wait_for(lambda: (text := server.output()).count("from a browser") >= 3 and text)
+    for kind in ("ShareUrlRequest", "ShareUrlDisconnect", "GuiUpdateMessage"):
+        assert f"viewer: dropped a {kind} from a browser" in log
+    assert not probe.messages_of("ShareUrlUpdated")
