@@ -29,7 +29,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--worlds", default=WORLDS, help="comma-separated world slugs")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--duration", type=float, default=20.0, help="seconds per trial")
-    parser.add_argument("--seed", type=int, help="schedule seed (default: the server draws)")
+    parser.add_argument(
+        "--seed", type=int, help="schedule seed: a reproducible session, not blind (default: drawn)"
+    )
     parser.add_argument(
         "--auto-guess", type=int, metavar="SEED", help="guess at random instead of asking"
     )
@@ -114,8 +116,8 @@ def main(argv: list[str] | None = None) -> int:
             "trial_duration_s": args.duration,
             "guesser": "virtual" if args.virtual else "human",
         }
-        if args.seed is not None:
-            body["seed"] = args.seed
+        if args.seed is not None:  # a chosen seed: reproducible, so not blind
+            body.update(seed=args.seed, reproducible=True)
         session = _check(api.post("/api/blind-sessions", json=body))
         _check(api.post("/api/session/start"))
         print(f"blind session {session['id']}: {len(session['trials'])} trials")

@@ -14,10 +14,11 @@ from pydantic import BaseModel, Field
 from app.api.schemas import ID_MAX, BodyId, Model, RecordId, Text, errors
 from app.deps import RedactorDep, RuntimeDep, StoreDep
 from app.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
-from app.persistence.records import SESSION_FINISHED
+from app.persistence.records import SEED_BITS, SESSION_FINISHED
 from app.redaction import Redactor
 from exo_core.blind import DEFAULT_WORLDS, MAX_WORLDS, score
 from exo_core.environments import PRESET_ORDER
+from exo_core.errors import ParameterError
 
 router = APIRouter(tags=["blind"])
 
@@ -33,7 +34,16 @@ class BlindSessionIn(Model):
     )
     repeats: int = Field(1, description="blocks of permuted worlds, 1 to 50")
     seed: int | None = Field(
-        None, ge=0, le=ID_MAX, description="schedule seed; default: drawn at random"
+        None,
+        ge=0,
+        le=ID_MAX,
+        description="schedule seed, only with reproducible: true; default: 128 bits drawn "
+        "from the operating system's secure random source",
+    )
+    reproducible: bool = Field(
+        False,
+        description="the caller chooses the seed, so the order can be known in advance: "
+        "the session is marked not blind, in its record and in the results",
     )
     reveal: Literal["at_end", "after_each"] = "at_end"
     trial_duration_s: float = Field(30.0, description="presentation per trial, 1 to 600 s")
@@ -57,7 +67,11 @@ class BlindSessionOut(BaseModel):
     subject_id: int
     worlds: list[str] = Field(description="the choices offered, in the order given")
     repeats: int
-    seed: int | None = Field(description="null until the session ends (it gives the order)")
+    seed: str | None = Field(
+        description="null until the session ends (it gives the order); decimal digits, "
+        "since a drawn seed has 128 bits"
+    )
+    reproducible: bool = Field(description="the seed was chosen by the caller: not blind")
     reveal: str
     trial_duration_s: float
     guesser: str
@@ -78,6 +92,9 @@ class ConfusionOut(BaseModel):
 
 class ResultsOut(BaseModel):
     session_ids: list[int]
+    reproducible_sessions: list[int] = Field(
+        description="sessions whose seed the caller chose: not blind (empty for a blind study)"
+    )
     labels: list[str]
     n_trials: int = Field(description="answered trials, which the statistics are over")
     n_unanswered: int
@@ -96,7 +113,8 @@ def session_out(session: BlindSessionRecord, redactor: Redactor) -> BlindSession
         subject_id=session.subject_id,
         worlds=list(session.worlds),
         repeats=session.repeats,
-        seed=session.seed if finished else None,
+        seed=str(session.seed) if finished else None,
+        reproducible=session.reproducible,
         reveal=session.reveal,
         trial_duration_s=session.trial_duration_s,
         guesser=session.guesser,
@@ -121,7 +139,10 @@ def _results(store: Store, sessions: list[BlindSessionRecord]) -> ResultsOut:
     if len(labels) < 2:
         labels = list(DEFAULT_WORLDS)
     trials = store.session_trials_for_scoring(ids) if ids else []
-    return ResultsOut(session_ids=ids, **score(trials, labels).to_dict())
+    reproducible = sorted(s.id for s in sessions if s.reproducible)
+    return ResultsOut(
+        session_ids=ids, reproducible_sessions=reproducible, **score(trials, labels).to_dict()
+    )
 
 
 @router.post(
@@ -131,7 +152,16 @@ def _results(store: Store, sessions: list[BlindSessionRecord]) -> ResultsOut:
     responses=errors(422),
 )
 def create_session(body: BlindSessionIn, store: StoreDep, redactor: RedactorDep):
-    seed = secrets.randbelow(2**32) if body.seed is None else body.seed
+    if body.seed is not None and not body.reproducible:
+        raise ParameterError(
+            "seed",
+            "a chosen seed lets anyone who knows it derive the hidden order; omit it (the "
+            "server draws 128 bits) or send reproducible: true (the session is then marked "
+            "not blind)",
+        )
+    if body.reproducible and body.seed is None:
+        raise ParameterError("seed", "a reproducible session needs the seed it reproduces")
+    seed = secrets.randbits(SEED_BITS) if body.seed is None else body.seed
     session = store.create_blind_session(
         body.subject_id,
         body.environments,
@@ -140,6 +170,7 @@ def create_session(body: BlindSessionIn, store: StoreDep, redactor: RedactorDep)
         body.reveal,
         body.trial_duration_s,
         body.guesser,
+        reproducible=body.reproducible,
     )
     return session_out(session, redactor)
 

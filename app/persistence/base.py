@@ -24,6 +24,7 @@ from sqlalchemy import URL, Engine, create_engine, event, inspect, make_url, tex
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.persistence.models import Base
+from app.persistence.records import SEED_DIGITS
 
 DATABASE_FILE = "exoworlds.db"
 RECORDINGS_DIR = "recordings"
@@ -124,6 +125,19 @@ class StoreBase:
                         "ALTER TABLE recordings ADD COLUMN lost_samples INTEGER NOT NULL DEFAULT 0"
                     )
                 )
+            columns = {c["name"] for c in inspect(connection).get_columns("blind_sessions")}
+            if "schedule_seed" not in columns:
+                # Seeds were 64-bit integers and could be chosen by the caller: they move
+                # to text, and every earlier session counts as reproducible (not blind),
+                # since nothing tells which seeds were chosen.
+                for statement in (
+                    f"ALTER TABLE blind_sessions ADD COLUMN schedule_seed VARCHAR({SEED_DIGITS})",
+                    "UPDATE blind_sessions SET schedule_seed = CAST(seed AS VARCHAR(40))",
+                    "ALTER TABLE blind_sessions ADD COLUMN reproducible BOOLEAN NOT NULL "
+                    "DEFAULT TRUE",
+                    "ALTER TABLE blind_sessions DROP COLUMN seed",
+                ):
+                    connection.execute(text(statement))
         (self._data_dir / RECORDINGS_DIR).mkdir(parents=True, exist_ok=True)
 
     def close(self) -> None:

@@ -9,7 +9,6 @@ from datetime import UTC, datetime
 from typing import Any, ClassVar
 
 from sqlalchemy import (
-    BigInteger,
     CheckConstraint,
     DateTime,
     Dialect,
@@ -21,7 +20,13 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from app.persistence.records import GUESSERS, REVEAL_MODES, SESSION_STATUSES, TRIAL_STATUSES
+from app.persistence.records import (
+    GUESSERS,
+    REVEAL_MODES,
+    SEED_DIGITS,
+    SESSION_STATUSES,
+    TRIAL_STATUSES,
+)
 
 SLUG_MAX_LEN = 40
 WORLD_NAME_MAX_LEN = 60
@@ -116,8 +121,10 @@ class BlindSession(Base):
     # have no rows, and a finished session must outlive the custom worlds it used.
     worlds_json: Mapped[str] = mapped_column(Text)
     repeats: Mapped[int]
-    # make_schedule accepts any seed >= 0; BIGINT holds the ones the store accepts.
-    seed: Mapped[int] = mapped_column(BigInteger)
+    # Decimal text: a drawn seed has 128 bits, more than any SQL integer holds.
+    seed: Mapped[str] = mapped_column("schedule_seed", String(SEED_DIGITS))
+    # A caller chose the seed, so the order could be known in advance: not blind.
+    reproducible: Mapped[bool]
     reveal: Mapped[str] = mapped_column(String(16))
     trial_duration_s: Mapped[float]
     guesser: Mapped[str] = mapped_column(String(16))

@@ -27,6 +27,11 @@ REVEAL_MODES: tuple[str, ...] = ("at_end", "after_each")
 """When the subject learns the true world: after the whole session, or after each guess."""
 
 GUESSERS: tuple[str, ...] = ("human", "virtual")
+# Schedule seeds: drawn from the OS's secure source with this many bits, unless the
+# caller chose one for a reproducible (not blind) session.
+SEED_BITS = 128
+SEED_MAX = 2**SEED_BITS - 1
+SEED_DIGITS = len(str(SEED_MAX))
 """Who names the world: the subject, or a simulated subject used to test the protocol."""
 
 SESSION_PENDING = "pending"
@@ -119,6 +124,7 @@ class BlindSessionRecord:
     worlds: tuple[str, ...]
     repeats: int
     seed: int
+    reproducible: bool  # the seed was chosen by the caller: the order could be known
     reveal: str
     trial_duration_s: float
     guesser: str

@@ -12,6 +12,7 @@ from app.persistence.models import BlindSession, Subject, Trial, World
 from app.persistence.records import (
     GUESSERS,
     REVEAL_MODES,
+    SEED_MAX,
     SESSION_ABORTED,
     SESSION_COMPLETE,
     SESSION_FINISHED,
@@ -36,7 +37,6 @@ from exo_core.errors import ParameterError
 # than ten minutes is a walking session, not a trial.
 TRIAL_DURATION_RANGE_S = (1.0, 600.0)
 UNKNOWN_SHOWN = 5
-SEED_MAX = 2**63 - 1  # the largest seed a signed 64-bit column holds
 
 
 class BlindSessionsMixin(StoreBase):
@@ -51,11 +51,14 @@ class BlindSessionsMixin(StoreBase):
         reveal: str,
         trial_duration_s: float,
         guesser: str = "human",
+        *,
+        reproducible: bool = False,
     ) -> BlindSessionRecord:
         """Create a pending session and all its trials, in one transaction.
 
         The schedule is :func:`exo_core.blind.make_schedule` of ``worlds``, ``repeats``
-        and ``seed``, so the session can be re-derived from its record. Each world is a
+        and ``seed``, so the session can be re-derived from its record; ``reproducible``
+        marks a seed the caller chose (the session is then not blind). Each world is a
         preset or a custom world slug. ParameterError names the offending field.
         """
         reveal = check.check_choice("reveal", reveal, REVEAL_MODES)
@@ -97,7 +100,8 @@ class BlindSessionsMixin(StoreBase):
                 subject_id=subject_id,
                 worlds_json=json.dumps(list(offered)),
                 repeats=int(repeats),
-                seed=int(seed),
+                seed=str(seed),
+                reproducible=bool(reproducible),
                 reveal=reveal,
                 trial_duration_s=duration,
                 guesser=guesser,
@@ -319,7 +323,8 @@ def _session_record(row: BlindSession) -> BlindSessionRecord:
         subject_id=row.subject_id,
         worlds=tuple(json.loads(row.worlds_json)),
         repeats=row.repeats,
-        seed=row.seed,
+        seed=int(row.seed),
+        reproducible=row.reproducible,
         reveal=row.reveal,
         trial_duration_s=row.trial_duration_s,
         guesser=row.guesser,

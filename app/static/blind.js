@@ -19,6 +19,11 @@ export class BlindPanel {
     this.resultsFor = null;
     panels.onSubjects((subjects) => this.fillSubjects(subjects));
     $("blind-form").addEventListener("submit", (event) => this.create(event));
+    // The seed is the caller's only in a reproducible session; otherwise the server draws it.
+    $("b-reproducible").addEventListener("change", (event) => {
+      $("b-seed").disabled = !event.target.checked;
+      if (!event.target.checked) $("b-seed").value = "";
+    });
     $("blind-next").addEventListener("click", () => this.next());
     $("blind-abort").addEventListener("click", () => this.abort());
     $("results-scope").addEventListener("change", () => this.loadResults());
@@ -67,8 +72,9 @@ export class BlindPanel {
     event.preventDefault();
     const form = event.currentTarget;
     clearFormErrors(form);
-    const body = { reveal: form.elements.reveal.value };
-    for (const name of ["subject_id", "repeats", "trial_duration_s", "seed"]) {
+    const reproducible = form.elements.reproducible.checked;
+    const body = { reveal: form.elements.reveal.value, reproducible };
+    for (const name of ["subject_id", "repeats", "trial_duration_s", ...(reproducible ? ["seed"] : [])]) {
       const value = numberOrText(form.elements[name].value);
       if (value !== undefined) body[name] = value;
     }
@@ -135,7 +141,8 @@ export class BlindPanel {
     const active = this.active();
     const subject = this.panels.subjects.find((x) => x.id === s.subject_id)?.code ?? `subject ${s.subject_id}`;
     $("blind-session").hidden = false;
-    $("blind-title").textContent = `Session #${s.id} · ${subject} · ${s.status}`;
+    $("blind-title").textContent =
+      `Session #${s.id} · ${subject} · ${s.status}${s.reproducible ? " · reproducible, not blind" : ""}`;
     $("blind-progress").max = total;
     $("blind-progress").value = answered + interrupted;
     $("blind-progress-text").textContent =
@@ -247,7 +254,11 @@ export class BlindPanel {
       `${sessions}, ${r.n_trials} answered trials${r.n_unanswered ? ` (${r.n_unanswered} unanswered)` : ""}: ` +
       `accuracy ${pct(r.accuracy)} (${correct} of ${r.n_trials}; chance ${pct(r.chance, 1)}), ` +
       `p = ${r.p_value < 1e-4 ? r.p_value.toExponential(1) : r.p_value.toFixed(4)} (exact binomial), ` +
-      `Cohen's κ = ${r.kappa === null ? "–" : r.kappa.toFixed(2)}.`;
+      `Cohen's κ = ${r.kappa === null ? "–" : r.kappa.toFixed(2)}.` +
+      (r.reproducible_sessions.length
+        ? ` Not blind: session${r.reproducible_sessions.length > 1 ? "s" : ""} ` +
+          `${r.reproducible_sessions.map((id) => `#${id}`).join(", ")} used a chosen seed.`
+        : "");
     const rows = r.labels.map((slug, i) => {
       const n = r.confusion.matrix[i].reduce((a, b) => a + b, 0);
       return el("tr", {}, el("th", { scope: "row" }, name(slug)),

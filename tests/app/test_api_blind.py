@@ -7,7 +7,14 @@ from tests.app.conftest import make_subject, start_walking, wait_for
 
 
 def _create(client, subject_id, **fields):
-    body = {"subject_id": subject_id, "seed": 7, "trial_duration_s": 1.0, **fields}
+    # A chosen seed (so the test knows the order) makes the session reproducible.
+    body = {
+        "subject_id": subject_id,
+        "seed": 7,
+        "reproducible": True,
+        "trial_duration_s": 1.0,
+        **fields,
+    }
     response = client.post("/api/blind-sessions", json=body)
     assert response.status_code == 201, response.text
     return response.json()
@@ -51,7 +58,7 @@ def test_eight_trials_end_to_end_with_a_scripted_guesser(client):
         assert answer.json()["world"] == (truth[n] if n == 7 else None)
 
     done = client.get(f"/api/blind-sessions/{session['id']}").json()
-    assert done["status"] == "complete" and done["seed"] == 7
+    assert done["status"] == "complete" and done["seed"] == "7" and done["reproducible"]
     assert [t["world"] for t in done["trials"]] == truth
     assert [t["correct"] for t in done["trials"]] == [n % 2 == 0 for n in range(8)]
 
@@ -140,6 +147,30 @@ def test_invalid_sessions_name_the_field(client, fields, field):
     response = client.post("/api/blind-sessions", json=body)
     assert response.status_code == 422
     assert field in response.json()["detail"]
+
+
+def test_a_blind_schedule_comes_from_128_secure_bits_no_caller_can_choose(client):
+    subject = make_subject(client)
+    body = {"subject_id": subject, "trial_duration_s": 1.0}
+    chosen = client.post("/api/blind-sessions", json={**body, "seed": 7})
+    assert chosen.status_code == 422
+    assert "reproducible: true" in chosen.json()["detail"]
+    unseeded = client.post("/api/blind-sessions", json={**body, "reproducible": True})
+    assert unseeded.status_code == 422 and "seed" in unseeded.json()["detail"]
+
+    seeds = []
+    for _ in range(3):
+        created = client.post("/api/blind-sessions", json=body).json()
+        assert created["seed"] is None and created["reproducible"] is False
+        ended = client.post(f"/api/blind-sessions/{created['id']}/abort").json()
+        seed = int(ended["seed"])  # revealed once the session has ended, as text
+        assert 0 <= seed < 2**128
+        order = [t["world"] for t in ended["trials"]]
+        assert order == make_schedule(DEFAULT_WORLDS, 1, seed)
+        seeds.append(seed)
+    assert len(set(seeds)) == 3 and max(seeds) >= 2**64  # P(fail) = 2**-190
+    results = client.get(f"/api/blind-sessions/{created['id']}/results").json()
+    assert results["reproducible_sessions"] == []
 
 
 def test_unknown_ids_are_404(client):

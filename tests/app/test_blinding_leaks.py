@@ -132,7 +132,7 @@ def test_a_blinded_trial_leaks_nothing(client, caplog):
     recording = client.post("/api/recordings/start", json={"label": "before"}).json()
     client.post("/api/recordings/stop")
     start_walking(client)
-    body = {"subject_id": subject, "seed": SEED, "trial_duration_s": 1.5}
+    body = {"subject_id": subject, "seed": SEED, "reproducible": True, "trial_duration_s": 1.5}
     sid = client.post("/api/blind-sessions", json=body).json()["id"]
     client.post(f"/api/blind-sessions/{sid}/next")
     client.post(f"/api/blind-sessions/{sid}/trials/0/guess", json={"environment": "moon"})

@@ -8,6 +8,7 @@ tables in) to run each test that takes the ``store`` fixture on PostgreSQL too.
 import dataclasses
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -303,10 +304,37 @@ def test_create_session_stores_the_schedule_in_one_transaction(store, subject):
     assert store.get_blind_session(session.id) == session
 
 
-def test_session_defaults_to_a_human_guesser_and_accepts_a_large_seed(store, subject):
-    session = new_session(store, subject.id, seed=2**63 - 1, reveal="after_each")
+def test_session_defaults_to_a_human_guesser_and_keeps_a_128_bit_seed(store, subject):
+    session = new_session(store, subject.id, seed=2**128 - 1, reveal="after_each")
     assert session.guesser == "human" and session.reveal == "after_each"
-    assert store.get_blind_session(session.id).seed == 2**63 - 1
+    assert store.get_blind_session(session.id).seed == 2**128 - 1
+    assert session.reproducible is False
+    assert new_session(store, subject.id, seed=5, reproducible=True).reproducible is True
+
+
+def test_a_database_of_64_bit_seeds_is_moved_to_text_seeds_marked_reproducible(
+    sqlite_store, tmp_path
+):
+    """Sessions stored before the seeds had 128 bits: their seeds carry over, and since
+    a caller could have chosen any of them, each is marked reproducible (not blind)."""
+    subject = sqlite_store.add_subject("S01", 70.0, 1.75, "")
+    session = new_session(sqlite_store, subject.id, seed=2**63 - 1)
+    database = tmp_path / "data" / "exoworlds.db"
+    sqlite_store.close()
+    with sqlite3.connect(database) as old:  # back to the earlier layout
+        old.executescript(
+            "ALTER TABLE blind_sessions ADD COLUMN seed BIGINT;"
+            "UPDATE blind_sessions SET seed = CAST(schedule_seed AS INTEGER);"
+            "ALTER TABLE blind_sessions DROP COLUMN schedule_seed;"
+            "ALTER TABLE blind_sessions DROP COLUMN reproducible;"
+        )
+    reopened = Store(data_dir=tmp_path / "data")
+    reopened.create_all()
+    moved = reopened.get_blind_session(session.id)
+    assert moved.seed == 2**63 - 1 and moved.reproducible is True
+    assert [t.world for t in moved.trials] == make_schedule(DEFAULT_WORLDS, 1, moved.seed)
+    assert new_session(reopened, subject.id, seed=9).reproducible is False
+    reopened.close()
 
 
 @pytest.mark.parametrize(
@@ -321,7 +349,7 @@ def test_session_defaults_to_a_human_guesser_and_accepts_a_large_seed(store, sub
         ({"repeats": 0}, "repeats"),
         ({"repeats": 51}, "repeats"),
         ({"seed": -1}, "seed"),
-        ({"seed": 2**63}, "seed"),
+        ({"seed": 2**128}, "seed"),
         ({"reveal": "never"}, "reveal"),
         ({"trial_duration_s": 0.5}, "trial_duration_s"),
         ({"trial_duration_s": 601}, "trial_duration_s"),

@@ -31,7 +31,7 @@ def server(tmp_path_factory):
     # Seed records so id 1 exists and generated requests reach past the 404 paths.
     client = running.client
     client.post("/api/subjects", json={"code": "S01", "body_mass_kg": 70, "height_m": 1.7})
-    client.post("/api/blind-sessions", json={"subject_id": 1, "seed": 1})
+    client.post("/api/blind-sessions", json={"subject_id": 1, "seed": 1, "reproducible": True})
     client.post("/api/recordings/start", json={"label": "seed"})
     client.post("/api/recordings/stop")
     client.post("/api/environments", json={"name": "Slime", "g": 9.81, "rho": 1100, "mu": 3})

@@ -54,7 +54,8 @@ def test_kill_minus_nine_mid_session_then_restart_on_the_same_data_dir(serve, tm
     assert api.post("/api/session/start").status_code == 200
     wait_for(lambda: api.get("/api/state").json()["safety_state"] == "active")
     api.post("/api/recordings/start", json={"label": "crash"})
-    body = {"subject_id": subject.json()["id"], "seed": SEED, "trial_duration_s": 60}
+    body = {"subject_id": subject.json()["id"], "seed": SEED, "reproducible": True}
+    body["trial_duration_s"] = 60
     sid = api.post("/api/blind-sessions", json=body).json()["id"]
     truth = make_schedule(DEFAULT_WORLDS, 1, SEED)
     guesses = ["water", "moon", "mars"]

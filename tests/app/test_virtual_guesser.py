@@ -13,6 +13,7 @@ def test_virtual_subject_names_the_worlds_it_feels(client):
             "environments": ["water", "jupiter"],
             "repeats": 1,
             "seed": 4,
+            "reproducible": True,
             "reveal": "after_each",
             "trial_duration_s": 4.0,
             "guesser": "virtual",

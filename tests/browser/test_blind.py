@@ -90,9 +90,11 @@ def test_blind_session_end_to_end(server, pages):
     page.click("#tab-blind")
     page.select_option("#b-subject", str(subject_id))
     page.fill("#b-duration", "1")
+    expect(page.locator("#b-seed")).to_be_disabled()  # drawn by the server unless...
+    page.check("#b-reproducible")  # ...the session is reproducible: the test knows the order
     page.fill("#b-seed", str(SEED))
     page.click("#blind-form button[type=submit]")
-    expect(page.locator("#blind-title")).to_contain_text("S07 · pending")
+    expect(page.locator("#blind-title")).to_contain_text("S07 · pending · reproducible, not blind")
     expect(page.locator("#blind-progress-text")).to_have_text("0 of 8 answered")
     expect(page.locator("#guess-buttons button")).to_have_count(8)
     start_walking(page, server)
@@ -119,6 +121,7 @@ def test_blind_session_end_to_end(server, pages):
     expect(page.locator("#blind-results")).to_be_visible()
     expect(page.locator("#blind-title")).to_contain_text("complete")
     expect(page.locator("#results-summary")).to_contain_text("accuracy 50 % (4 of 8")
+    expect(page.locator("#results-summary")).to_contain_text("Not blind: session #")
     results = server.get(
         f"/api/blind-sessions/{server.get('/api/blind-sessions')[0]['id']}/results"
     )
