@@ -5,15 +5,22 @@ The rig process publishes every tick into the shared ring; the runtime reads the
 thread formats and writes the rows. So a slow disk delays the file, never a tick. Ticks
 the runtime read too late to find in the ring are counted as lost samples, and the
 recording says how many. Units are in the column names (SI, radians), as the header says.
+
+Blinding: a sample taken while a blinded trial is on is written with its world columns
+(the world, its blend, gravity, buoyancy, drag, render_limited) empty and ``sealed`` 1;
+those values go to a side file (``N.sealed.csv``: row number, then the values) that no
+route serves. A download, allowed once nothing is blinded, merges them back in.
 """
 
 import csv
+import os
 import threading
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any, TextIO
 
 from app.persistence import ConflictError, RecordingRecord, Store
+from app.redaction import SNAPSHOT_WITHHELD
 from exo_core.errors import ParameterError
 
 TICK_RATE_HZ = 1000.0
@@ -43,20 +50,55 @@ _COLUMNS: tuple[tuple[str, str], ...] = (
     ("safety_state", ""),
 )
 _POSITIONS = ("ankle_target_m", "ankle_actual_m")
+SEALED = "sealed"  # the last column: 1 where a blinded trial's world values were sealed
+
+
+def _expanded() -> list[tuple[str, str]]:
+    """(column name, snapshot field) for each column a snapshot fills."""
+    columns = []
+    for name, unit in _COLUMNS:
+        if name in _POSITIONS:
+            base = name.removesuffix("_m")
+            columns += [(f"{base}_x_m", name), (f"{base}_y_m", name)]
+        elif unit:
+            columns += [(f"{name}_hip_{unit}", name), (f"{name}_knee_{unit}", name)]
+        else:
+            columns.append((name, name))
+    return columns
 
 
 def header() -> list[str]:
     """Column names, each carrying its unit (``theta_hip_rad``, ``ankle_target_x_m``)."""
-    names = []
-    for name, unit in _COLUMNS:
-        if name in _POSITIONS:
-            base = name.removesuffix("_m")
-            names += [f"{base}_x_m", f"{base}_y_m"]
-        elif unit:
-            names += [f"{name}_hip_{unit}", f"{name}_knee_{unit}"]
-        else:
-            names.append(name)
-    return names
+    return [column for column, _ in _expanded()] + [SEALED]
+
+
+# Where, in a row, the columns that name the world or its torque parts are.
+_SEALED_COLUMNS = [i for i, (_, field) in enumerate(_expanded()) if field in SNAPSHOT_WITHHELD]
+
+
+def _open_private(path) -> TextIO:
+    """A new file only the service user may read (0600 from its creation on)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    return os.fdopen(fd, "w", newline="", encoding="utf-8")
+
+
+def merged_rows(path, sealed_path) -> Iterator[list[str]]:
+    """A recording's rows with the sealed values put back (for a download after the
+    reveal); a recording without a side file is its own file."""
+    columns = _SEALED_COLUMNS
+    with path.open(newline="", encoding="utf-8") as main_file:
+        rows = csv.reader(main_file)
+        if not sealed_path.exists():
+            yield from rows
+            return
+        with sealed_path.open(newline="", encoding="utf-8") as sealed_file:
+            sealed = {int(r[0]): r[1:] for r in csv.reader(sealed_file) if r}
+        for n, row in enumerate(rows):
+            values = sealed.get(n - 1)  # row 0 is the header
+            if values is not None and len(values) == len(columns):
+                for i, value in zip(columns, values, strict=True):
+                    row[i] = value
+            yield row
 
 
 # Below this a number is noise of the integration (a torque of 1e-323 Nm): written as 0,
@@ -107,10 +149,12 @@ class Recorder:
         store: Store,
         pull: Callable[[], None] = lambda: None,
         head: Callable[[], int] = lambda: 0,
+        blinded: Callable[[], bool] = lambda: False,
     ):
         self._store = store
         self._pull = pull
         self._head = head
+        self._blinded = blinded
         self._first_tick = 0
         self.lost_samples = 0
         self._lock = threading.Lock()
@@ -119,6 +163,8 @@ class Recorder:
         self._record: RecordingRecord | None = None
         self._file: TextIO | None = None
         self._writer: Any = None
+        self._sealed_file: TextIO | None = None
+        self._sealed_writer: Any = None
         self._rows = 0
 
     @property
@@ -133,10 +179,11 @@ class Recorder:
 
     def offer(self, snapshot: Any, tick: int) -> None:
         """A sample tick's snapshot (the runtime offers every ``every``-th tick); ticks
-        from before the recording started are not its own."""
+        from before the recording started are not its own. Whether a blinded trial is on
+        is noted as it is offered, so its world values are sealed when written."""
         queue = self._queue
         if queue is not None and tick >= self._first_tick:
-            queue.append(snapshot)
+            queue.append((snapshot, self._blinded()))
 
     def lose(self, ticks: int) -> None:
         """``ticks`` ticks were gone from the ring before they were read."""
@@ -152,8 +199,7 @@ class Recorder:
                     f"recording {self._record.id} is running; stop it before starting another"
                 )
             record = self._store.start_recording(label, TICK_RATE_HZ / every)
-            path = self._store.recording_path(record.id)
-            self._file = path.open("w", newline="", encoding="utf-8")
+            self._file = _open_private(self._store.recording_path(record.id))
             self._writer = csv.writer(self._file)
             self._writer.writerow(header())
             self._file.flush()
@@ -182,6 +228,9 @@ class Recorder:
             assert self._file is not None
             self._file.close()
             self._file = None
+            if self._sealed_file is not None:
+                self._sealed_file.close()
+                self._sealed_file = self._sealed_writer = None
             record, self._record = self._record, None
             return self._store.finish_recording(record.id, self._rows, self.lost_samples)
 
@@ -189,13 +238,31 @@ class Recorder:
         queue = self._queue
         if queue is None or not queue:
             return
-        rows = []
+        rows, sealed = [], []
         while queue:
-            rows.append(_row(queue.popleft()))
+            snapshot, blinded = queue.popleft()
+            row = _row(snapshot)
+            if blinded:
+                sealed.append([self._rows + len(rows), *(row[i] for i in _SEALED_COLUMNS)])
+                for i in _SEALED_COLUMNS:
+                    row[i] = ""
+            row.append(int(blinded))
+            rows.append(row)
+        if sealed:
+            self._write_sealed(sealed)
         self._writer.writerows(rows)
         assert self._file is not None
         self._file.flush()
         self._rows += len(rows)
+
+    def _write_sealed(self, rows: list[list[Any]]) -> None:
+        """The hidden values first (so no row claims a sealed value that is not kept)."""
+        if self._sealed_file is None:
+            assert self._record is not None
+            self._sealed_file = _open_private(self._store.sealed_path(self._record.id))
+            self._sealed_writer = csv.writer(self._sealed_file)
+        self._sealed_writer.writerows(rows)
+        self._sealed_file.flush()
 
 
 def finish_orphans(store: Store) -> list[int]:

@@ -111,7 +111,12 @@ class Runtime:
     ):
         self.store = store
         self.redactor = redactor
-        self.recorder = Recorder(store, pull=self._read_ring, head=lambda: self._host.head)
+        self.recorder = Recorder(
+            store,
+            pull=self._read_ring,
+            head=lambda: self._host.head,
+            blinded=lambda: redactor.blinded,
+        )
         limits = SafetyLimits(tick_overrun_max_s=tick_overrun_s)
         exo = dataclasses.replace(ExoParameters(), command_timeout_s=drive_timeout_s)
         self._config = RigConfig(seed=seed, limits=limits, exo=exo)

@@ -1,9 +1,12 @@
 """``exoworlds serve``: the console's backend under uvicorn, with the rig at 1 kHz."""
 
+import os
 import sys
+from pathlib import Path
 
 import uvicorn
 
+from app.auth import TOKEN_FILE
 from app.main import create_app
 from app.settings import Settings
 
@@ -41,18 +44,46 @@ def settings_from_args(args) -> Settings:
     return Settings(**overrides)
 
 
-def run(args) -> int:
+def unusable(data_dir: Path) -> str | None:
+    """Why the server could not keep its data in ``data_dir`` (None if it can)."""
+    probe = data_dir / ".write-test"
     try:
-        app = create_app(settings := settings_from_args(args))
+        data_dir.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        return f"data directory {data_dir.resolve()} is unusable ({error.strerror})"
+    return None
+
+
+def run(args) -> int:
+    # Whatever the server creates (database, recordings, token) is the service user's.
+    os.umask(0o077)
+    try:
+        settings = settings_from_args(args)
+        problem = unusable(settings.data_dir)
+        if problem is None:
+            app = create_app(settings)
     except ValueError as error:  # a TokenError, a ValidationError, a bad --rt-cpus
-        print(f"exoworlds serve: error: {error}", file=sys.stderr)
+        problem = str(error)
+    if problem is not None:
+        print(f"exoworlds serve: error: {problem}; fix it or pass --data-dir", file=sys.stderr)
         return 2
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+    # The token goes to a terminal only: a service's output is kept in logs
+    # (journald, docker logs), and the token opens the robot.
+    token = app.state.token if sys.stdout.isatty() else "<the token>"
     print(
-        f"exoworlds console: http://{shown}:{settings.port}/?token={app.state.token}\n"
-        f"API docs: http://{shown}:{settings.port}/docs   data: {settings.data_dir.resolve()}",
+        f"exoworlds console: http://{shown}:{settings.port}/?token={token}\n"
+        f"token: {_token_source(settings)}   API docs: http://{shown}:{settings.port}/docs",
         flush=True,
     )
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
     return 0
+
+
+def _token_source(settings: Settings) -> str:
+    if settings.token is not None:
+        return "as given (--token or EXOWORLDS_TOKEN)"
+    return f"in {(settings.data_dir / TOKEN_FILE).resolve()} (mode 0600)"

@@ -1,15 +1,18 @@
 """Recordings: the loop's snapshots at 200-1000 Hz in a CSV file with units in the header."""
 
+import csv
+import io
+from collections.abc import Iterator
 from datetime import datetime
 
 from fastapi import APIRouter, status
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, StreamingResponse
 from pydantic import BaseModel, Field
 
 from app.api.schemas import Model, RecordId, Text, errors
 from app.deps import RuntimeDep, StoreDep
 from app.persistence import ConflictError, NotFoundError, RecordingRecord
-from app.recorder import DEFAULT_SAMPLE_RATE_HZ
+from app.recorder import DEFAULT_SAMPLE_RATE_HZ, merged_rows
 
 router = APIRouter(tags=["recordings"])
 
@@ -87,4 +90,23 @@ def download(recording_id: RecordId, runtime: RuntimeDep) -> FileResponse:
         raise NotFoundError(f"no recording has id {recording_id}")
     if runtime.recorder.current is not None and runtime.recorder.current.id == recording_id:
         runtime.recorder.flush()
-    return FileResponse(path, media_type="text/csv", filename=f"recording-{recording_id}.csv")
+    filename = f"recording-{recording_id}.csv"
+    sealed = store.sealed_path(recording_id)
+    if not sealed.exists():
+        return FileResponse(path, media_type="text/csv", filename=filename)
+    # Nothing is blinded now, so the values sealed during the trials go back in.
+    return StreamingResponse(
+        _csv_lines(merged_rows(path, sealed)),
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
+
+
+def _csv_lines(rows: Iterator[list[str]]) -> Iterator[str]:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    for row in rows:
+        writer.writerow(row)
+        yield buffer.getvalue()
+        buffer.seek(0)
+        buffer.truncate()

@@ -28,6 +28,7 @@ from app.persistence.records import SEED_DIGITS
 
 DATABASE_FILE = "exoworlds.db"
 RECORDINGS_DIR = "recordings"
+PRIVATE_DIR, PRIVATE_FILE = 0o700, 0o600
 # Transactions here take milliseconds; a writer still waiting after this long means
 # something is stuck, and the error should surface instead of the request hanging.
 SQLITE_BUSY_TIMEOUT_S = 10.0
@@ -139,6 +140,18 @@ class StoreBase:
                 ):
                     connection.execute(text(statement))
         (self._data_dir / RECORDINGS_DIR).mkdir(parents=True, exist_ok=True)
+        self._make_private()
+
+    def _make_private(self) -> None:
+        """The data directory and all in it readable by the service user only: it holds
+        the token, subjects' data and, from a session's creation, its hidden schedule.
+        Directories and files an earlier version made 0755/0644 are closed too."""
+        self._data_dir.chmod(PRIVATE_DIR)
+        recordings = self._data_dir / RECORDINGS_DIR
+        recordings.chmod(PRIVATE_DIR)
+        for path in [*self._data_dir.iterdir(), *recordings.iterdir()]:
+            if path.is_file():
+                path.chmod(PRIVATE_FILE)
 
     def close(self) -> None:
         """Close the pooled connections; the store must not be used afterwards."""

@@ -75,6 +75,10 @@ class LogsMixin(StoreBase):
         """Absolute path of the recording's CSV file (``data_dir / record.csv_path``)."""
         return self._data_dir / RECORDINGS_DIR / f"{int(recording_id)}.csv"
 
+    def sealed_path(self, recording_id: int) -> Path:
+        """Where the recording's values hidden by a blinded trial wait for the reveal."""
+        return self._data_dir / RECORDINGS_DIR / f"{int(recording_id)}.sealed.csv"
+
     # --- safety log ----------------------------------------------------------------
 
     def add_safety_events(self, events: Iterable[Any]) -> int:

@@ -14,6 +14,8 @@ water, running and then awaiting its guess while everything is read. A leak is:
 A control at the end lifts the blinding and finds the world again, so the check can fail.
 """
 
+import csv
+import io
 import logging
 import math
 import re
@@ -172,3 +174,46 @@ def test_a_blinded_trial_leaks_nothing(client, caplog):
     revealed = leaks(client.get("/api/state").json(), "GET /api/state")
     assert any("names the world" in leak for leak in revealed)
     assert any("parameter" in leak for leak in leaks(client.get("/api/environments").json(), ""))
+
+
+def test_a_recording_through_a_blinded_trial_keeps_the_world_out_of_its_files(client, settings):
+    """While a trial is blinded the recording's file holds no world values (they are
+    sealed in a side file no route serves); the download after the reveal has them."""
+    subject = make_subject(client)
+    start_walking(client)
+    client.put("/api/session/environment", json={"environment": "earth"})
+    recording = client.post(
+        "/api/recordings/start", json={"label": "through a trial", "sample_rate_hz": 250}
+    ).json()
+    body = {"subject_id": subject, "seed": SEED, "reproducible": True, "trial_duration_s": 1.5}
+    sid = client.post("/api/blind-sessions", json=body).json()["id"]
+    client.post(f"/api/blind-sessions/{sid}/next")  # honey, hidden
+    wait_for(lambda: client.get("/api/state").json()["t_s"] > 0, what="a tick")
+    time.sleep(1.0)
+    csv_path = settings.data_dir / "recordings" / f"{recording['id']}.csv"
+    sealed_path = settings.data_dir / "recordings" / f"{recording['id']}.sealed.csv"
+    assert client.get(f"/api/recordings/{recording['id']}.csv").status_code == 409
+    on_disk = csv_path.read_text()  # what a `tail` on the server shows during the trial
+    assert "honey" not in on_disk
+    rows = list(csv.DictReader(io.StringIO(on_disk)))
+    sealed = [r for r in rows if r["sealed"] == "1"]
+    assert len(sealed) >= 150
+    for row in sealed:
+        assert row["environment"] == row["gravity_hip_nm"] == row["drag_knee_nm"] == ""
+        assert row["render_limited"] == row["blend"] == ""
+        assert row["tau_motor_hip_nm"] != ""  # what the subject feels is still recorded
+    assert "honey" in sealed_path.read_text()
+    assert sealed_path.stat().st_mode & 0o777 == csv_path.stat().st_mode & 0o777 == 0o600
+
+    client.post(f"/api/blind-sessions/{sid}/abort")  # the reveal
+    wait_for(lambda: client.get("/api/state").json()["blinded"] is False)
+    client.post("/api/recordings/stop")
+    downloaded = client.get(f"/api/recordings/{recording['id']}.csv")
+    assert downloaded.status_code == 200
+    merged = list(csv.DictReader(io.StringIO(downloaded.text)))
+    assert len(merged) == len(list(csv.DictReader(csv_path.open())))
+    for row in merged:
+        if row["sealed"] == "1":
+            assert row["environment"] in ("earth", "honey") and row["gravity_hip_nm"] != ""
+    assert any(r["sealed"] == "1" and r["environment"] == "honey" for r in merged)
+    assert merged[0]["sealed"] == "0" and merged[0]["environment"] == "earth"

@@ -14,19 +14,52 @@ from tests.app.conftest import TOKEN, wait_for
 SEED = 3
 
 
-def test_serve_prints_the_console_url_and_keeps_a_generated_token(serve, tmp_path):
+def test_serve_prints_the_console_url_and_keeps_a_generated_token_private(serve, tmp_path):
     server = serve(tmp_path / "fresh", token=None)
     token_file = tmp_path / "fresh" / "token"
     token = token_file.read_text().strip()
     assert token_file.stat().st_mode & 0o777 == 0o600
-    url = re.search(r"http://127\.0\.0\.1:(\d+)/\?token=(\S+)", server.output())
-    assert url and url.group(1) == str(server.port) and url.group(2) == token
+    # Its output is a log here (not a terminal): the URL says where the token is kept.
+    output = server.output()
+    assert token not in output
+    url = re.search(r"http://127\.0\.0\.1:(\d+)/\?token=<the token>", output)
+    assert url and url.group(1) == str(server.port)
+    assert f"token: in {token_file.resolve()} (mode 0600)" in output
     assert server.client.get("/api/session").status_code == 401  # the fixture's token is wrong
     server.client.headers["Authorization"] = f"Bearer {token}"
     assert server.client.get("/api/session").status_code == 200
 
 
-def test_telemetry_websocket_streams_at_the_default_50_hz(serve):
+def test_an_unusable_data_directory_stops_the_start_with_one_line(tmp_path):
+    not_a_dir = tmp_path / "a-file"
+    not_a_dir.write_text("")
+    result = subprocess.run(
+        [sys.executable, "-m", "app.cli", "serve", "--port", "0", "--data-dir", str(not_a_dir)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr.strip().splitlines() == [
+        f"exoworlds serve: error: data directory {not_a_dir} is unusable (File exists); "
+        "fix it or pass --data-dir"
+    ]
+
+
+def test_the_data_directory_and_everything_in_it_are_private(serve, tmp_path):
+    data = tmp_path / "data"
+    data.mkdir(mode=0o755)
+    server = serve(data)
+    server.client.post("/api/recordings/start", json={"label": "modes"})
+    server.client.post("/api/recordings/stop")
+    modes = {
+        path.relative_to(data).as_posix(): path.stat().st_mode & 0o777
+        for path in [data, *data.rglob("*")]
+    }
+    assert modes["."] == modes["recordings"] == 0o700, modes
+    files = {name: mode for name, mode in modes.items() if (data / name).is_file()}
+    assert {"exoworlds.db", "recordings/1.csv"} <= set(files), files
+    assert set(files.values()) == {0o600}, files
     server = serve()
     url = f"ws://127.0.0.1:{server.port}/api/telemetry?token={TOKEN}"
     with connect(url) as ws:
