@@ -13,17 +13,24 @@ route serves. A download, allowed once nothing is blinded, merges them back in.
 """
 
 import csv
+import io
+import logging
 import os
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator
-from typing import Any, TextIO
+from pathlib import Path
+from typing import Any
 
-from app.persistence import ConflictError, RecordingRecord, Store
+from app.persistence import STORAGE_ERRORS, ConflictError, RecordingRecord, Store
 from app.redaction import SNAPSHOT_WITHHELD
 from exo_core.errors import ParameterError
 
+log = logging.getLogger("exoworlds")
+
 TICK_RATE_HZ = 1000.0
+# Samples kept in memory while the disk refuses them; older ones are then counted lost.
+MAX_PENDING_S = 600.0
 SAMPLE_RATE_RANGE_HZ = (200.0, 1000.0)  # >= 200 Hz resolves a stride's torque profile
 DEFAULT_SAMPLE_RATE_HZ = 250.0
 
@@ -76,10 +83,30 @@ def header() -> list[str]:
 _SEALED_COLUMNS = [i for i, (_, field) in enumerate(_expanded()) if field in SNAPSHOT_WITHHELD]
 
 
-def _open_private(path) -> TextIO:
-    """A new file only the service user may read (0600 from its creation on)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    return os.fdopen(fd, "w", newline="", encoding="utf-8")
+class _CsvFile:
+    """An append-only CSV file, private from its creation (0600), whose every append is
+    whole or undone: a write the disk refuses half-way is cut off again, so a full disk
+    leaves no broken row, and the caller keeps the rows to retry."""
+
+    def __init__(self, path: Path):
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        self._size = 0
+
+    def append(self, rows: list[list[Any]]) -> None:
+        buffer = io.StringIO()
+        csv.writer(buffer).writerows(rows)
+        data = memoryview(buffer.getvalue().encode("utf-8"))
+        written = 0
+        try:
+            while written < len(data):
+                written += os.pwrite(self._fd, data[written:], self._size + written)
+        except OSError:
+            os.ftruncate(self._fd, self._size)
+            raise
+        self._size += written
+
+    def close(self) -> None:
+        os.close(self._fd)
 
 
 def merged_rows(path, sealed_path) -> Iterator[list[str]]:
@@ -142,7 +169,14 @@ def decimation(sample_rate_hz: Any) -> int:
 
 
 class Recorder:
-    """At most one recording at a time; see the module docstring for the threads."""
+    """At most one recording at a time; see the module docstring for the threads.
+
+    Storage failures: samples the disk refuses stay queued (up to ``MAX_PENDING_S`` of
+    them, older ones are then counted lost) and are written once it takes them again;
+    ``n_samples`` counts only rows in the file. A stop that cannot write what is queued
+    counts it lost; one that cannot store the recording's end is retried by the next
+    ``stop``.
+    """
 
     def __init__(
         self,
@@ -160,12 +194,13 @@ class Recorder:
         self._lock = threading.Lock()
         self._queue: deque[Any] | None = None
         self._every = 1
+        self._max_pending = 0
         self._record: RecordingRecord | None = None
-        self._file: TextIO | None = None
-        self._writer: Any = None
-        self._sealed_file: TextIO | None = None
-        self._sealed_writer: Any = None
+        self._file: _CsvFile | None = None
+        self._sealed_file: _CsvFile | None = None
         self._rows = 0
+        self._failing: str | None = None  # why the disk refuses the rows, while it does
+        self._unfinished: tuple[RecordingRecord, int, int] | None = None
 
     @property
     def current(self) -> RecordingRecord | None:
@@ -177,12 +212,20 @@ class Recorder:
         """Ticks per sample of the recording in progress."""
         return self._every
 
+    @property
+    def write_error(self) -> str | None:
+        """Why samples are waiting in memory instead of the file (None when they are not)."""
+        return self._failing
+
     def offer(self, snapshot: Any, tick: int) -> None:
         """A sample tick's snapshot (the runtime offers every ``every``-th tick); ticks
         from before the recording started are not its own. Whether a blinded trial is on
         is noted as it is offered, so its world values are sealed when written."""
         queue = self._queue
         if queue is not None and tick >= self._first_tick:
+            if len(queue) >= self._max_pending:
+                self.lost_samples += 1  # the disk has refused samples for too long
+                return
             queue.append((snapshot, self._blinded()))
 
     def lose(self, ticks: int) -> None:
@@ -194,20 +237,27 @@ class Recorder:
         """Start a recording; ConflictError if one is running."""
         every = decimation(sample_rate_hz)
         with self._lock:
-            if self._record is not None:
+            if self._record is not None or self._unfinished is not None:
+                busy = self._record or self._unfinished[0]  # type: ignore[index]
                 raise ConflictError(
-                    f"recording {self._record.id} is running; stop it before starting another"
+                    f"recording {busy.id} is running; stop it before starting another"
                 )
             record = self._store.start_recording(label, TICK_RATE_HZ / every)
-            self._file = _open_private(self._store.recording_path(record.id))
-            self._writer = csv.writer(self._file)
-            self._writer.writerow(header())
-            self._file.flush()
+            self._file = _CsvFile(self._store.recording_path(record.id))
+            try:
+                self._file.append([header()])
+            except OSError:
+                self._file.close()
+                self._file = None
+                self._store.finish_recording(record.id, 0)
+                raise
             self._rows = 0
             self.lost_samples = 0
+            self._failing = None
             self._first_tick = self._head()
             self._every = every
             self._record = record
+            self._max_pending = round(MAX_PENDING_S * TICK_RATE_HZ / every)
             self._queue = deque()
             return record
 
@@ -221,26 +271,36 @@ class Recorder:
         """Write what is left, close the file and mark the recording finished."""
         self._pull()
         with self._lock:
-            if self._record is None:
-                raise ConflictError("no recording is running; start one first")
-            self._write_pending()
-            self._queue = None
-            assert self._file is not None
-            self._file.close()
-            self._file = None
-            if self._sealed_file is not None:
-                self._sealed_file.close()
-                self._sealed_file = self._sealed_writer = None
-            record, self._record = self._record, None
-            return self._store.finish_recording(record.id, self._rows, self.lost_samples)
+            if self._unfinished is None:
+                if self._record is None:
+                    raise ConflictError("no recording is running; start one first")
+                if not self._write_pending():
+                    assert self._queue is not None
+                    self.lost_samples += len(self._queue)  # the disk never took them
+                self._close()
+            record, rows, lost = self._unfinished  # type: ignore[misc]
+            finished = self._store.finish_recording(record.id, rows, lost)
+            self._unfinished = None
+            return finished
 
-    def _write_pending(self) -> None:
+    def _close(self) -> None:
+        assert self._record is not None and self._file is not None
+        self._file.close()
+        if self._sealed_file is not None:
+            self._sealed_file.close()
+        self._unfinished = (self._record, self._rows, self.lost_samples)
+        self._file = self._sealed_file = None
+        self._queue = None
+        self._record = None
+
+    def _write_pending(self) -> bool:
+        """Write the queued samples; False if the disk refused them (they stay queued)."""
         queue = self._queue
         if queue is None or not queue:
-            return
+            return True
+        batch = list(queue)
         rows, sealed = [], []
-        while queue:
-            snapshot, blinded = queue.popleft()
+        for snapshot, blinded in batch:
             row = _row(snapshot)
             if blinded:
                 sealed.append([self._rows + len(rows), *(row[i] for i in _SEALED_COLUMNS)])
@@ -248,21 +308,36 @@ class Recorder:
                     row[i] = ""
             row.append(int(blinded))
             rows.append(row)
-        if sealed:
-            self._write_sealed(sealed)
-        self._writer.writerows(rows)
-        assert self._file is not None
-        self._file.flush()
+        try:
+            if sealed:  # the hidden values first, so no row claims values not kept
+                self._sealed().append(sealed)
+            assert self._file is not None
+            self._file.append(rows)
+        except STORAGE_ERRORS as error:
+            if self._failing is None:
+                log.warning(
+                    "recording %d: samples wait in memory, the disk refuses them: %s",
+                    self._record.id if self._record else -1,
+                    error,
+                )
+            self._failing = str(error)
+            return False
+        for _ in batch:
+            queue.popleft()
         self._rows += len(rows)
+        if self._failing is not None:
+            log.warning(
+                "recording %d: the disk takes samples again",
+                self._record.id if self._record else -1,
+            )
+            self._failing = None
+        return True
 
-    def _write_sealed(self, rows: list[list[Any]]) -> None:
-        """The hidden values first (so no row claims a sealed value that is not kept)."""
+    def _sealed(self) -> _CsvFile:
         if self._sealed_file is None:
             assert self._record is not None
-            self._sealed_file = _open_private(self._store.sealed_path(self._record.id))
-            self._sealed_writer = csv.writer(self._sealed_file)
-        self._sealed_writer.writerows(rows)
-        self._sealed_file.flush()
+            self._sealed_file = _CsvFile(self._store.sealed_path(self._record.id))
+        return self._sealed_file
 
 
 def finish_orphans(store: Store) -> list[int]:

@@ -30,9 +30,11 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from typing import Any
 
 from app.persistence import (
+    STORAGE_ERRORS,
     BlindSessionRecord,
     ConflictError,
     NotFoundError,
@@ -47,7 +49,7 @@ from app.persistence.records import (
     TRIAL_AWAITING_GUESS,
     TRIAL_PENDING,
 )
-from app.persistence.validation import SLUG_PATTERN
+from app.persistence.validation import SLUG_PATTERN, safety_event_values
 from app.recorder import Recorder, finish_orphans
 from app.redaction import BlindScope, Redactor
 from app.rig_process.host import LoopStats, RigHost, RigUnavailable, exit_text, snapshot_from
@@ -408,8 +410,19 @@ class Runtime:
         the rig sends what it logged before it answers the flush)."""
         if self._host.alive:
             self._host.call("flush_events")
-        self._store_events()
-        return self.store.list_safety_events(limit)
+        try:
+            self._store_events()
+        except STORAGE_ERRORS as error:  # they stay queued; housekeeping retries
+            log.warning("safety events not stored yet (%s); listed from memory", error)
+        with self._events_lock:
+            pending = list(self._unstored)
+        stored = self.store.list_safety_events(limit)
+        now = datetime.now(UTC)
+        unstored = [
+            SafetyEventRecord(id=0, **safety_event_values(event, n, now))
+            for n, event in enumerate(reversed(pending))
+        ]
+        return (unstored + stored)[:limit]
 
     # -- blind trials ---------------------------------------------------------------------
 
@@ -608,11 +621,14 @@ class Runtime:
         with self._blind_lock:
             if self._trial_clock is not clock:
                 return  # guessed or aborted meanwhile
-            self._trial_clock = None
             try:
                 self.store.end_trial(clock.session_id, clock.n)
             except ConflictError:
+                self._trial_clock = None
                 return  # answered early or the session closed: nothing left to end
+            # Forgotten only once stored: a failed write raises, and the housekeeping
+            # thread tries again next period until the end is kept.
+            self._trial_clock = None
             log.info("session %d trial %d presented; awaiting the guess", clock.session_id, clock.n)
             self._refresh_scope(clock.session_id)
             if self._virtual_trial == (clock.session_id, clock.n):

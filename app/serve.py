@@ -1,6 +1,7 @@
 """``exoworlds serve``: the console's backend under uvicorn, with the rig at 1 kHz."""
 
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -59,6 +60,9 @@ def unusable(data_dir: Path) -> str | None:
 def run(args) -> int:
     # Whatever the server creates (database, recordings, token) is the service user's.
     os.umask(0o077)
+    # A file grown past a size limit is a write error the server reports (EFBIG, then
+    # 503 and queued data), not a reason for the kernel to kill it.
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     try:
         settings = settings_from_args(args)
         problem = unusable(settings.data_dir)

@@ -4,18 +4,35 @@ Core and store errors carry messages written for a person (field and allowed ran
 what clashed and what to do), so they are passed through unchanged.
 """
 
+import logging
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
 
 from app.persistence import ConflictError, NotFoundError
 from app.rig_process.host import RigUnavailable
 from exo_core.errors import ParameterError
 from exo_core.safety import SafetyTransitionError
 
+log = logging.getLogger("exoworlds")
+
 
 def _json(status: int, detail: str) -> JSONResponse:
     return JSONResponse({"detail": detail}, status_code=status)
+
+
+def storage_detail(error: Exception) -> str:
+    """What a failed write or read of the data says to the person who must fix it."""
+    if isinstance(error, OperationalError):
+        reason = str(error.orig) if error.orig is not None else "database error"
+    else:
+        reason = getattr(error, "strerror", None) or str(error)
+    return (
+        f"storage failed ({reason}): nothing was changed; free space in the data directory "
+        "(or bring the database back) and retry"
+    )
 
 
 def _location(loc: tuple) -> str:
@@ -40,6 +57,17 @@ def validation_detail(error: RequestValidationError) -> str:
 
 def install(app: FastAPI) -> None:
     """Register the handlers on ``app``."""
+
+    @app.exception_handler(OperationalError)
+    @app.exception_handler(OSError)
+    async def _storage(_request: Request, error: Exception) -> JSONResponse:
+        log.warning("storage failed: %s", error)
+        return _json(503, storage_detail(error))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_request: Request, error: Exception) -> JSONResponse:
+        # Starlette logs the traceback after this answer; the client still gets JSON.
+        return _json(500, f"internal error ({type(error).__name__}); the server logged it")
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_request: Request, error: RequestValidationError) -> JSONResponse:

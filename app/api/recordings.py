@@ -1,6 +1,7 @@
 """Recordings: the loop's snapshots at 200-1000 Hz in a CSV file with units in the header."""
 
 import csv
+import dataclasses
 import io
 from collections.abc import Iterator
 from datetime import datetime
@@ -10,7 +11,7 @@ from fastapi.responses import FileResponse, StreamingResponse
 from pydantic import BaseModel, Field
 
 from app.api.schemas import Model, RecordId, Text, errors
-from app.deps import RuntimeDep, StoreDep
+from app.deps import RuntimeDep
 from app.persistence import ConflictError, NotFoundError, RecordingRecord
 from app.recorder import DEFAULT_SAMPLE_RATE_HZ, merged_rows
 
@@ -33,12 +34,17 @@ class RecordingOut(BaseModel):
     n_samples: int | None
     lost_samples: int = Field(
         description="samples that never reached the file (the server read the rig's ring "
-        "too late); 0 for a complete recording"
+        "too late, or the disk refused them for longer than the server keeps them); 0 for "
+        "a complete recording"
+    )
+    incomplete: bool = Field(description="true if any sample was lost")
+    write_error: str | None = Field(
+        description="why samples wait in memory now (e.g. a full disk); null when written"
     )
     csv_url: str
 
 
-def _out(record: RecordingRecord) -> RecordingOut:
+def _out(record: RecordingRecord, write_error: str | None = None) -> RecordingOut:
     return RecordingOut(
         id=record.id,
         label=record.label,
@@ -47,6 +53,8 @@ def _out(record: RecordingRecord) -> RecordingOut:
         stopped_at=record.stopped_at,
         n_samples=record.n_samples,
         lost_samples=record.lost_samples,
+        incomplete=record.lost_samples > 0,
+        write_error=write_error,
         csv_url=f"/api/recordings/{record.id}.csv",
     )
 
@@ -67,8 +75,18 @@ def stop(runtime: RuntimeDep) -> RecordingOut:
 
 
 @router.get("/api/recordings", response_model=list[RecordingOut], responses=errors())
-def list_recordings(store: StoreDep) -> list[RecordingOut]:
-    return [_out(record) for record in store.list_recordings()]
+def list_recordings(runtime: RuntimeDep) -> list[RecordingOut]:
+    """Newest first; the running one with its samples lost so far and any write error."""
+    recorder = runtime.recorder
+    current = recorder.current
+    listed = []
+    for record in runtime.store.list_recordings():
+        if current is not None and record.id == current.id:
+            record = dataclasses.replace(record, lost_samples=recorder.lost_samples)
+            listed.append(_out(record, recorder.write_error))
+        else:
+            listed.append(_out(record))
+    return listed
 
 
 @router.get(

@@ -49,14 +49,19 @@ ERRORS = {
     404: {"model": ErrorOut, "description": "unknown id or slug"},
     409: {"model": ErrorOut, "description": "conflicts with the current state"},
     422: {"model": ErrorOut, "description": "invalid input; names the field and its range"},
-    503: {"model": ErrorOut, "description": "the rig process has stopped; a reset starts one"},
+    503: {
+        "model": ErrorOut,
+        "description": "storage failed (e.g. a full disk: nothing was changed), or the rig "
+        "process has stopped (a reset starts one)",
+    },
 }
 
 
 def errors(*codes: int) -> dict:
-    """The documented error responses of a route: 401 and 422 are on every guarded
-    route (a body with a key twice is refused before any route sees it)."""
-    return {code: ERRORS[code] for code in sorted({401, 422, *codes})}
+    """The documented error responses of a route: 401, 422 and 503 are on every guarded
+    route (a body with a key twice is refused before any route sees it; any route may
+    find its storage failing)."""
+    return {code: ERRORS[code] for code in sorted({401, 422, 503, *codes})}
 
 
 class EnvironmentOut(BaseModel):

@@ -5,6 +5,8 @@
 or :class:`exo_core.errors.ParameterError`, which the API maps to 409, 404 and 422.
 """
 
+from sqlalchemy.exc import OperationalError
+
 from app.persistence.base import default_url
 from app.persistence.records import (
     GUESSERS,
@@ -22,10 +24,15 @@ from app.persistence.records import (
 )
 from app.persistence.store import Store
 
+# What a failing disk or database raises (full, read-only, gone): callers keep what they
+# hold queued and retry, and the API answers 503.
+STORAGE_ERRORS: tuple[type[Exception], ...] = (OperationalError, OSError)
+
 __all__ = [
     "GUESSERS",
     "REVEAL_MODES",
     "SESSION_STATUSES",
+    "STORAGE_ERRORS",
     "TRIAL_STATUSES",
     "BlindSessionRecord",
     "ConflictError",
