@@ -8,8 +8,10 @@ recording says how many. Units are in the column names (SI, radians), as the hea
 
 Blinding: a sample taken while a blinded trial is on is written with its world columns
 (the world, its blend, gravity, buoyancy, drag, render_limited) empty and ``sealed`` 1;
-those values go to a side file (``N.sealed.csv``: row number, then the values) that no
-route serves. A download, allowed once nothing is blinded, merges them back in.
+during an operator-blind session every torque and angle column is emptied too
+(``sealed`` 2). The values go to a side file (``N.sealed.csv``: row number, level, then
+the values) that no route serves. A download, allowed once nothing is blinded, merges
+them back in.
 """
 
 import csv
@@ -23,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from app.persistence import STORAGE_ERRORS, ConflictError, RecordingRecord, Store
-from app.redaction import SNAPSHOT_WITHHELD
+from app.redaction import OPERATOR_WITHHELD, SNAPSHOT_WITHHELD
 from exo_core.errors import ParameterError
 
 log = logging.getLogger("exoworlds")
@@ -57,7 +59,8 @@ _COLUMNS: tuple[tuple[str, str], ...] = (
     ("safety_state", ""),
 )
 _POSITIONS = ("ankle_target_m", "ankle_actual_m")
-SEALED = "sealed"  # the last column: 1 where a blinded trial's world values were sealed
+SEALED = "sealed"  # the last column: what was sealed in the row (a level below)
+NOT_SEALED, WORLD_SEALED, OPERATOR_SEALED = 0, 1, 2
 
 
 def _expanded() -> list[tuple[str, str]]:
@@ -80,7 +83,14 @@ def header() -> list[str]:
 
 
 # Where, in a row, the columns that name the world or its torque parts are.
-_SEALED_COLUMNS = [i for i, (_, field) in enumerate(_expanded()) if field in SNAPSHOT_WITHHELD]
+_SEALED_COLUMNS = {
+    WORLD_SEALED: [i for i, (_, f) in enumerate(_expanded()) if f in SNAPSHOT_WITHHELD],
+    OPERATOR_SEALED: [
+        i
+        for i, (_, f) in enumerate(_expanded())
+        if f in SNAPSHOT_WITHHELD or f in OPERATOR_WITHHELD
+    ],
+}
 
 
 class _CsvFile:
@@ -112,17 +122,17 @@ class _CsvFile:
 def merged_rows(path, sealed_path) -> Iterator[list[str]]:
     """A recording's rows with the sealed values put back (for a download after the
     reveal); a recording without a side file is its own file."""
-    columns = _SEALED_COLUMNS
     with path.open(newline="", encoding="utf-8") as main_file:
         rows = csv.reader(main_file)
         if not sealed_path.exists():
             yield from rows
             return
         with sealed_path.open(newline="", encoding="utf-8") as sealed_file:
-            sealed = {int(r[0]): r[1:] for r in csv.reader(sealed_file) if r}
+            sealed = {int(r[0]): (int(r[1]), r[2:]) for r in csv.reader(sealed_file) if r}
         for n, row in enumerate(rows):
-            values = sealed.get(n - 1)  # row 0 is the header
-            if values is not None and len(values) == len(columns):
+            level, values = sealed.get(n - 1, (NOT_SEALED, []))  # row 0 is the header
+            columns = _SEALED_COLUMNS.get(level, [])
+            if len(values) == len(columns):
                 for i, value in zip(columns, values, strict=True):
                     row[i] = value
             yield row
@@ -183,7 +193,7 @@ class Recorder:
         store: Store,
         pull: Callable[[], None] = lambda: None,
         head: Callable[[], int] = lambda: 0,
-        blinded: Callable[[], bool] = lambda: False,
+        blinded: Callable[[], int] = lambda: NOT_SEALED,
     ):
         self._store = store
         self._pull = pull
@@ -219,8 +229,8 @@ class Recorder:
 
     def offer(self, snapshot: Any, tick: int) -> None:
         """A sample tick's snapshot (the runtime offers every ``every``-th tick); ticks
-        from before the recording started are not its own. Whether a blinded trial is on
-        is noted as it is offered, so its world values are sealed when written."""
+        from before the recording started are not its own. What is blinded now (a level
+        above) is noted as it is offered, so those values are sealed when written."""
         queue = self._queue
         if queue is not None and tick >= self._first_tick:
             if len(queue) >= self._max_pending:
@@ -300,13 +310,14 @@ class Recorder:
             return True
         batch = list(queue)
         rows, sealed = [], []
-        for snapshot, blinded in batch:
+        for snapshot, level in batch:
             row = _row(snapshot)
-            if blinded:
-                sealed.append([self._rows + len(rows), *(row[i] for i in _SEALED_COLUMNS)])
-                for i in _SEALED_COLUMNS:
+            if level != NOT_SEALED:
+                columns = _SEALED_COLUMNS[level]
+                sealed.append([self._rows + len(rows), level, *(row[i] for i in columns)])
+                for i in columns:
                     row[i] = ""
-            row.append(int(blinded))
+            row.append(level)
             rows.append(row)
         try:
             if sealed:  # the hidden values first, so no row claims values not kept

@@ -40,6 +40,21 @@ ACCESS_LOGGER = "uvicorn.access"
 # Snapshot keys withheld while blinded: the world's identity, its parts of the torque,
 # and whether rendering it reached the soft limit (which only the thickest world does).
 SNAPSHOT_WITHHELD = ("environment", "blend", "gravity", "buoyancy", "drag", "render_limited")
+# Withheld as well for the whole of an operator-blind session: every torque and angle
+# (the ankle positions too, which give the angles back). Pairs stay pairs of None.
+OPERATOR_WITHHELD_PAIRS = (
+    "theta",
+    "omega",
+    "tau_int",
+    "tau_ref",
+    "tau_motor",
+    "tau_muscle",
+    "ankle_target_m",
+    "ankle_actual_m",
+)
+OPERATOR_WITHHELD = (*OPERATOR_WITHHELD_PAIRS, "grf_n")
+# What the subject's display needs, and all it is sent (see Redactor.subject_view).
+SUBJECT_VIEW = ("t_s", "walking", "gait_phase", "ankle_target_m", "ankle_actual_m")
 # A number rounded to fewer digits than this is too common ("1", "5.0") to scrub from text.
 _MIN_ROUNDED_DIGITS = 3
 _NUMBER = re.compile(r"(?<![\w.])[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?(?![\w.])")
@@ -52,6 +67,7 @@ class BlindScope:
     session_id: int
     trial_n: int | None
     worlds: tuple[Environment, ...]
+    operator_blind: bool = False  # torques and angles withheld too, all session long
 
 
 def finite(value: Any) -> Any:
@@ -159,13 +175,33 @@ class Redactor:
         data = finite(snap.to_dict())
         # The rig names states like the enum ("ACTIVE"); the API uses the values ("active").
         data["safety_state"] = data["safety_state"].lower()
-        blinded = self._scope is not None
-        data["blinded"] = blinded
-        if blinded:
+        scope = self._scope
+        data["blinded"] = scope is not None
+        data["operator_blind"] = scope is not None and scope.operator_blind
+        if scope is not None:
             for key in SNAPSHOT_WITHHELD:
                 data[key] = None
             data["safety_cause"] = self.text(data.get("safety_cause"))
+            if scope.operator_blind:
+                for key in OPERATOR_WITHHELD_PAIRS:
+                    data[key] = [None, None]
+                data["grf_n"] = None
         return data
+
+    @property
+    def operator_blind(self) -> bool:
+        """True while an operator-blind session runs."""
+        scope = self._scope
+        return scope is not None and scope.operator_blind
+
+    def subject_view(self, snap: Any) -> dict[str, Any]:
+        """What the subject's display draws (the ankle's target and where it is), and
+        nothing else: it is the same in every world and shown during operator-blind
+        sessions too, on the subject's screen."""
+        data = finite(snap.to_dict())
+        view = {key: data[key] for key in SUBJECT_VIEW}
+        view["safety_state"] = data["safety_state"].lower()
+        return view
 
     def world(self, env: Environment | None) -> Environment | None:
         """The rendered world, or None while blinded."""

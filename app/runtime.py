@@ -50,7 +50,13 @@ from app.persistence.records import (
     TRIAL_PENDING,
 )
 from app.persistence.validation import SLUG_PATTERN, safety_event_values
-from app.recorder import Recorder, finish_orphans
+from app.recorder import (
+    NOT_SEALED,
+    OPERATOR_SEALED,
+    WORLD_SEALED,
+    Recorder,
+    finish_orphans,
+)
 from app.redaction import BlindScope, Redactor
 from app.rig_process.host import LoopStats, RigHost, RigUnavailable, exit_text, snapshot_from
 from app.rig_process.realtime import Obtained, RealtimeOptions
@@ -117,7 +123,13 @@ class Runtime:
             store,
             pull=self._read_ring,
             head=lambda: self._host.head,
-            blinded=lambda: redactor.blinded,
+            blinded=lambda: (
+                OPERATOR_SEALED
+                if redactor.operator_blind
+                else WORLD_SEALED
+                if redactor.blinded
+                else NOT_SEALED
+            ),
         )
         limits = SafetyLimits(tick_overrun_max_s=tick_overrun_s)
         exo = dataclasses.replace(ExoParameters(), command_timeout_s=drive_timeout_s)
@@ -241,6 +253,10 @@ class Runtime:
     def view(self) -> dict[str, Any]:
         """The newest tick as every operator channel sends it: redacted, with its status."""
         return {**self.redactor.snapshot(self.snapshot), **self.frame_status()}
+
+    def subject_view(self) -> dict[str, Any]:
+        """The newest tick as the subject's display needs it (see Redactor.subject_view)."""
+        return {**self.redactor.subject_view(self.snapshot), **self.frame_status()}
 
     def loop_stats(self) -> LoopStats:
         return self._host.stats()
@@ -453,7 +469,12 @@ class Runtime:
             # Blind before anything can change: a snapshot published between the store's
             # commit and the blend must already be redacted.
             self.redactor.set_scope(
-                BlindScope(session_id, None if upcoming is None else upcoming.n, worlds)
+                BlindScope(
+                    session_id,
+                    None if upcoming is None else upcoming.n,
+                    worlds,
+                    operator_blind=session.operator_blind,
+                )
             )
             try:
                 trial = self.store.start_trial(session_id)
@@ -525,10 +546,12 @@ class Runtime:
             return None
         active = next((t for t in session.trials if t.status in TRIAL_ACTIVE), None)
         presented = any(t.status != TRIAL_PENDING for t in session.trials)
-        if active is None and not (session.reveal == "at_end" and presented):
+        held = session.operator_blind or (session.reveal == "at_end" and presented)
+        if active is None and not held:
             return None
         worlds = tuple(self._world_or_placeholder(slug) for slug in session.worlds)
-        return BlindScope(session.id, None if active is None else active.n, worlds)
+        trial = None if active is None else active.n
+        return BlindScope(session.id, trial, worlds, operator_blind=session.operator_blind)
 
     def _world_or_placeholder(self, slug: str) -> Environment:
         try:

@@ -178,7 +178,12 @@ class Viewer:
         view = runtime.view()
         look = look_for(self._resolve(view["environment"]), blinded=view["blinded"])
         hip, knee = view["theta"]
-        target = self._unit_gait.sample(view["gait_phase"])
+        # The target angles too are withheld from an operator-blind session's plots.
+        target = (
+            (math.nan, math.nan)
+            if view["operator_blind"]
+            else self._unit_gait.sample(view["gait_phase"])
+        )
         row = (view["t_s"], hip, target[0], knee, target[1], *view["tau_int"], *view["tau_ref"])
         # A faulty sensor's reading arrives as None (not finite); the plot shows a gap.
         self._history.append(tuple(math.nan if v is None else v for v in row))

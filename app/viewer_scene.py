@@ -378,6 +378,8 @@ class Scene:
         world = "hidden (blinded trial)" if view["blinded"] else self._label.text
         activity = "walking" if view["walking"] else "standing"
         status = f"**World:** {world}  \n**Safety:** {view['safety_state']} &middot; {activity}"
+        if view["operator_blind"]:
+            status += "  \n**Operator blind:** torques and angles withheld"
         if self._status.content != status:
             self._status.content = status
 

@@ -40,6 +40,12 @@ class BlindSessionIn(Model):
         description="schedule seed, only with reproducible: true; default: 128 bits drawn "
         "from the operating system's secure random source",
     )
+    operator_blind: bool = Field(
+        False,
+        description="withhold every torque and angle from the operator's channels (state, "
+        "telemetry, viewer, recordings) for the whole session; the subject display keeps "
+        "the ankle target and position",
+    )
     reproducible: bool = Field(
         False,
         description="the caller chooses the seed, so the order can be known in advance: "
@@ -72,6 +78,7 @@ class BlindSessionOut(BaseModel):
         "since a drawn seed has 128 bits"
     )
     reproducible: bool = Field(description="the seed was chosen by the caller: not blind")
+    operator_blind: bool = Field(description="torques and angles withheld while it runs")
     reveal: str
     trial_duration_s: float
     guesser: str
@@ -115,6 +122,7 @@ def session_out(session: BlindSessionRecord, redactor: Redactor) -> BlindSession
         repeats=session.repeats,
         seed=str(session.seed) if finished else None,
         reproducible=session.reproducible,
+        operator_blind=session.operator_blind,
         reveal=session.reveal,
         trial_duration_s=session.trial_duration_s,
         guesser=session.guesser,
@@ -171,6 +179,7 @@ def create_session(body: BlindSessionIn, store: StoreDep, redactor: RedactorDep)
         body.trial_duration_s,
         body.guesser,
         reproducible=body.reproducible,
+        operator_blind=body.operator_blind,
     )
     return session_out(session, redactor)
 

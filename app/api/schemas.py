@@ -99,7 +99,8 @@ class StateOut(BaseModel):
 
     While a blinded trial is on, ``environment``, ``blend``, the world's parts of the
     torque (``gravity``, ``buoyancy``, ``drag``) and ``render_limited`` are null; the
-    totals stay.
+    totals stay. During an operator-blind session every angle, torque and position pair
+    is ``[null, null]`` and ``grf_n`` null as well, from its first trial to its end.
     """
 
     t_s: float = Field(description="simulated time, s")
@@ -125,6 +126,7 @@ class StateOut(BaseModel):
     safety_state: Literal["idle", "active", "fault", "estop"]
     safety_cause: str | None
     blinded: bool
+    operator_blind: bool = Field(description="torques and angles withheld from the operator")
     rig_alive: bool = Field(description="false once the rig process has stopped")
     fresh: bool = Field(
         description="the rig ticked within the last 5 ms; false for a stalled or stopped rig"

@@ -30,6 +30,9 @@ class SessionOut(BaseModel):
     walking: bool
     environment: EnvironmentOut | None = Field(description="null while a blinded trial is on")
     blinded: bool
+    operator_blind: bool = Field(
+        description="an operator-blind session runs: torques and angles are withheld"
+    )
     blind: BlindStatusOut | None
     settings: SettingsOut
     safety_state: Literal["idle", "active", "fault", "estop"]
@@ -71,6 +74,7 @@ def session_view(runtime: Runtime) -> SessionOut:
         walking=runtime.walking,
         environment=None if world is None else EnvironmentOut(**redactor.environment(world)),
         blinded=scope is not None,
+        operator_blind=redactor.operator_blind,
         blind=blind,
         settings=SettingsOut(**runtime.settings()),
         safety_state=runtime.safety_state()[0],

@@ -1,4 +1,8 @@
-"""``WS /api/telemetry?token=...&rate_hz=50``: redacted snapshots at 1-100 Hz.
+"""``WS /api/telemetry?token=...&rate_hz=50[&view=subject]``: snapshots at 1-100 Hz.
+
+``view=operator`` (the default) sends what the console shows, redacted as every
+operator channel is; ``view=subject`` sends only what the subject's display draws (the
+ankle's target and position), which an operator-blind session leaves in place.
 
 Frames are sent on absolute deadlines, each the latest snapshot at send time (the
 loop never waits for a client; a slow client misses frames instead of queueing them).
@@ -14,6 +18,7 @@ from app.deps import same_origin, websocket_token_ok
 from app.settings import TELEMETRY_RATE_RANGE_HZ
 
 router = APIRouter(tags=["telemetry"])
+VIEWS = ("operator", "subject")
 
 
 def _rate(websocket: WebSocket) -> float | None:
@@ -49,12 +54,20 @@ async def telemetry(websocket: WebSocket) -> None:
             reason=f"rate_hz: must be a number in [{low:g}, {high:g}] Hz",
         )
         return
+    view = websocket.query_params.get("view", "operator")
+    if view not in VIEWS:
+        await websocket.close(
+            code=status.WS_1008_POLICY_VIOLATION,
+            reason=f"view: must be one of {', '.join(VIEWS)}, got {view[:40]!r}",
+        )
+        return
     runtime = websocket.app.state.runtime
+    frame = runtime.subject_view if view == "subject" else runtime.view
     period = 1.0 / rate
     deadline = time.monotonic()
     try:
         while True:
-            await websocket.send_json(runtime.view())
+            await websocket.send_json(frame())
             deadline += period
             delay = deadline - time.monotonic()
             if delay < -period:  # fell behind (slow client): skip, don't burst

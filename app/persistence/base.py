@@ -139,6 +139,13 @@ class StoreBase:
                     "ALTER TABLE blind_sessions DROP COLUMN seed",
                 ):
                     connection.execute(text(statement))
+            if "operator_blind" not in columns:
+                connection.execute(
+                    text(
+                        "ALTER TABLE blind_sessions ADD COLUMN operator_blind BOOLEAN NOT NULL "
+                        "DEFAULT FALSE"
+                    )
+                )
         (self._data_dir / RECORDINGS_DIR).mkdir(parents=True, exist_ok=True)
         self._make_private()
 

@@ -125,6 +125,8 @@ class BlindSession(Base):
     seed: Mapped[str] = mapped_column("schedule_seed", String(SEED_DIGITS))
     # A caller chose the seed, so the order could be known in advance: not blind.
     reproducible: Mapped[bool]
+    # Torques and angles withheld from the operator for the whole session.
+    operator_blind: Mapped[bool] = mapped_column(default=False)
     reveal: Mapped[str] = mapped_column(String(16))
     trial_duration_s: Mapped[float]
     guesser: Mapped[str] = mapped_column(String(16))

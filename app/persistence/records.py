@@ -125,6 +125,7 @@ class BlindSessionRecord:
     repeats: int
     seed: int
     reproducible: bool  # the seed was chosen by the caller: the order could be known
+    operator_blind: bool  # torques and angles withheld from the operator throughout
     reveal: str
     trial_duration_s: float
     guesser: str

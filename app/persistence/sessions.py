@@ -53,12 +53,14 @@ class BlindSessionsMixin(StoreBase):
         guesser: str = "human",
         *,
         reproducible: bool = False,
+        operator_blind: bool = False,
     ) -> BlindSessionRecord:
         """Create a pending session and all its trials, in one transaction.
 
         The schedule is :func:`exo_core.blind.make_schedule` of ``worlds``, ``repeats``
         and ``seed``, so the session can be re-derived from its record; ``reproducible``
-        marks a seed the caller chose (the session is then not blind). Each world is a
+        marks a seed the caller chose (the session is then not blind); ``operator_blind``
+        withholds torques and angles from the operator while it runs. Each world is a
         preset or a custom world slug. ParameterError names the offending field.
         """
         reveal = check.check_choice("reveal", reveal, REVEAL_MODES)
@@ -102,6 +104,7 @@ class BlindSessionsMixin(StoreBase):
                 repeats=int(repeats),
                 seed=str(seed),
                 reproducible=bool(reproducible),
+                operator_blind=bool(operator_blind),
                 reveal=reveal,
                 trial_duration_s=duration,
                 guesser=guesser,
@@ -325,6 +328,7 @@ def _session_record(row: BlindSession) -> BlindSessionRecord:
         repeats=row.repeats,
         seed=int(row.seed),
         reproducible=row.reproducible,
+        operator_blind=row.operator_blind,
         reveal=row.reveal,
         trial_duration_s=row.trial_duration_s,
         guesser=row.guesser,

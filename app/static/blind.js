@@ -73,7 +73,11 @@ export class BlindPanel {
     const form = event.currentTarget;
     clearFormErrors(form);
     const reproducible = form.elements.reproducible.checked;
-    const body = { reveal: form.elements.reveal.value, reproducible };
+    const body = {
+      reveal: form.elements.reveal.value,
+      reproducible,
+      operator_blind: form.elements.operator_blind.checked,
+    };
     for (const name of ["subject_id", "repeats", "trial_duration_s", ...(reproducible ? ["seed"] : [])]) {
       const value = numberOrText(form.elements[name].value);
       if (value !== undefined) body[name] = value;
@@ -142,7 +146,8 @@ export class BlindPanel {
     const subject = this.panels.subjects.find((x) => x.id === s.subject_id)?.code ?? `subject ${s.subject_id}`;
     $("blind-session").hidden = false;
     $("blind-title").textContent =
-      `Session #${s.id} · ${subject} · ${s.status}${s.reproducible ? " · reproducible, not blind" : ""}`;
+      `Session #${s.id} · ${subject} · ${s.status}${s.operator_blind ? " · operator blind" : ""}` +
+      (s.reproducible ? " · reproducible, not blind" : "");
     $("blind-progress").max = total;
     $("blind-progress").value = answered + interrupted;
     $("blind-progress-text").textContent =

@@ -93,8 +93,12 @@ function renderStatus() {
     $("reset").classList.toggle("attention", stopped);
   }
   if (session) {
-    $("st-world").textContent = session.blinded ? "hidden" : session.environment?.name ?? "–";
-    $("st-world").title = session.blinded ? "a blinded trial is on: the world is not shown" : "";
+    $("st-world").textContent = session.operator_blind
+      ? "hidden · operator blind"
+      : session.blinded ? "hidden" : session.environment?.name ?? "–";
+    $("st-world").title = session.operator_blind
+      ? "an operator-blind session runs: the world, the torques and the angles are not shown"
+      : session.blinded ? "a blinded trial is on: the world is not shown" : "";
     $("st-walking").textContent = session.walking ? "walking" : "standing";
     const extra = [];
     const safety = health?.safety;

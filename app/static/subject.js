@@ -82,7 +82,7 @@ function draw() {
 
 function connect(token) {
   const scheme = location.protocol === "https:" ? "wss" : "ws";
-  const url = `${scheme}://${location.host}/api/telemetry?token=${encodeURIComponent(token)}&rate_hz=${RATE_HZ}`;
+  const url = `${scheme}://${location.host}/api/telemetry?token=${encodeURIComponent(token)}&rate_hz=${RATE_HZ}&view=subject`;
   const socket = new WebSocket(url);
   let opened = false;
   socket.addEventListener("open", () => {

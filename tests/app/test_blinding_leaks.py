@@ -21,6 +21,9 @@ import math
 import re
 import time
 
+import pytest
+from starlette.websockets import WebSocketDisconnect
+
 from exo_core.blind import DEFAULT_WORLDS, make_schedule
 from exo_core.environments import PRESETS
 from tests.app.conftest import TOKEN, make_subject, start_walking, wait_for
@@ -217,3 +220,69 @@ def test_a_recording_through_a_blinded_trial_keeps_the_world_out_of_its_files(cl
             assert row["environment"] in ("earth", "honey") and row["gravity_hip_nm"] != ""
     assert any(r["sealed"] == "1" and r["environment"] == "honey" for r in merged)
     assert merged[0]["sealed"] == "0" and merged[0]["environment"] == "earth"
+
+
+def test_an_operator_blind_session_withholds_every_torque_and_angle_until_it_ends(client, settings):
+    subject = make_subject(client)
+    start_walking(client)
+    body = {
+        "subject_id": subject,
+        "operator_blind": True,
+        "reveal": "after_each",
+        "trial_duration_s": 1.0,
+    }
+    session = client.post("/api/blind-sessions", json=body).json()
+    assert session["operator_blind"] is True
+    sid = session["id"]
+    recording = client.post(
+        "/api/recordings/start", json={"label": "operator blind", "sample_rate_hz": 250}
+    ).json()
+    client.post(f"/api/blind-sessions/{sid}/next")
+    wait_for(lambda: client.get(f"/api/blind-sessions/{sid}").json()["trials"][0]["guess"] is None)
+    wait_for(
+        lambda: (
+            client.get(f"/api/blind-sessions/{sid}").json()["trials"][0]["status"]
+            == "awaiting_guess"
+        )
+    )
+    guessed = client.post(f"/api/blind-sessions/{sid}/trials/0/guess", json={"environment": "moon"})
+    assert guessed.json()["world"] is not None  # after_each: the world is revealed...
+
+    withheld = ("theta", "omega", "tau_int", "tau_ref", "tau_motor", "tau_muscle")
+    positions = ("ankle_target_m", "ankle_actual_m")
+    state = client.get("/api/state").json()  # ...but between trials the operator is blind
+    assert state["operator_blind"] is True and state["grf_n"] is None
+    for key in (*withheld, *positions):
+        assert state[key] == [None, None], key
+    with client.websocket_connect(f"/api/telemetry?token={TOKEN}&rate_hz=100") as ws:
+        frame = ws.receive_json()
+    assert all(frame[key] == [None, None] for key in (*withheld, *positions))
+    url = f"/api/telemetry?token={TOKEN}&rate_hz=100&view=subject"
+    with client.websocket_connect(url) as ws:  # the subject's display still has its ankle
+        subject_frame = ws.receive_json()
+    assert all(math.isfinite(v) for key in positions for v in subject_frame[key])
+    assert not set(withheld) & set(subject_frame) and "environment" not in subject_frame
+    with (
+        pytest.raises(WebSocketDisconnect) as refused,
+        client.websocket_connect(url.replace("view=subject", "view=all")) as ws,
+    ):
+        ws.receive_json()
+    assert refused.value.code == 1008 and "view: must be one of operator, subject" in (
+        refused.value.reason
+    )
+    time.sleep(0.3)
+    on_disk = list(
+        csv.DictReader((settings.data_dir / "recordings" / f"{recording['id']}.csv").open())
+    )
+    sealed = [row for row in on_disk if row["sealed"] == "2"]
+    assert len(sealed) >= 100, [(r["t_s"], r["sealed"]) for r in on_disk[::25]]
+    assert all(row["tau_motor_hip_nm"] == row["theta_knee_rad"] == "" for row in sealed)
+
+    client.post(f"/api/blind-sessions/{sid}/abort")
+    wait_for(lambda: client.get("/api/state").json()["operator_blind"] is False)
+    assert all(v is not None for v in client.get("/api/state").json()["tau_ref"])
+    client.post("/api/recordings/stop")
+    merged = list(
+        csv.DictReader(io.StringIO(client.get(f"/api/recordings/{recording['id']}.csv").text))
+    )
+    assert all(row["tau_motor_hip_nm"] != "" for row in merged)

@@ -167,3 +167,43 @@ def test_subject_display_draws_both_markers_from_telemetry(server, pages):
     expect(subject.locator("#note")).to_have_text("")
     screenshot(subject, "subject-display")
     server.api.post("/api/session/stop")
+
+
+def test_an_operator_blind_session_hides_torques_and_angles_but_not_the_subject_s_ankle(
+    server, pages
+):
+    subject_id = server.api.post(
+        "/api/subjects", json={"code": "S08", "body_mass_kg": 64.0, "height_m": 1.69}
+    ).json()["id"]
+    page = open_console(pages(), server)
+    page.click("#tab-blind")
+    page.select_option("#b-subject", str(subject_id))
+    page.fill("#b-duration", "30")
+    page.check("#b-operator-blind")
+    page.click("#blind-form button[type=submit]")
+    expect(page.locator("#blind-title")).to_contain_text("S08 · pending · operator blind")
+    start_walking(page, server)
+    page.click("#blind-next")
+    expect(page.locator("#st-world")).to_have_text("hidden · operator blind")
+
+    # The viewer: no torque bars, the status says why; the API: angles and torques null.
+    wait_for(
+        lambda: (
+            not any(viewer_nodes(server)[n]["visible"] for n in ("/bars/parts", "/bars/totals"))
+        ),
+        what="the viewer to hide every torque bar",
+    )
+    state = server.get("/api/state")
+    assert state["operator_blind"] and state["tau_ref"] == state["theta"] == [None, None]
+    subject = pages()
+    subject.goto(f"{server.base}/subject#token={TOKEN}")
+    wait_for(
+        lambda: (pixels := subject.evaluate(MARKER_PIXELS))["green"] > 200 and pixels["red"] > 100,
+        what="the subject display's markers, still drawn",
+    )
+    screenshot(page, "console-operator-blind")
+
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.click("#blind-abort")
+    expect(page.locator("#st-world")).not_to_have_text(re.compile("hidden"))
+    server.api.post("/api/session/stop")
