@@ -467,7 +467,9 @@ class Runtime:
             previous = self.redactor.scope
             upcoming = next((t for t in session.trials if t.status == TRIAL_PENDING), None)
             # Blind before anything can change: a snapshot published between the store's
-            # commit and the blend must already be redacted.
+            # commit and the blend must already be redacted. The ticks before that are
+            # read first, so the recorder seals only what came after.
+            self._read_ring()
             self.redactor.set_scope(
                 BlindScope(
                     session_id,
@@ -537,6 +539,7 @@ class Runtime:
             return
         session = self.store.get_blind_session(session_id)
         scope = self._scope_for(session) if session is not None else None
+        self._read_ring()  # the recorder's samples so far, under the scope they had
         self.redactor.set_scope(scope)
         self._active_session = session_id if scope is not None else None
 

@@ -188,12 +188,13 @@ def test_a_recording_through_a_blinded_trial_keeps_the_world_out_of_its_files(cl
     recording = client.post(
         "/api/recordings/start", json={"label": "through a trial", "sample_rate_hz": 250}
     ).json()
+    csv_path = settings.data_dir / "recordings" / f"{recording['id']}.csv"
+    wait_for(lambda: len(csv_path.read_text().splitlines()) > 10, what="rows before the trial")
     body = {"subject_id": subject, "seed": SEED, "reproducible": True, "trial_duration_s": 1.5}
     sid = client.post("/api/blind-sessions", json=body).json()["id"]
     client.post(f"/api/blind-sessions/{sid}/next")  # honey, hidden
     wait_for(lambda: client.get("/api/state").json()["t_s"] > 0, what="a tick")
     time.sleep(1.0)
-    csv_path = settings.data_dir / "recordings" / f"{recording['id']}.csv"
     sealed_path = settings.data_dir / "recordings" / f"{recording['id']}.sealed.csv"
     assert client.get(f"/api/recordings/{recording['id']}.csv").status_code == 409
     on_disk = csv_path.read_text()  # what a `tail` on the server shows during the trial
