@@ -9,9 +9,9 @@ from datetime import datetime
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query, status
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, BeforeValidator, Field
 
-from app.api.schemas import ID_MAX, BodyId, Model, RecordId, Text, errors
+from app.api.schemas import ID_MAX, BodyId, Model, RecordId, Text, decimal_digits, errors
 from app.deps import RedactorDep, RuntimeDep, StoreDep
 from app.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
 from app.persistence.records import SEED_BITS, SESSION_FINISHED
@@ -22,7 +22,11 @@ from exo_core.errors import ParameterError
 
 router = APIRouter(tags=["blind"])
 
-TrialN = Annotated[int, Path(ge=0, le=ID_MAX, description="trial number, from 0")]
+TrialN = Annotated[
+    int,
+    Path(ge=0, le=ID_MAX, description="trial number, from 0"),
+    BeforeValidator(decimal_digits),
+]
 
 
 class BlindSessionIn(Model):

@@ -1,10 +1,10 @@
 """Response and request models shared by several routers, and the input types they use."""
 
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import Path, Query
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
 ID_MAX = 2**63 - 1  # the largest id a signed 64-bit column holds; larger cannot exist
 
@@ -24,7 +24,20 @@ def _storable(text: str) -> str:
 Text = Annotated[str, AfterValidator(_storable)]
 
 
-RecordId = Annotated[int, Path(ge=0, le=ID_MAX, description="record id")]
+def decimal_digits(value: Any) -> Any:
+    """A path's id as written: pydantic would take ``1.0``, ``01``, ``+1``, `` 1`` and
+    ``1_000`` for numbers, so one record would have many addresses."""
+    if isinstance(value, str) and not (
+        value.isascii() and value.isdigit() and (value == "0" or value[0] != "0")
+    ):
+        raise ValueError("must be a whole number in decimal digits without a leading 0, e.g. 12")
+    return value
+
+
+# The validator after Path(): so the OpenAPI document keeps the bounds.
+RecordId = Annotated[
+    int, Path(ge=0, le=ID_MAX, description="record id"), BeforeValidator(decimal_digits)
+]
 BodyId = Annotated[int, Field(ge=0, le=ID_MAX)]
 
 # A list of two, not a tuple: FastAPI writes tuples in a form OpenAPI 3.1 validators reject.

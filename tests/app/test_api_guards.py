@@ -66,3 +66,14 @@ def test_lists_come_a_page_at_a_time(client):
     custom = client.get("/api/environments", params={"offset": 8}).json()
     assert [w["slug"] for w in custom] == ["syrup"]
     assert len(client.get("/api/environments", params={"offset": 6, "limit": 3}).json()) == 3
+
+
+def test_a_record_has_one_address_in_decimal_digits(client):
+    subject = make_subject(client)
+    assert client.get(f"/api/subjects/{subject}").status_code == 200
+    for alias in (f"{subject}.0", f"0{subject}", f"+{subject}", f"{subject}_0", "1e0"):
+        response = client.get(f"/api/subjects/{alias}")
+        assert response.status_code == 422, alias
+        assert "decimal digits" in response.json()["detail"], alias
+    guess = client.post("/api/blind-sessions/1/trials/1.0/guess", json={"environment": "moon"})
+    assert guess.status_code == 422 and "decimal digits" in guess.json()["detail"]
