@@ -168,7 +168,7 @@ class Runtime:
 
     def start(self) -> None:
         """Recover from an unclean stop, restore the blinded scope, start the threads."""
-        self.recovered_trials = self.store.recover_after_crash()
+        self.recovered_trials = self.store.interrupt_running_trials()
         if self.recovered_trials:
             log.warning(
                 "marked %d running trial(s) interrupted after an unclean stop",
@@ -222,12 +222,32 @@ class Runtime:
         return self._world_ids[env]
 
     def _rig_exited(self, code: int) -> None:
-        if not self._host.stopping:
-            log.error(
-                "the rig process has stopped (%s): no torque reaches the leg; "
-                "a reset (POST /api/estop/reset) starts a fresh rig",
-                exit_text(code),
+        if self._host.stopping:
+            return
+        log.error(
+            "the rig process has stopped (%s): no torque reaches the leg; "
+            "a reset (POST /api/estop/reset) starts a fresh rig",
+            exit_text(code),
+        )
+        self._interrupt_trial()
+
+    def _interrupt_trial(self) -> None:
+        """A trial running when the rig stopped lost its presentation (a fresh rig starts
+        on Earth): interrupted, left out of scoring, as after an unclean stop."""
+        with self._blind_lock:
+            clock = self._trial_clock
+            if clock is None:
+                return
+            try:
+                self.store.interrupt_running_trials()
+            except STORAGE_ERRORS as error:
+                log.error("trial %d could not be marked interrupted: %s", clock.n, error)
+                return
+            self._trial_clock = None
+            log.warning(
+                "session %d trial %d interrupted: the rig stopped", clock.session_id, clock.n
             )
+            self._refresh_scope(clock.session_id)
 
     # -- what consumers read ----------------------------------------------------------
 

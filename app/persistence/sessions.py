@@ -233,8 +233,9 @@ class BlindSessionsMixin(StoreBase):
                 row.finished_at = now
             return _session_record(row)
 
-    def recover_after_crash(self) -> int:
-        """After an unclean stop, mark every running trial interrupted; return how many.
+    def interrupt_running_trials(self) -> int:
+        """Mark every running trial interrupted (after an unclean stop, or when the rig
+        process stopped during one); return how many.
 
         A running trial lost part of its presentation, so a guess about it would not be
         about what the subject was meant to feel; it is excluded from scoring, and its
@@ -243,8 +244,8 @@ class BlindSessionsMixin(StoreBase):
         still answer it. Nothing else changes; sessions stay open and :meth:`start_trial`
         goes on with the next pending trial.
 
-        Call it once at startup, before serving: it assumes no other process is running
-        trials on this database, as holds for the one console that owns the robot.
+        It assumes no other process is running trials on this database, as holds for the
+        one console that owns the robot.
         """
         with self._writing() as db:
             result = db.execute(

@@ -587,8 +587,8 @@ def test_recovery_interrupts_only_the_running_trial(store, subject):
 
     restarted = Store(url_of(store), data_dir=store.data_dir)
     try:
-        assert restarted.recover_after_crash() == 1
-        assert restarted.recover_after_crash() == 0
+        assert restarted.interrupt_running_trials() == 1
+        assert restarted.interrupt_running_trials() == 0
         after = restarted.get_blind_session(session.id)
         assert after.trials[:2] == before.trials[:2]
         assert after.trials[2] == dataclasses.replace(before.trials[2], status="interrupted")
@@ -618,7 +618,7 @@ def test_session_whose_last_trial_was_interrupted_completes(store, subject):
     store.start_trial(session.id)
     store.record_guess(session.id, 0, "moon")
     store.start_trial(session.id)
-    assert store.recover_after_crash() == 1
+    assert store.interrupt_running_trials() == 1
 
     with pytest.raises(ConflictError, match="no trials left to present; it is complete"):
         store.start_trial(session.id)
@@ -630,7 +630,7 @@ def test_session_whose_last_trial_was_interrupted_completes(store, subject):
 def test_guess_completes_a_session_with_an_interrupted_trial(store, subject):
     session = new_session(store, subject.id, ["water", "moon"])
     store.start_trial(session.id)
-    store.recover_after_crash()
+    store.interrupt_running_trials()
     store.start_trial(session.id)
     store.record_guess(session.id, 1, "water")
     assert store.get_blind_session(session.id).status == "complete"

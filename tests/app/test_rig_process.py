@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from app.runtime import Runtime
-from tests.app.conftest import start_walking
+from tests.app.conftest import make_subject, start_walking
 from tests.support import STALL_TOLERANCE_MS, wait_for
 from tests.support import gone as _gone
 
@@ -82,6 +82,30 @@ def test_a_killed_rig_is_reported_at_once_refuses_motion_and_a_reset_starts_a_fr
     assert client.get("/api/session").json()["environment"]["slug"] == "earth"
     start_walking(client)
     assert client.get("/api/state").json()["fresh"] is True
+
+
+def test_a_rig_that_dies_during_a_trial_interrupts_it(client):
+    """The fresh rig a reset starts renders Earth: the trial's presentation is lost, so
+    it is interrupted (left out of scoring), not left to end as if presented in full."""
+    subject = make_subject(client)
+    start_walking(client)
+    body = {"subject_id": subject, "trial_duration_s": 2.0, "reveal": "after_each"}
+    sid = client.post("/api/blind-sessions", json=body).json()["id"]
+    assert client.post(f"/api/blind-sessions/{sid}/next").status_code == 200
+    os.kill(client.get("/api/health").json()["rig"]["pid"], signal.SIGKILL)
+    trials = wait_for(
+        lambda: (t := client.get(f"/api/blind-sessions/{sid}").json()["trials"])[0]["status"]
+        == "interrupted"
+        and t,
+        what="trial 0 interrupted",
+    )
+    assert trials[1]["status"] == "pending"
+    time.sleep(2.2)  # past the trial's time: nothing ends it as presented
+    assert client.get(f"/api/blind-sessions/{sid}").json()["trials"][0]["status"] == "interrupted"
+    assert client.get("/api/session").json()["blind"] is None  # after_each: not blinded now
+    assert client.post("/api/estop/reset").status_code == 200
+    start_walking(client)
+    assert client.post(f"/api/blind-sessions/{sid}/next").json()["n"] == 1
 
 
 def test_an_estop_acts_within_two_ticks_while_a_thousand_commands_flood_the_channel(client):
