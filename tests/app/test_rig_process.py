@@ -94,9 +94,11 @@ def test_a_rig_that_dies_during_a_trial_interrupts_it(client):
     assert client.post(f"/api/blind-sessions/{sid}/next").status_code == 200
     os.kill(client.get("/api/health").json()["rig"]["pid"], signal.SIGKILL)
     trials = wait_for(
-        lambda: (t := client.get(f"/api/blind-sessions/{sid}").json()["trials"])[0]["status"]
-        == "interrupted"
-        and t,
+        lambda: (
+            (t := client.get(f"/api/blind-sessions/{sid}").json()["trials"])[0]["status"]
+            == "interrupted"
+            and t
+        ),
         what="trial 0 interrupted",
     )
     assert trials[1]["status"] == "pending"
