@@ -323,6 +323,7 @@ class SafetySupervisor:
         self._dt_s = dt_s
         self._state = SafetyState.IDLE
         self._cause: str | None = None
+        self._stop_faults: set[str] = set()  # kinds of fault recorded in this stop
         # Cached as plain floats: attribute lookups on one object are the cheapest path.
         self._tmax1, self._tmax2 = limits.hip_torque_max_nm, limits.knee_torque_max_nm
         self._step1 = limits.hip_torque_rate_max_nm_s * dt_s
@@ -440,6 +441,8 @@ class SafetySupervisor:
             self._record(SafetyEvent(t_s, "transition", state, state, None, f"again: {cause}"))
             return
         self._cause = cause
+        if self._state is not SafetyState.FAULT:
+            self._stop_faults = set()
         self._transition(t_s, "transition", SafetyState.ESTOP, cause, None)
 
     def fault(self, t_s: float, cause: str, joint: Literal["hip", "knee"] | None = None) -> None:
@@ -449,7 +452,7 @@ class SafetySupervisor:
         """
         if joint not in (None, "hip", "knee"):
             raise ParameterError("joint", f"must be 'hip', 'knee' or None, got {joint!r}")
-        self._fault(t_s, cause, joint)
+        self._fault(t_s, cause, joint, always=True)
 
     def reset(self, t_s: float) -> None:
         """FAULT | ESTOP -> IDLE once the output has finished ramping; clears the cause.
@@ -692,12 +695,18 @@ class SafetySupervisor:
             self._fault(t, cause, joint)
         self._fault_key_prev = key
 
-    def _fault(self, t_s: float, cause: str, joint: str | None) -> None:
-        """Enter FAULT from IDLE or ACTIVE; in FAULT or ESTOP only record the fault."""
+    def _fault(self, t_s: float, cause: str, joint: str | None, *, always: bool = False) -> None:
+        """Enter FAULT from IDLE or ACTIVE. In FAULT or ESTOP a fault the supervisor finds
+        is recorded the first time its kind (the cause up to its first ":") shows in that
+        stop, so a cause that persists (an overrun every tick) does not flood the log;
+        ``always`` records every one (faults reported from outside, the operator's)."""
+        kind = cause.split(":", 1)[0]
         if self._state in (SafetyState.IDLE, SafetyState.ACTIVE):
             self._cause = cause
+            self._stop_faults = {kind}
             self._transition(t_s, "fault", SafetyState.FAULT, cause, joint)
-        else:
+        elif always or kind not in self._stop_faults:
+            self._stop_faults.add(kind)
             self._record(SafetyEvent(t_s, "fault", self._state, self._state, joint, cause))
 
     def _transition(

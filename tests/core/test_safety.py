@@ -498,6 +498,22 @@ def test_tick_overrun_faults():
     assert faults(rig.sup)[-1].joint is None
 
 
+def test_a_fault_that_persists_is_logged_once_per_stop_and_each_new_kind_once():
+    rig = Rig()
+    rig.sup.activate(0.0)
+    for _ in range(50):  # a machine that keeps stalling: an overrun every tick
+        rig.tick(tick_late_s=0.010)
+    assert [e.cause for e in faults(rig.sup)] == ["tick overrun: 10.0 ms late (limit 5.0 ms)"]
+    rig.tick(tick_late_s=0.010, tau_int1=math.nan)  # another kind: logged, once
+    rig.tick(tick_late_s=0.010, tau_int1=math.nan)
+    kinds = [e.cause.split(":")[0] for e in faults(rig.sup)]
+    assert len(kinds) == 2 and kinds[0] == "tick overrun" and kinds[1] != kinds[0]
+    rig.sup.fault(rig.t, "injected by the operator: x")  # from outside: always logged
+    rig.sup.fault(rig.t, "injected by the operator: x")
+    assert len(faults(rig.sup)) == 4
+    assert rig.sup.cause == "tick overrun: 10.0 ms late (limit 5.0 ms)"  # the first stays
+
+
 # --- damping stop mode -----------------------------------------------------------------
 
 
