@@ -6,7 +6,7 @@ shown only once the reveal policy allows, through :mod:`app.redaction`.
 
 import secrets
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Path, Query, status
 from pydantic import BaseModel, BeforeValidator, Field
@@ -14,7 +14,7 @@ from pydantic import BaseModel, BeforeValidator, Field
 from app.api.schemas import ID_MAX, BodyId, Model, RecordId, Text, decimal_digits, errors
 from app.deps import RedactorDep, RuntimeDep, StoreDep
 from app.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
-from app.persistence.records import SEED_BITS, SESSION_FINISHED
+from app.persistence.records import SEED_BITS, SEED_MAX, SESSION_FINISHED
 from app.redaction import Redactor
 from exo_core.blind import DEFAULT_WORLDS, MAX_WORLDS, score
 from exo_core.environments import PRESET_ORDER
@@ -29,6 +29,20 @@ TrialN = Annotated[
 ]
 
 
+def _seed(value: Any) -> int | None:
+    """A seed as a number or as decimal text (so no digit is lost on its way)."""
+    if value is None:
+        return None
+    if isinstance(value, str) and value.isascii() and value.isdigit():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= SEED_MAX:
+        raise ValueError(
+            f"must be a whole number from 0 to 2**128 - 1, or its decimal digits as a "
+            f"string, got {str(value)[:60]!r}"
+        )
+    return value
+
+
 class BlindSessionIn(Model):
     subject_id: BodyId
     environments: list[Text] = Field(
@@ -37,12 +51,12 @@ class BlindSessionIn(Model):
         description=f"world slugs offered (2 to {MAX_WORLDS}, distinct)",
     )
     repeats: int = Field(1, description="blocks of permuted worlds, 1 to 50")
-    seed: int | None = Field(
+    seed: Annotated[int | str | None, BeforeValidator(_seed)] = Field(
         None,
-        ge=0,
-        le=ID_MAX,
-        description="schedule seed, only with reproducible: true; default: 128 bits drawn "
-        "from the operating system's secure random source",
+        description="schedule seed, only with reproducible: true: a whole number from 0 to "
+        "2**128 - 1, as a JSON number or as a string of decimal digits (beyond 2**53, where "
+        "JavaScript's numbers lose digits, send the string; a revealed seed is one); "
+        "default: 128 bits drawn from the operating system's secure random source",
     )
     operator_blind: bool = Field(
         False,
@@ -173,7 +187,7 @@ def create_session(body: BlindSessionIn, store: StoreDep, redactor: RedactorDep)
         )
     if body.reproducible and body.seed is None:
         raise ParameterError("seed", "a reproducible session needs the seed it reproduces")
-    seed = secrets.randbits(SEED_BITS) if body.seed is None else body.seed
+    seed = secrets.randbits(SEED_BITS) if body.seed is None else int(body.seed)
     session = store.create_blind_session(
         body.subject_id,
         body.environments,

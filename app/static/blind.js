@@ -78,10 +78,13 @@ export class BlindPanel {
       reproducible,
       operator_blind: form.elements.operator_blind.checked,
     };
-    for (const name of ["subject_id", "repeats", "trial_duration_s", ...(reproducible ? ["seed"] : [])]) {
+    for (const name of ["subject_id", "repeats", "trial_duration_s"]) {
       const value = numberOrText(form.elements[name].value);
       if (value !== undefined) body[name] = value;
     }
+    // As text: a seed may have up to 39 digits, beyond what a JavaScript number holds.
+    const seed = form.elements.seed.value.trim();
+    if (reproducible && seed) body.seed = seed;
     try {
       const session = await api("POST", "/api/blind-sessions", body);
       showMessage(`Blind session #${session.id} created: ${session.trials.length} trials.`, "info");

@@ -172,6 +172,17 @@ def test_a_blind_schedule_comes_from_128_secure_bits_no_caller_can_choose(client
     results = client.get(f"/api/blind-sessions/{created['id']}/results").json()
     assert results["reproducible_sessions"] == []
 
+    # A revealed seed reproduces its order, sent back as the text it was shown as.
+    again = {**body, "seed": str(seeds[-1]), "reproducible": True}
+    replay = client.post("/api/blind-sessions", json=again)
+    assert replay.status_code == 201, replay.text
+    replay = client.post(f"/api/blind-sessions/{replay.json()['id']}/abort").json()
+    assert replay["seed"] == str(seeds[-1])
+    assert [t["world"] for t in replay["trials"]] == make_schedule(DEFAULT_WORLDS, 1, seeds[-1])
+    for bad in (2**128, "12a", "-1", 1.5, True):
+        refused = client.post("/api/blind-sessions", json={**again, "seed": bad})
+        assert refused.status_code == 422 and "2**128 - 1" in refused.json()["detail"], bad
+
 
 def test_unknown_ids_are_404(client):
     for method, path in [
