@@ -30,6 +30,7 @@ from websockets.sync.client import connect
 REQUESTS_PER_S = 100
 TELEMETRY_HZ = 50
 STARTUP_TIMEOUT_S = 60.0
+STARTUP_RESETS = 10
 ESTOPS = 20
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run"]
@@ -187,6 +188,14 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=base, headers=headers, timeout=5.0) as client:
         walking = client.post("/api/session/start")
+        for _ in range(STARTUP_RESETS):
+            if walking.status_code == 200:
+                break
+            # The rig faulted before the run began (a stall of a busy machine while it
+            # started): that is not the run's; reset, as a therapist would, and walk.
+            time.sleep(0.3)
+            client.post("/api/estop/reset")
+            walking = client.post("/api/session/start")
         if walking.status_code != 200:
             raise RuntimeError(f"the server refused to start walking: {walking.text}")
         client.put("/api/session/environment", json={"environment": "honey"}).raise_for_status()

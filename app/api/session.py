@@ -121,7 +121,8 @@ ESTOP_REPLY_WAIT_S = 0.05
 class EstopOut(SafetyOut):
     applied: bool = Field(description="the rig has applied the e-stop (false: not within 50 ms)")
     applied_after_ticks: int | None = Field(
-        description="ticks from the request to the one that applied it (1: the next tick)"
+        description="controller ticks from the request to the one that applied it (1: the "
+        "next tick; ticks a stalled loop coasted through run no controller, so they do not count)"
     )
     latency_ms: float | None = Field(description="from the request to the tick that applied it")
 

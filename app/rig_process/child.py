@@ -225,7 +225,7 @@ class RigLoop:
                     shared["start_ns"] = start
                 dropped += missed
             if header[_ESTOP_REQUESTS] != self._estop_seen:
-                self._apply_estop(n)
+                self._apply_estop()
             if self._stopping is None:
                 self._check_host(now)
             rig.tick(tick_late_s=late / 1e9)
@@ -325,14 +325,15 @@ class RigLoop:
 
     # -- e-stop, host watch, stopping -------------------------------------------------
 
-    def _apply_estop(self, tick: int) -> None:
+    def _apply_estop(self) -> None:
         shared = self._shared
         number = shared["estop_requests"]
         self._rig.estop(shared.estop_cause())
         self._estop_seen = number
         self._estop_unacked = True
         shared["estop_applied_ns"] = time.monotonic_ns()
-        shared["estop_applied_tick"] = tick
+        # Controller ticks, not slots: ticks the robot coasted through ran no controller.
+        shared["estop_applied_ticks"] = shared["ticks"] + 1
 
     def _check_host(self, now: int) -> None:
         """The heartbeat is a counter: its age is the time since it last moved."""

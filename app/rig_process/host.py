@@ -306,7 +306,7 @@ class RigHost:
         shared = self._shared
         if shared is None or shared["estop_applied"] < number:
             return None
-        ticks = shared["estop_applied_tick"] - shared["estop_request_head"] + 1
+        ticks = shared["estop_applied_ticks"] - shared["estop_request_ticks"]
         latency = max(0, shared["estop_applied_ns"] - shared["estop_request_ns"])
         return EstopApplied(ticks, latency / 1e6)
 

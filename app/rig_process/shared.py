@@ -60,10 +60,10 @@ HEADER_FIELDS: tuple[str, ...] = (
     "heartbeats",  # server: beats so far, one every 10 ms (app.rig_process.heartbeat)
     "estop_requests",  # server: e-stops requested so far
     "estop_request_ns",  # server: when the latest was requested
-    "estop_request_head",  # server: head when it was requested
+    "estop_request_ticks",  # server: controller ticks run when it was requested
     "estop_applied",  # rig: e-stop requests applied so far
     "estop_applied_ns",  # rig: start of the tick that applied the latest
-    "estop_applied_tick",  # rig: that tick's index
+    "estop_applied_ticks",  # rig: controller ticks run, the applying one included
     "ticks",  # rig: controller ticks run
     "overruns",  # rig: ticks started more than one period late
     "dropped",  # rig: controller ticks skipped (the plant coasted through them)
@@ -226,7 +226,7 @@ class SharedRig:
         self._estop[: len(data)] = np.frombuffer(data, np.uint8)
         self["estop_cause_len"] = len(data)
         self["estop_request_ns"] = now_ns
-        self["estop_request_head"] = self["head"]
+        self["estop_request_ticks"] = self["ticks"]
         number = self["estop_requests"] + 1
         self["estop_requests"] = number  # last: the rig acts once it sees the number
         return number

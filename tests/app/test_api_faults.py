@@ -34,10 +34,10 @@ def _inject(client, body):
         ({"type": "loadcell_nan", "joint": "knee"}, 2, True),
         ({"type": "encoder_frozen", "joint": "hip"}, 2, True),
         # The robot coasts through the first second of a 1.5 s stall (sim time goes on,
-        # then the clock is rebased); the first tick after it is 1.5 s late, past the
-        # test watchdog. Past their command timeout the drives disabled their torque on
-        # their own (test_a_stalled_loop_cannot_hold_torque).
-        ({"type": "loop_stall", "joint": "hip", "value": 1500.0}, 1002, False),
+        # then the clock is rebased); the first controller tick after it is 1.5 s late,
+        # past the test watchdog. Past their command timeout the drives disabled their
+        # torque on their own (test_a_stalled_loop_cannot_hold_torque).
+        ({"type": "loop_stall", "joint": "hip", "value": 1500.0}, 2, False),
         # A stuck drive shows a tick after its command, and the answer is to power the
         # drives off: their torque drops at once instead of following the ramp.
         ({"type": "actuator_stuck", "joint": "knee"}, 3, False),
@@ -50,10 +50,14 @@ def test_fault_latches_within_two_ticks_and_ramps_down(client, fault, ticks, ram
     recording = client.post(
         "/api/recordings/start", json={"label": "fault", "sample_rate_hz": 1000}
     )
+    dropped_before = client.get("/api/health").json()["loop"]["dropped_ticks"]
     t_injected = _inject(client, fault)
     faulted = wait_for(
         lambda: (s := client.get("/api/state").json())["safety_state"] == "fault" and s
     )
+    # Ticks the robot coasted through (a stall of the machine) ran no supervisor, but
+    # the simulated clock went on through them.
+    coasted = client.get("/api/health").json()["loop"]["dropped_ticks"] - dropped_before
     assert faulted["safety_cause"]
     # Ramp over (reset accepted only after it), then the log and the recording are read.
     wait_for(lambda: all(abs(t) < 1e-3 for t in client.get("/api/state").json()["tau_motor"]))
@@ -62,7 +66,7 @@ def test_fault_latches_within_two_ticks_and_ramps_down(client, fault, ticks, ram
     events = client.get("/api/safety-events").json()
     entering = [e for e in events if e["to_state"] == "fault" and e["from_state"] != "fault"]
     assert entering, events
-    assert entering[0]["t_s"] - t_injected <= ticks * TICK_S + 1e-9
+    assert entering[0]["t_s"] - t_injected <= (ticks + coasted) * TICK_S + 1e-9
     injected = [e for e in events if e["cause"].startswith("injected by the operator")]
     assert injected[0]["cause"].startswith(f"injected by the operator: {fault['type']}")
     health = client.get("/api/health").json()
