@@ -85,7 +85,7 @@ def start_server(data_dir: Path, port: int, token: str, log: Path, rt_cpus: str 
         sys.executable, "-m", "app.cli", "serve",
         "--port", str(port),
         "--data-dir", str(data_dir),
-        "--token", token,
+        f"--token={token}",  # one word: a generated token may begin with "-"
     ]  # fmt: skip
     if rt_cpus is not None:
         command += ["--rt-cpus", rt_cpus]
