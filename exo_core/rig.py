@@ -392,6 +392,7 @@ class Rig:
         self._snapshot = None
         for _ in range(ticks):
             self._robot.coast(self.dt_s)
+            self._safety.coast()
 
     @property
     def drives_on(self) -> bool:

@@ -584,6 +584,16 @@ class SafetySupervisor:
             self._drive_pred2 += k * (out2 - self._drive_pred2)
         return self._last_output
 
+    def coast(self) -> None:
+        """A tick the loop missed (see ``Rig.coast``): the drives held the last output, so
+        the torque they will report moves on toward it as if it had been sent again.
+        Without this a drive lagging its command would read as one that does not follow
+        it after every stall."""
+        if not self.power_off_requested:
+            k = self._drive_gain
+            self._drive_pred1 += k * (self._out1 - self._drive_pred1)
+            self._drive_pred2 += k * (self._out2 - self._drive_pred2)
+
     def _check_drives(self, frame: SensorFrame) -> tuple[str, str, str | None] | None:
         """A drive whose reported torque strays from its command, frame after frame."""
         err1 = frame.tau_motor1 - self._drive_pred1

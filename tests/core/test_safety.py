@@ -514,6 +514,40 @@ def test_a_fault_that_persists_is_logged_once_per_stop_and_each_new_kind_once():
     assert rig.sup.cause == "tick overrun: 10.0 ms late (limit 5.0 ms)"  # the first stays
 
 
+def test_through_a_stall_the_drives_expected_torque_follows_the_output_they_hold():
+    """A drive lags its command (first order, 30 Hz); in a stall it converges on the
+    output it holds, and so does what the supervisor expects of it (``coast``): after
+    the stall a healthy drive is no fault, however far it had lagged."""
+    limits = SafetyLimits()
+    sup = SafetySupervisor(limits, dt_s=DT)
+    gain = 1.0 - math.exp(-2.0 * math.pi * limits.actuator_bandwidth_hz * DT)
+    drive = {"k": 0, "motor": 0.0}
+
+    def frame() -> SensorFrame:
+        drive["k"] += 1
+        k = drive["k"]
+        return SensorFrame(
+            t_s=k * DT, theta1=0.2, theta2=-0.4, omega1=0.0, omega2=0.0,
+            tau_int1=0.0, tau_int2=0.0, grf_n=300.0, encoder_seq=k, loadcell_seq=k,
+            tau_motor1=drive["motor"], tau_motor2=0.0,
+        )  # fmt: skip
+
+    def step(output: float) -> None:
+        drive["motor"] += gain * (output - drive["motor"])
+
+    sup.activate(0.0)
+    for _ in range(10):  # the output ramps at the rate limit; the drive lags far behind
+        step(sup.filter(frame(), CommandFrame(80.0, 0.0)).tau1)
+    held = sup.last_output.tau1
+    assert held - drive["motor"] > limits.actuator_tolerance_nm  # lagging by more than it
+    for _ in range(200):  # 0.2 s without a controller tick
+        drive["k"] += 1
+        step(held)
+        sup.coast()
+    sup.filter(frame(), CommandFrame(held, 0.0))
+    assert sup.state is SafetyState.ACTIVE, sup.cause
+
+
 # --- damping stop mode -----------------------------------------------------------------
 
 
