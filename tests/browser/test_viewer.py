@@ -44,12 +44,19 @@ def test_viewer_scene_holds_the_leg_markers_and_bars(server, pages):
         assert label.startswith("G ") and math.isfinite(float(label.split()[1]))
 
     # The markers are where the telemetry puts the ankle (x forward, y up from the hip).
-    # Read right after each other; the ankle moves < 3 cm in one 30 Hz frame.
+    # Read right after each other; the ankle moves < 3 cm in one 30 Hz frame, but a
+    # busy machine can hold a redraw back, so a pair read one frame apart is read again.
     hip_z = nodes["/leg"]["position"][2]
-    state = server.get("/api/state")
-    target = viewer_nodes(server)["/markers/target"]["position"]
-    assert abs(target[0] - state["ankle_target_m"][0]) < 0.05
-    assert abs(target[2] - hip_z - state["ankle_target_m"][1]) < 0.05
+
+    def marker_on_target() -> bool:
+        state = server.get("/api/state")
+        target = viewer_nodes(server)["/markers/target"]["position"]
+        return (
+            abs(target[0] - state["ankle_target_m"][0]) < 0.05
+            and abs(target[2] - hip_z - state["ankle_target_m"][1]) < 0.05
+        )
+
+    wait_for(marker_on_target, what="the target marker where the state puts the ankle")
 
     # Plots in the GUI panel; nothing in it to operate the robot; no share button.
     for title in ("Hip angle (deg)", "Knee angle (deg)", "tau_int against tau_ref (Nm)"):
