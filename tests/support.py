@@ -20,9 +20,12 @@ import pytest
 # still fail on any fault they did not inject, and the tests of the watchdogs stall the
 # loop past these limits.
 STALL_TOLERANCE_MS = 1000.0
+# The drives hold their last torque through a stall for this long: above the stalls seen
+# here (153 ms), short enough that a held torque cannot swing the leg out of range.
+DRIVE_HOLD_MS = 250.0
 STALL_TOLERANT_ENV = {
     "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(STALL_TOLERANCE_MS),
-    "EXOWORLDS_DRIVE_TIMEOUT_MS": str(STALL_TOLERANCE_MS),
+    "EXOWORLDS_DRIVE_TIMEOUT_MS": str(DRIVE_HOLD_MS),
     "EXOWORLDS_HOST_TIMEOUT_MS": str(STALL_TOLERANCE_MS),
 }
 

@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.settings import Settings
 from tests.support import (
+    DRIVE_HOLD_MS,
     STALL_TOLERANCE_MS,
     STALL_TOLERANT_ENV,
     free_port,
@@ -34,7 +35,7 @@ def settings(tmp_path) -> Settings:
         token=TOKEN,
         viewer=False,
         tick_overrun_limit_ms=STALL_TOLERANCE_MS,
-        drive_timeout_ms=STALL_TOLERANCE_MS,
+        drive_timeout_ms=DRIVE_HOLD_MS,
         host_timeout_ms=STALL_TOLERANCE_MS,
     )
 
