@@ -11,7 +11,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import OperationalError
 
-from app.persistence import ConflictError, NotFoundError
+from app.persistence import STORAGE_ERRORS, ConflictError, NotFoundError
 from app.rig_process.host import RigUnavailable
 from exo_core.errors import ParameterError
 from exo_core.safety import SafetyTransitionError
@@ -58,11 +58,12 @@ def validation_detail(error: RequestValidationError) -> str:
 def install(app: FastAPI) -> None:
     """Register the handlers on ``app``."""
 
-    @app.exception_handler(OperationalError)
-    @app.exception_handler(OSError)
     async def _storage(_request: Request, error: Exception) -> JSONResponse:
         log.warning("storage failed: %s", error)
         return _json(503, storage_detail(error))
+
+    for storage_error in STORAGE_ERRORS:
+        app.add_exception_handler(storage_error, _storage)
 
     @app.exception_handler(Exception)
     async def _unexpected(_request: Request, error: Exception) -> JSONResponse:

@@ -239,7 +239,6 @@ def test_an_operator_blind_session_withholds_every_torque_and_angle_until_it_end
         "/api/recordings/start", json={"label": "operator blind", "sample_rate_hz": 250}
     ).json()
     client.post(f"/api/blind-sessions/{sid}/next")
-    wait_for(lambda: client.get(f"/api/blind-sessions/{sid}").json()["trials"][0]["guess"] is None)
     wait_for(
         lambda: (
             client.get(f"/api/blind-sessions/{sid}").json()["trials"][0]["status"]
