@@ -63,6 +63,13 @@ def _parser() -> argparse.ArgumentParser:
         metavar="M_S",
         help="walking speed (0.3-1.5 m/s; default 2 km/h)",
     )
+    simulate.add_argument(
+        "--intensity",
+        default="auto",
+        metavar="auto|A",
+        help="the worlds' intensity, 0-1 (default auto: all of a world, or as much as the "
+        "actuators render with 10 %% to spare)",
+    )
     simulate.add_argument("--seed", type=int, default=0, metavar="S")
     simulate.add_argument("--json", action="store_true")
     simulate.add_argument("--plot", metavar="FILE.png", help="muscle vs Eq. 2 torque per world")

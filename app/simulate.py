@@ -6,7 +6,20 @@ from matplotlib.figure import Figure
 
 from exo_core import dynamics, headless
 from exo_core.environments import PRESET_ORDER, PRESETS
+from exo_core.errors import ParameterError
+from exo_core.feasibility import AUTO, Predictor, choose_intensity
 from exo_core.rig import RigConfig
+
+
+def intensity_argument(text: str) -> float | str:
+    """``--intensity``: "auto" or a number (checked against each world's a_max later)."""
+    if text == AUTO:
+        return AUTO
+    try:
+        return float(text)
+    except ValueError:
+        message = f'--intensity: must be "auto" or a number in [0, 1], got {text!r}'
+        raise ValueError(message) from None
 
 
 def _format(report: dict) -> str:
@@ -15,10 +28,13 @@ def _format(report: dict) -> str:
 
     events = report["safety_events"]
     return (
-        f"{report['environment']:<14} render {pair('rendering_error', 100):>11} %   "
+        f"{report['environment']:<14} at {100 * report['intensity']:5.1f} % "
+        f"(max {100 * report['a_max']:5.1f} %)   "
+        f"render {pair('rendering_error', 100):>11} %   "
         f"felt {pair('felt_error_nrms', 100):>11} %  r {pair('felt_r', 1, '{:.3f}'):>13}   "
         f"ankle {report['ankle_error_cm_rms']:4.1f} / {report['ankle_error_cm_peak']:4.1f} cm   "
-        f"motor {pair('peak_motor_torque_nm'):>11} Nm   events {len(events)}"
+        f"motor peak {pair('predicted_peak_motor_nm'):>11} predicted, "
+        f"{pair('measured_peak_motor_nm'):>11} measured Nm   events {len(events)}"
         + (
             "   (beyond the actuators: rendered up to the limit)"
             if report["render_limited"]
@@ -41,7 +57,7 @@ def _plot(path: str, runs) -> None:
             ax.plot(t, trace.tau_muscle[last, j], label="muscle torque")
             ax.plot(t, felt[:, j], "--", label="Eq. 2 in the world")
             ax.plot(t, trace.tau_int[last, j], label="interaction (load cell)")
-            ax.set_title(f"{env.name}, {joint}")
+            ax.set_title(f"{env.name} at {100 * env.intensity:.0f} %, {joint}")
             ax.set_ylabel("Nm")
     axes[0, 0].legend(fontsize=7)
     for ax in axes[-1]:
@@ -58,13 +74,19 @@ def run(args) -> int:
             )
     if args.strides <= headless.WARMUP_STRIDES:
         raise ValueError(f"--strides: must exceed the {headless.WARMUP_STRIDES} warm-up strides")
+    requested = intensity_argument(args.intensity)
     config = RigConfig(seed=args.seed, walking_speed_m_s=args.speed)
+    predictor = Predictor(config, config.walking_speed_m_s, config.body_weight_support)
     runs, reports = [], []
     for slug in slugs:
-        env = PRESETS[slug]
+        feasibility = predictor.of(PRESETS[slug])
+        try:
+            env = PRESETS[slug].at(choose_intensity(requested, feasibility))
+        except ParameterError as error:
+            raise ValueError(f"--intensity: {error.reason}") from None
         trace, rig = headless.run(env, args.strides, config)
         runs.append((env, trace, rig))
-        reports.append(headless.evaluate(env, trace, rig))
+        reports.append(headless.evaluate(env, trace, rig, feasibility))
         if not args.json:
             print(_format(reports[-1]), flush=True)
     if args.json:

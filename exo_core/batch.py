@@ -39,7 +39,7 @@ from exo_core.compiled import passive_drag as _drag
 from exo_core.compiled import shape_active as _shape_active
 from exo_core.compiled import soft_limit as _soft_limit
 from exo_core.controller import smoothstep
-from exo_core.environments import PRESETS, Environment
+from exo_core.environments import PRESETS, World
 from exo_core.gait import normal_gait
 from exo_core.rig import RigConfig, _mismatched
 from exo_core.subject import LEARNING_LEAD_S, PHASE_BINS, SMOOTHING_BINS
@@ -94,7 +94,7 @@ def _link_records(legs: Sequence[LegModel], exo, scale_x1: float, scale_x2: floa
     return records
 
 
-def _world_records(envs: Sequence[Environment]) -> np.ndarray:
+def _world_records(envs: Sequence[World]) -> np.ndarray:
     """Each world's G + B + D as weight * G(g=1) + drag_factor * D(rho C_D = 1)."""
     return np.array(
         [(e.g_m_s2 * (1.0 - e.buoyancy_ratio), e.drag_factor) for e in envs], WORLD_DTYPE
@@ -431,7 +431,7 @@ class BatchRig:
     def __init__(
         self,
         legs: Sequence[LegModel],
-        worlds: Sequence[Environment],
+        worlds: Sequence[World],
         config: RigConfig = RigConfig(),
         seed: int = 0,
         noise: bool = True,

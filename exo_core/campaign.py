@@ -13,6 +13,7 @@ the paper does (:mod:`exo_core.emg`), and the envelopes are correlated with the 
 estimated from the inverse dynamics of Eq. 2 for the subject's own motion in that world.
 """
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -21,8 +22,9 @@ import numpy as np
 from exo_core import blind, dynamics, emg, muscles
 from exo_core.batch import BatchRig
 from exo_core.body import LegModel
-from exo_core.environments import PRESET_ORDER, PRESETS, Environment
+from exo_core.environments import PRESET_ORDER, PRESETS, RenderedWorld, World
 from exo_core.errors import ParameterError
+from exo_core.feasibility import Predictor
 from exo_core.perception import Perceiver
 from exo_core.rig import RigConfig
 from exo_core.subject import PHASE_BINS
@@ -56,9 +58,17 @@ def draw_subjects(n: int, rng: np.random.Generator) -> list[LegModel]:
     ]
 
 
+def rendered_worlds(leg: LegModel, config: RigConfig) -> dict[str, RenderedWorld]:
+    """Every preset at its "auto" intensity for ``leg`` on ``config``'s rig."""
+    predictor = Predictor(
+        dataclasses.replace(config, leg=leg), config.walking_speed_m_s, config.body_weight_support
+    )
+    return {slug: env.at(predictor.of(env).auto_intensity) for slug, env in PRESETS.items()}
+
+
 def walk(
     legs: Sequence[LegModel],
-    worlds: Sequence[Environment],
+    worlds: Sequence[World],
     config: RigConfig,
     seed: int,
     progress: Callable[[float], None] | None = None,
@@ -104,14 +114,15 @@ class EmgCheck:
 
 
 def emg_check(
-    leg: LegModel, slug: str, profiles: Profiles, index: int, stride_time_s: float,
+    leg: LegModel, world: World, profiles: Profiles, index: int, stride_time_s: float,
     rng: np.random.Generator,
 ) -> EmgCheck:  # fmt: skip
-    """The HAM and RF EMG envelopes of a walk against the forces estimated for it."""
+    """The HAM and RF EMG envelopes of a walk against the forces estimated for it (Eq. 2
+    in the world as rendered)."""
     theta = profiles.theta[index]
     actual = muscles.static_optimization(profiles.tau_muscle[index], theta)
     estimated_tau = dynamics.inverse_dynamics(
-        leg, theta, profiles.omega[index], profiles.alpha[index], PRESETS[slug]
+        leg, theta, profiles.omega[index], profiles.alpha[index], world
     )
     estimated = muscles.static_optimization(estimated_tau, theta)
     pair = [muscles.HAMSTRINGS, muscles.RECTUS_FEMORIS]  # column indices
@@ -163,10 +174,13 @@ def run_campaign(
     def report(stage):
         return None if progress is None else (lambda f: progress(stage, f))
 
+    # Each subject walks every world at its "auto" intensity for that subject's leg, as
+    # a clinic's session would render it.
+    rendered = [rendered_worlds(leg, config) for leg in legs]
     familiar_legs = [leg for leg in legs for _ in worlds]
     familiar = walk(
         familiar_legs,
-        [PRESETS[w] for w in worlds] * subjects,
+        [rendered[i][w] for i in range(subjects) for w in worlds],
         config,
         seed,
         report("familiarization"),
@@ -178,7 +192,7 @@ def run_campaign(
     trial_world = [w for schedule in schedules for w in schedule]
     trials = walk(
         [legs[i] for i in trial_subject],
-        [PRESETS[w] for w in trial_world],
+        [rendered[i][w] for i, w in zip(trial_subject, trial_world, strict=True)],
         config,
         seed + 1,
         report("blinded trials"),
@@ -196,7 +210,7 @@ def run_campaign(
     examples: dict[str, EmgCheck] = {}
     for k, w in enumerate(worlds):
         checks = [
-            emg_check(legs[i], w, familiar, i * len(worlds) + k, stride_time, rng)
+            emg_check(legs[i], rendered[i][w], familiar, i * len(worlds) + k, stride_time, rng)
             for i in range(subjects)
         ]
         emg_r[w] = {m: float(np.mean([c.comparison.r[m] for c in checks])) for m in ("ham", "rf")}

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from exo_core import dynamics, grf
 from exo_core.body import LegModel
 from exo_core.dynamics import DRAG_MODELS, DragModel, gravity_scalar
-from exo_core.environments import PRESETS, Environment
+from exo_core.environments import PRESETS, World
 from exo_core.errors import ParameterError
 from exo_core.plant import LinkInertia
 from exo_core.robot import CommandFrame, SensorFrame
@@ -144,12 +144,12 @@ class WorldController:
         leg: LegModel,
         links: LinkInertia,
         params: ControllerParameters = ControllerParameters(),
-        world: Environment = AIR,
+        world: World = AIR,
     ):
         self.leg = leg
         self.links = links
         self.params = params
-        self._sources: list[tuple[Environment, float]] = []
+        self._sources: list[tuple[World, float]] = []
         self._target = world
         self._blend_start = -math.inf
         self._blend = 1.0
@@ -163,7 +163,8 @@ class WorldController:
         self.limited_ever = False  # since construction: a report says so
 
     @property
-    def world(self) -> Environment:
+    def world(self) -> World:
+        """The world rendered, at its intensity (the target of a blend in progress)."""
         return self._target
 
     @property
@@ -171,14 +172,15 @@ class WorldController:
         """Progress of the latest world change, 0..1 (1: the world is fully rendered)."""
         return self._blend
 
-    def set_world(self, env: Environment, t_s: float) -> None:
-        """Start blending to ``env`` from whatever is rendered now, without a step."""
+    def set_world(self, env: World, t_s: float) -> None:
+        """Start blending to ``env`` (a world, or a world at an intensity) from whatever is
+        rendered now, without a step."""
         s = self._blend
-        weights: dict[str, list] = {}
+        weights: dict[World, float] = {}
         for source, w in self._sources:
-            weights.setdefault(source.slug, [source, 0.0])[1] += w * (1.0 - s)
-        weights.setdefault(self._target.slug, [self._target, 0.0])[1] += s
-        self._sources = [(e, w) for e, w in weights.values() if w > 1e-12]
+            weights[source] = weights.get(source, 0.0) + w * (1.0 - s)
+        weights[self._target] = weights.get(self._target, 0.0) + s
+        self._sources = [(e, w) for e, w in weights.items() if w > 1e-12]
         self._target = env
         self._blend_start = t_s
         self._blend = 0.0

@@ -29,7 +29,7 @@ from typing import Literal
 import numpy as np
 
 from exo_core.body import LegModel
-from exo_core.environments import HUMAN_DENSITY_KG_M3, Environment
+from exo_core.environments import Environment
 
 DragModel = Literal["paper", "passive"]
 DRAG_MODELS: tuple[str, ...] = ("paper", "passive")
@@ -199,8 +199,8 @@ def gravity(leg: LegModel, theta, g: float) -> np.ndarray:
 
 def buoyancy(leg: LegModel, theta, env: Environment) -> np.ndarray:
     """Buoyant torques B(theta) = -(rho_F / rho_H) G(theta) of Eqs. 10-11, Nm."""
-    # The trailing axis lets a batch of worlds (arrays of rho and g) broadcast per joint.
-    ratio = np.asarray(env.rho_kg_m3 / HUMAN_DENSITY_KG_M3)[..., None]
+    # The ratio, not rho: a world at an intensity below 1 has no single fluid density.
+    ratio = env.buoyancy_ratio
     return -ratio * gravity(leg, theta, env.g_m_s2)
 
 

@@ -88,6 +88,75 @@ class Environment:
         object.__setattr__(self, "buoyancy_ratio", self.rho_kg_m3 / HUMAN_DENSITY_KG_M3)
         object.__setattr__(self, "drag_factor", self.rho_kg_m3 * cd)
 
+    # A declared world is itself rendered at full intensity: code that renders worlds
+    # reads these from either kind alike.
+    @property
+    def declared(self) -> "Environment":
+        return self
+
+    @property
+    def intensity(self) -> float:
+        return 1.0
+
+    def at(self, intensity: float) -> "RenderedWorld":
+        """This world at ``intensity`` (see :class:`RenderedWorld`)."""
+        return RenderedWorld(self, intensity)
+
+
+INTENSITY_RANGE = (0.0, 1.0)
+
+
+@dataclass(frozen=True, slots=True)
+class RenderedWorld:
+    """A world at an intensity a in [0, 1], the dose a therapist sets.
+
+    Its torque is Earth's plus ``a`` times the world's difference from Earth, in gravity,
+    buoyancy and drag alike: a = 0 is the transparent robot, a = 1 the world as declared.
+    Each of the three is linear in one coefficient (g, g rho_F / rho_H and rho_F C_D,
+    Eqs. 9-18), so the world at ``a`` is a world with those coefficients interpolated:
+    ``g_m_s2``, ``buoyancy_ratio`` and ``drag_factor`` are what the controller, the
+    subject's model and Eq. 2 read, as they read an :class:`Environment`'s. A blend
+    between two rendered worlds (the controller's) therefore blends their intensities.
+    """
+
+    declared: Environment
+    intensity: float
+    g_m_s2: float = field(init=False)
+    buoyancy_ratio: float = field(init=False)
+    drag_factor: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        a = self.intensity
+        _check_range("intensity", a, *INTENSITY_RANGE)
+        world, earth = self.declared, PRESETS["earth"]
+        g = earth.g_m_s2 + a * (world.g_m_s2 - earth.g_m_s2)
+        buoyant = earth.buoyancy_ratio * earth.g_m_s2 + a * (
+            world.buoyancy_ratio * world.g_m_s2 - earth.buoyancy_ratio * earth.g_m_s2
+        )
+        object.__setattr__(self, "intensity", float(a))
+        object.__setattr__(self, "g_m_s2", g)
+        # g = 0 only for a weightless world at a = 1, whose buoyancy is then 0 as well.
+        object.__setattr__(self, "buoyancy_ratio", buoyant / g if g > 0.0 else 0.0)
+        object.__setattr__(
+            self, "drag_factor", earth.drag_factor + a * (world.drag_factor - earth.drag_factor)
+        )
+
+    @property
+    def slug(self) -> str:
+        return self.declared.slug
+
+    @property
+    def name(self) -> str:
+        return self.declared.name
+
+    @property
+    def preset(self) -> bool:
+        return self.declared.preset
+
+
+World = Environment | RenderedWorld
+"""What the controller renders: a declared world (at intensity 1) or one at an intensity."""
+
 
 # Table I. Blank cells there repeat the value above: fluids at Earth's gravity, planets
 # in Earth's air. The paper's air viscosity, 1.8e-4 Pa s, is ten times the real value

@@ -8,7 +8,12 @@ left out (the subject is still adapting) and over the rest it reports:
   for its own motion in that world, as normalised RMS and Pearson r per joint (what
   the subject feels, whatever the controller believed);
 - ankle tracking error against the target the subject follows (cm, RMS and peak);
-- peak motor torque and the safety events of the whole run.
+- the peak motor command over the gait cycle (of the steady strides' mean profile),
+  beside the one :mod:`exo_core.feasibility` predicted, and the safety events of the
+  whole run.
+
+The world is the one rendered, at its intensity: fidelity is measured against the world
+as declared at that intensity.
 """
 
 from dataclasses import dataclass
@@ -16,10 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from exo_core import dynamics
-from exo_core.environments import Environment
+from exo_core.environments import World
+from exo_core.feasibility import Feasibility
 from exo_core.rig import Rig, RigConfig
 
 WARMUP_STRIDES = 5
+PROFILE_BINS = 100  # gait-phase bins of the mean profile the measured peak is read from
 JOINTS = ("hip", "knee")
 
 
@@ -29,6 +36,7 @@ class Trace:
 
     t_s: np.ndarray
     stride: np.ndarray
+    phase: np.ndarray
     theta: np.ndarray
     omega: np.ndarray
     alpha: np.ndarray
@@ -41,7 +49,7 @@ class Trace:
     ankle_actual_m: np.ndarray
 
 
-def run(env: Environment, strides: int, config: RigConfig = RigConfig()) -> tuple[Trace, Rig]:
+def run(env: World, strides: int, config: RigConfig = RigConfig()) -> tuple[Trace, Rig]:
     """Walk ``strides`` strides in ``env`` from a standing start; returns the trace."""
     rig = Rig(config)
     rig.set_world(env)
@@ -54,6 +62,7 @@ def run(env: Environment, strides: int, config: RigConfig = RigConfig()) -> tupl
             (
                 snap.t_s,
                 rig.strides_completed,
+                snap.gait_phase,
                 truth.theta1,
                 truth.theta2,
                 truth.omega1,
@@ -75,16 +84,17 @@ def run(env: Environment, strides: int, config: RigConfig = RigConfig()) -> tupl
     trace = Trace(
         t_s=a[:, 0],
         stride=a[:, 1].astype(int),
-        theta=a[:, 2:4],
-        omega=a[:, 4:6],
-        alpha=a[:, 6:8],
-        tau_muscle=a[:, 8:10],
-        tau_int=a[:, 10:12],
-        tau_ref=a[:, 12:14],
-        tau_motor=a[:, 14:16],
-        command=a[:, 16:18],
-        ankle_target_m=a[:, 18:20],
-        ankle_actual_m=a[:, 20:22],
+        phase=a[:, 2],
+        theta=a[:, 3:5],
+        omega=a[:, 5:7],
+        alpha=a[:, 7:9],
+        tau_muscle=a[:, 9:11],
+        tau_int=a[:, 11:13],
+        tau_ref=a[:, 13:15],
+        tau_motor=a[:, 15:17],
+        command=a[:, 17:19],
+        ankle_target_m=a[:, 19:21],
+        ankle_actual_m=a[:, 21:23],
     )
     return trace, rig
 
@@ -97,8 +107,22 @@ def _pair(values) -> dict[str, float]:
     return {joint: float(v) for joint, v in zip(JOINTS, values, strict=True)}
 
 
-def evaluate(env: Environment, trace: Trace, rig: Rig) -> dict:
-    """The report of one run (the keys of ``exoworlds simulate --json``)."""
+def profile_peak(phase: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Peak |mean over strides| of ``values`` (n, 2) binned by gait ``phase``: the peak
+    over the gait cycle, without the tick-to-tick sensor noise on top of it."""
+    bins = np.minimum((phase * PROFILE_BINS).astype(int), PROFILE_BINS - 1)
+    counts = np.bincount(bins, minlength=PROFILE_BINS)
+    visited = counts > 0
+    peaks = []
+    for j in range(values.shape[1]):
+        sums = np.bincount(bins, weights=values[:, j], minlength=PROFILE_BINS)
+        peaks.append(np.abs(sums[visited] / counts[visited]).max())
+    return np.array(peaks)
+
+
+def evaluate(env: World, trace: Trace, rig: Rig, feasibility: Feasibility | None = None) -> dict:
+    """The report of one run (the keys of ``exoworlds simulate --json``); with the
+    world's ``feasibility``, its a_max and predicted peak beside the measured one."""
     steady = trace.stride >= WARMUP_STRIDES
     felt = dynamics.inverse_dynamics(
         rig.config.leg, trace.theta[steady], trace.omega[steady], trace.alpha[steady], env
@@ -109,8 +133,14 @@ def evaluate(env: Environment, trace: Trace, rig: Rig) -> dict:
     )
     r = [np.corrcoef(muscle[:, j], felt[:, j])[0, 1] for j in range(2)]
     events = rig.safety.events
+    measured = profile_peak(trace.phase[steady], trace.command[steady])
+    predicted = None if feasibility is None else _pair(feasibility.motor_peak(env.intensity))
     return {
         "environment": env.slug,
+        "intensity": env.intensity,
+        "a_max": None if feasibility is None else feasibility.a_max,
+        "predicted_peak_motor_nm": predicted,
+        "measured_peak_motor_nm": _pair(measured),
         "rendering_error": _pair(
             _rms(trace.tau_int[steady] - trace.tau_ref[steady]) / _rms(trace.tau_ref[steady])
         ),

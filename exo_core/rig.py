@@ -28,10 +28,10 @@ from typing import NamedTuple
 from exo_core import kinematics, tick_kernel
 from exo_core.body import PAPER_SUBJECT, LegModel
 from exo_core.controller import ControllerParameters, WorldController
-from exo_core.environments import PRESETS, Environment
+from exo_core.environments import PRESETS, World
 from exo_core.errors import ParameterError
 from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
-from exo_core.plant import FAULT_KINDS, ExoParameters, PlantTruth, SimulatedRobot
+from exo_core.plant import FAULT_KINDS, ExoParameters, LinkInertia, PlantTruth, SimulatedRobot
 from exo_core.robot import ZERO_COMMAND, CommandFrame
 from exo_core.safety import (
     SafetyEvent,
@@ -131,6 +131,7 @@ class Snapshot(NamedTuple):
     t_s: float
     walking: bool
     environment: str
+    intensity: float  # of the world rendered (the target of a blend in progress), 0..1
     blend: float
     gait_phase: float
     theta: tuple[float, float]
@@ -201,6 +202,17 @@ def _mismatched(leg: LegModel, fraction: float) -> LegModel:
     )
 
 
+def controller_estimates(config: RigConfig) -> tuple[LegModel, LinkInertia]:
+    """The controller's estimates of the leg and of the frame's links: the truth off by
+    ``parameter_mismatch``, as an identification would leave them."""
+    links = config.exo.links(config.leg.thigh_length_m, config.leg.shank_length_m)
+    return _mismatched(config.leg, config.parameter_mismatch), dataclasses.replace(
+        links,
+        x1=links.x1 * (1 - config.parameter_mismatch),
+        x2=links.x2 * (1 + config.parameter_mismatch),
+    )
+
+
 class Rig:
     """A simulated exoskeleton session under control; see the module docstring.
 
@@ -221,13 +233,7 @@ class Rig:
             config.dt_s,
             config.body_weight_support,
         )
-        estimate = _mismatched(config.leg, config.parameter_mismatch)
-        true_links = self._robot.links
-        links_estimate = dataclasses.replace(
-            true_links,
-            x1=true_links.x1 * (1 - config.parameter_mismatch),
-            x2=true_links.x2 * (1 + config.parameter_mismatch),
-        )
+        estimate, links_estimate = controller_estimates(config)
         self.estimated_leg = estimate
         self._controller = WorldController(
             estimate, links_estimate, config.controller, world=PRESETS[config.world]
@@ -274,7 +280,7 @@ class Rig:
         return self._kernel.t_s if self._compiled else self._robot.t_s
 
     @property
-    def world(self) -> Environment:
+    def world(self) -> World:
         return self._controller.world  # only operator actions change it
 
     @property
@@ -324,7 +330,7 @@ class Rig:
         if self.safety.state is SafetyState.ACTIVE:
             self.safety.deactivate(self.t_s)
 
-    def set_world(self, env: Environment) -> None:
+    def set_world(self, env: World) -> None:
         self.controller.set_world(env, self.t_s)
 
     def estop(self, cause: str = "operator") -> None:
@@ -461,6 +467,7 @@ class Rig:
             self.config.leg,
             walking=self._robot.subject.walking,
             environment=self._controller.world.slug,
+            intensity=self._controller.world.intensity,
             safety_state=safety.state.name,
             safety_cause=safety.cause,
         )
@@ -472,6 +479,7 @@ def snapshot_of(
     *,
     walking: bool,
     environment: str,
+    intensity: float,
     safety_state: str,
     safety_cause: str | None,
 ) -> Snapshot:
@@ -483,6 +491,7 @@ def snapshot_of(
         t,
         walking,
         environment,
+        intensity,
         blend,
         phase,
         (th1, th2),
