@@ -7,8 +7,9 @@ catalogue, trial labels, safety causes and every log line of the server's logger
 Rule, during a blinded trial (one running or awaiting its guess, and for ``reveal:
 at_end`` the whole session until it ends):
 
-- the rendered world's name and slug are withheld (``environment: null``), and so is the
-  blend factor, which would tell whether the world changed;
+- the rendered world's name and slug are withheld (``environment: null``), and so are its
+  intensity (fixed per world when the session was made, so it would name the world) and
+  the blend factor, which would tell whether the world changed;
 - the per-component torques (gravity, buoyancy, drag) are withheld; only totals remain;
 - so is ``render_limited``: at the default speed only peanut butter's drag reaches the
   actuators' soft limit, so the flag alone would name it;
@@ -39,7 +40,15 @@ BLINDED = "[blinded]"
 ACCESS_LOGGER = "uvicorn.access"
 # Snapshot keys withheld while blinded: the world's identity, its parts of the torque,
 # and whether rendering it reached the soft limit (which only the thickest world does).
-SNAPSHOT_WITHHELD = ("environment", "blend", "gravity", "buoyancy", "drag", "render_limited")
+SNAPSHOT_WITHHELD = (
+    "environment",
+    "intensity",
+    "blend",
+    "gravity",
+    "buoyancy",
+    "drag",
+    "render_limited",
+)
 # Withheld as well for the whole of an operator-blind session: every torque and angle
 # (the ankle positions too, which give the angles back). Pairs stay pairs of None.
 OPERATOR_WITHHELD_PAIRS = (
@@ -229,6 +238,7 @@ class Redactor:
             "n": trial.n,
             "status": trial.status,
             "world": trial.world if visible else None,
+            "intensity": trial.intensity if visible else None,
             "guess": trial.guess,
             "correct": (trial.guess == trial.world) if visible and trial.guess else None,
             "started_at": trial.started_at,

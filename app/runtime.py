@@ -62,8 +62,10 @@ from app.rig_process.host import LoopStats, RigHost, RigUnavailable, exit_text, 
 from app.rig_process.realtime import Obtained, RealtimeOptions
 from app.rig_process.shared import SLOT
 from app.virtual_guesser import VirtualGuesser
-from exo_core.environments import PRESETS, Environment
+from exo_core.environments import PRESETS, Environment, World
 from exo_core.errors import ParameterError
+from exo_core.feasibility import AUTO, Feasibility, Predictor, choose_intensity
+from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S
 from exo_core.plant import ExoParameters
 from exo_core.rig import FAULT_KINDS, RigConfig, Snapshot
 from exo_core.safety import SafetyEvent, SafetyLimits
@@ -140,9 +142,12 @@ class Runtime:
         self._host_lock = threading.Lock()  # held while a fresh rig replaces a dead one
         self.rig_restarts = 0
         # The rig knows worlds by number: the server numbers each world it sends.
-        self._worlds: list[Environment] = []
-        self._world_ids: dict[Environment, int] = {}
-        self._world = PRESETS[self._config.world]
+        self._worlds: list[World] = []
+        self._world_ids: dict[World, int] = {}
+        self._world: World = PRESETS[self._config.world]
+        # The intensity the operator asked for: "auto" follows a_max as settings change.
+        self._intensity_request: float | str = AUTO
+        self._predictors: dict[tuple[float, float], Predictor] = {}
         self._snapshot: Snapshot | None = None
         self._snapshot_key: tuple[int, int] | None = None  # (tick, status generation)
         self._limited_at_s = -math.inf  # simulated time the rendering last hit the soft limit
@@ -213,9 +218,10 @@ class Runtime:
         earth = PRESETS[self._config.world]
         self._host, self._worlds, self._world_ids = host, [earth], {earth: 0}
         self._world, self._cursor, self._snapshot_key = earth, 0, None
+        self._intensity_request = AUTO
         self._walking_speed = self._config.walking_speed_m_s
 
-    def _number(self, env: Environment) -> int:
+    def _number(self, env: World) -> int:
         if env not in self._world_ids:
             self._world_ids[env] = len(self._worlds)
             self._worlds.append(env)
@@ -259,8 +265,8 @@ class Runtime:
         key = (int(row[SLOT["tick"]]), int(row[SLOT["status_gen"]]))
         if key != self._snapshot_key:
             gen, cause = host.cause()
-            slug = self._worlds[int(row[SLOT["world_id"]])].slug
-            snapshot = snapshot_from(row, self._config, slug, cause if gen == key[1] else None)
+            world = self._worlds[int(row[SLOT["world_id"]])]
+            snapshot = snapshot_from(row, self._config, world, cause if gen == key[1] else None)
             self._limited_at_s = row[SLOT["limited_at_s"]]
             self._snapshot, self._snapshot_key = snapshot, key
         return self._snapshot
@@ -299,9 +305,34 @@ class Runtime:
         }
 
     @property
-    def world(self) -> Environment:
-        """The world rendered (the target of a blend in progress)."""
+    def world(self) -> World:
+        """The world rendered, at its intensity (the target of a blend in progress)."""
         return self._world
+
+    @property
+    def intensity_request(self) -> float | str:
+        """What the operator asked for the world rendered: "auto" or a number."""
+        return self._intensity_request
+
+    def feasibility(
+        self,
+        env: Environment,
+        walking_speed_m_s: float | None = None,
+        body_weight_support: float | None = None,
+    ) -> Feasibility:
+        """How much of ``env`` this rig renders at a speed and support (default: now's)."""
+        settings = self.settings()
+        speed = settings["walking_speed_m_s"] if walking_speed_m_s is None else walking_speed_m_s
+        support = (
+            settings["body_weight_support"] if body_weight_support is None else body_weight_support
+        )
+        key = (float(speed), float(support))
+        predictor = self._predictors.get(key)
+        if predictor is None:
+            if len(self._predictors) > 64:  # settings are few; a scripted sweep is not
+                self._predictors.clear()
+            predictor = self._predictors[key] = Predictor(self._config, *key)
+        return predictor.of(env)
 
     def safety_state(self) -> tuple[str, str | None]:
         """The supervisor's state name ("idle", "active", "fault", "estop") and cause, now.
@@ -359,8 +390,10 @@ class Runtime:
             )
         return record.to_environment()
 
-    def set_environment(self, env: Environment) -> None:
-        """Blend to ``env``; refused (ConflictError) while a blind session owns the rig."""
+    def set_environment(self, env: Environment, intensity: float | str = AUTO) -> None:
+        """Blend to ``env`` at ``intensity`` ("auto": all of it, or as much as fits);
+        refused (ConflictError) while a blind session owns the rig, and (ParameterError
+        naming a_max) for an intensity beyond what the actuators render."""
         with self._blind_lock:
             scope = self.redactor.scope
             if scope is not None:
@@ -368,10 +401,12 @@ class Runtime:
                     f"blind session {scope.session_id} is running and hides the world; "
                     "the world cannot be changed until it is complete or aborted"
                 )
-            self._render(env)
-        log.info("rendering world %s", env.slug)
+            value = choose_intensity(intensity, self.feasibility(env))
+            self._render(env.at(value))
+            self._intensity_request = intensity
+        log.info("rendering world %s at %.1f %%", env.slug, 100.0 * value)
 
-    def _render(self, env: Environment) -> None:
+    def _render(self, env: World) -> None:
         self._host.call("set_world", env, self._number(env))
         self._world = env
 
@@ -408,11 +443,76 @@ class Runtime:
 
     def update_settings(
         self, walking_speed_m_s: float | None, body_weight_support: float | None
-    ) -> None:
-        """Apply the given settings (both checked before either is applied)."""
-        self._host.call("update_settings", walking_speed_m_s, body_weight_support)
-        if walking_speed_m_s is not None:
-            self._walking_speed = float(walking_speed_m_s)
+    ) -> str | None:
+        """Apply the given settings (both checked before either is applied), keeping the
+        world within the actuators: "auto" follows the new a_max; a fixed intensity the
+        new settings would put beyond it is lowered to it first (the blend done before
+        the settings change), and the notice saying so is returned.
+
+        Refused (ConflictError) while a blind session runs: its intensities were fixed
+        at its speed and support.
+        """
+        with self._blind_lock:
+            running = self.store.running_blind_session()
+            if running is not None:
+                raise ConflictError(
+                    f"blind session {running} is running; its worlds' intensities were fixed "
+                    "at its speed and support, which stay as they are until it is complete "
+                    "or aborted"
+                )
+            settings = self.settings()
+            speed = (
+                settings["walking_speed_m_s"] if walking_speed_m_s is None else walking_speed_m_s
+            )
+            support = (
+                settings["body_weight_support"]
+                if body_weight_support is None
+                else body_weight_support
+            )
+            self._check_settings(speed, support)
+            world, request = self._world, self._intensity_request
+            feasibility = self.feasibility(world.declared, speed, support)
+            notice = None
+            if request == AUTO:
+                target = feasibility.auto_intensity
+                if abs(target - world.intensity) > 5e-4:
+                    notice = (
+                        f"{world.name}: intensity auto, now {100 * target:.1f} % (was "
+                        f"{100 * world.intensity:.1f} %) at {speed:.2f} m/s and "
+                        f"{100 * support:.0f} % support"
+                    )
+            else:
+                target = min(float(request), feasibility.a_max)
+                if target < request:
+                    notice = (
+                        f"{world.name}: intensity lowered from {100 * request:.1f} % to "
+                        f"{100 * target:.1f} %, the most the actuators render at "
+                        f"{speed:.2f} m/s and {100 * support:.0f} % support"
+                    )
+                    self._intensity_request = target
+            if target < world.intensity:
+                # Down first, and wait for the blend: the new settings at the old
+                # intensity could take the torque past the limits.
+                self._render(world.declared.at(target))
+                time.sleep(self._config.controller.blend_time_s + 0.05)
+            self._host.call("update_settings", walking_speed_m_s, body_weight_support)
+            if walking_speed_m_s is not None:
+                self._walking_speed = float(walking_speed_m_s)
+            if target > world.intensity:
+                self._render(world.declared.at(target))
+        if notice is not None:
+            log.warning("%s", notice)
+        return notice
+
+    @staticmethod
+    def _check_settings(speed: Any, support: Any) -> None:
+        """The rig's own checks, before a prediction is made for the values."""
+        RigConfig(walking_speed_m_s=speed, body_weight_support=support)
+        if not (isinstance(speed, int | float) and SPEED_MIN_M_S <= speed <= SPEED_MAX_M_S):
+            raise ParameterError(
+                "walking_speed_m_s",
+                f"must be in [{SPEED_MIN_M_S}, {SPEED_MAX_M_S}] m/s, got {speed!r}",
+            )
 
     def inject_fault(self, kind: str, joint: str, value: float | None) -> float:
         """Break a part of the simulated robot; return the sim time it happened at (s).
@@ -474,6 +574,17 @@ class Runtime:
                         f"blind session {owner} owns the rig until it is complete or aborted; "
                         f"finish or abort it before running session {session_id}"
                     )
+            settings = self.settings()
+            fixed_for = (session.walking_speed_m_s, session.body_weight_support)
+            now = (settings["walking_speed_m_s"], settings["body_weight_support"])
+            if fixed_for[0] is not None and any(
+                abs(a - b) > 1e-9 for a, b in zip(fixed_for, now, strict=True)
+            ):
+                raise ConflictError(
+                    f"session {session_id}'s intensities were fixed at {fixed_for[0]:.3g} m/s "
+                    f"and {fixed_for[1]:.3g} support; the rig is at {now[0]:.3g} m/s and "
+                    f"{now[1]:.3g}: set those back (PUT /api/session/settings) to run it"
+                )
             state = self.safety_state()[0]
             if state != "active":
                 raise ConflictError(
@@ -483,7 +594,9 @@ class Runtime:
             worlds = tuple(self.resolve_world(slug) for slug in session.worlds)
             if session.guesser == "virtual":
                 # The virtual subject's unblinded familiarization, before its first trial.
-                self._virtual.familiarize(session_id, worlds)
+                self._virtual.familiarize(
+                    session_id, tuple(w.at(session.intensity(w.slug)) for w in worlds)
+                )
             previous = self.redactor.scope
             upcoming = next((t for t in session.trials if t.status == TRIAL_PENDING), None)
             # Blind before anything can change: a snapshot published between the store's
@@ -504,11 +617,12 @@ class Runtime:
                 self.redactor.set_scope(previous)
                 self._refresh_scope(session_id)
                 raise
-            env = worlds[session.worlds.index(trial.world)]
+            env = worlds[session.worlds.index(trial.world)].at(trial.intensity)
             if session.guesser == "virtual":
                 self._virtual_trial = (session_id, trial.n)
                 self._virtual.start_trial()
             self._render(env)
+            self._intensity_request = env.intensity
             self._active_session = session_id
             self._trial_clock = _TrialClock(
                 session_id, trial.n, time.monotonic() + session.trial_duration_s
@@ -612,8 +726,8 @@ class Runtime:
             if recorder.current is not None:
                 recorder.lose(read.lost)
                 for row in rows[rows[:, SLOT["tick"]] % recorder.every == 0]:
-                    slug = self._worlds[int(row[SLOT["world_id"]])].slug
-                    snapshot = snapshot_from(row, self._config, slug, None)
+                    world = self._worlds[int(row[SLOT["world_id"]])]
+                    snapshot = snapshot_from(row, self._config, world, None)
                     recorder.offer(snapshot, int(row[SLOT["tick"]]))
             if self._virtual.collecting and len(rows):
                 muscle = rows[:, [SLOT["tau_muscle_hip"], SLOT["tau_muscle_knee"]]]

@@ -73,11 +73,12 @@ PUBLISHED_FIELDS = (
     "gait_phase",
 )
 
-# Below 70 % support the ground reaction's joint torques at the (fixed) hip's leg exceed
-# what the actuators can cancel within their render limit, and the simulated leg is
-# pushed past its range (measured: 0.6 faults within seconds in Earth, Jupiter and honey;
-# 0.7 walks on). A rig on this robot refuses less support.
-BODY_WEIGHT_SUPPORT_RANGE = (0.7, 1.0)
+# With the hip held, the controller cancels the ground reaction's joint torques (Eq. 6).
+# Below 83 % support that alone comes within 10 % of the render limit's soft bend at
+# every speed (exo_core.feasibility; a test holds the floor to it), so even the
+# transparent robot would clip; below 70 % the simulated leg is pushed past its range
+# (measured at 0.6). A rig on this robot refuses less than 85 %.
+BODY_WEIGHT_SUPPORT_RANGE = (0.85, 1.0)
 
 
 @dataclass(frozen=True)

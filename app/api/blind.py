@@ -16,9 +16,11 @@ from app.deps import RedactorDep, RuntimeDep, StoreDep
 from app.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
 from app.persistence.records import SEED_BITS, SEED_MAX, SESSION_FINISHED
 from app.redaction import Redactor
+from app.runtime import Runtime
 from exo_core.blind import DEFAULT_WORLDS, MAX_WORLDS, score
 from exo_core.environments import PRESET_ORDER
 from exo_core.errors import ParameterError
+from exo_core.feasibility import AUTO, choose_intensity
 
 router = APIRouter(tags=["blind"])
 
@@ -72,6 +74,13 @@ class BlindSessionIn(Model):
     reveal: Literal["at_end", "after_each"] = "at_end"
     trial_duration_s: float = Field(30.0, description="presentation per trial, 1 to 600 s")
     guesser: Literal["human", "virtual"] = "human"
+    intensities: Literal["auto"] | dict[Text, float | Literal["auto"]] = Field(
+        "auto",
+        description='each offered world\'s intensity, 0 to its a_max: "auto" for all (each '
+        'world at min(1, a_max)), or a map slug -> number or "auto" (a world left out is '
+        "auto); fixed now, at the current speed and support, which stay locked while the "
+        "session runs",
+    )
 
 
 class TrialOut(BaseModel):
@@ -79,6 +88,9 @@ class TrialOut(BaseModel):
     n: int
     status: str
     world: str | None = Field(description="the true world; null until revealed")
+    intensity: float | None = Field(
+        description="the world's intensity as rendered; null until revealed"
+    )
     guess: str | None
     correct: bool | None = Field(description="null until the world is revealed")
     started_at: datetime | None
@@ -97,6 +109,12 @@ class BlindSessionOut(BaseModel):
     )
     reproducible: bool = Field(description="the seed was chosen by the caller: not blind")
     operator_blind: bool = Field(description="torques and angles withheld while it runs")
+    intensities: dict[str, float] | None = Field(
+        description="each offered world's intensity, fixed at creation; null while a blinded "
+        "trial is on (like the worlds' parameters) and for sessions made before intensities"
+    )
+    walking_speed_m_s: float | None = Field(description="the speed the intensities are for")
+    body_weight_support: float | None = Field(description="the support they are for")
     reveal: str
     trial_duration_s: float
     guesser: str
@@ -129,6 +147,9 @@ class ResultsOut(BaseModel):
     chance: float
     p_value: float = Field(description="exact one-sided binomial test against chance")
     kappa: float | None = Field(description="Cohen's kappa")
+    intensities: dict[str, list[float]] = Field(
+        description="per world, the intensities its scored trials were rendered at"
+    )
 
 
 def session_out(session: BlindSessionRecord, redactor: Redactor) -> BlindSessionOut:
@@ -141,6 +162,11 @@ def session_out(session: BlindSessionRecord, redactor: Redactor) -> BlindSession
         seed=str(session.seed) if finished else None,
         reproducible=session.reproducible,
         operator_blind=session.operator_blind,
+        intensities=None
+        if redactor.blinded or not session.intensities
+        else dict(session.intensities),
+        walking_speed_m_s=session.walking_speed_m_s,
+        body_weight_support=session.body_weight_support,
         reveal=session.reveal,
         trial_duration_s=session.trial_duration_s,
         guesser=session.guesser,
@@ -166,9 +192,43 @@ def _results(store: Store, sessions: list[BlindSessionRecord]) -> ResultsOut:
         labels = list(DEFAULT_WORLDS)
     trials = store.session_trials_for_scoring(ids) if ids else []
     reproducible = sorted(s.id for s in sessions if s.reproducible)
+    rendered: dict[str, set[float]] = {}
+    for s in sessions:
+        for t in s.trials:
+            if t.intensity is not None and t.guess is not None:
+                rendered.setdefault(t.world, set()).add(t.intensity)
     return ResultsOut(
-        session_ids=ids, reproducible_sessions=reproducible, **score(trials, labels).to_dict()
+        session_ids=ids,
+        reproducible_sessions=reproducible,
+        intensities={slug: sorted(rendered[slug]) for slug in labels if slug in rendered},
+        **score(trials, labels).to_dict(),
     )
+
+
+def _fixed_intensities(body: BlindSessionIn, runtime: Runtime) -> dict[str, float]:
+    """Each offered world's intensity, "auto" evaluated now at the current settings."""
+    requested = body.intensities
+    if isinstance(requested, dict):
+        stray = [slug for slug in requested if slug not in body.environments]
+        if stray:
+            raise ParameterError(
+                "intensities", f"names worlds not offered: {stray[:5]}; offered are "
+                f"{body.environments}"
+            )  # fmt: skip
+    fixed = {}
+    for slug in dict.fromkeys(body.environments):
+        wanted = requested.get(slug, AUTO) if isinstance(requested, dict) else AUTO
+        try:
+            world = runtime.resolve_world(slug)
+        except NotFoundError:
+            fixed[slug] = 1.0  # the store refuses the session, naming every unknown world
+            continue
+        feasibility = runtime.feasibility(world)
+        try:
+            fixed[slug] = choose_intensity(wanted, feasibility)
+        except ParameterError as error:
+            raise ParameterError(f"intensities.{slug}", error.reason) from None
+    return fixed
 
 
 @router.post(
@@ -177,7 +237,8 @@ def _results(store: Store, sessions: list[BlindSessionRecord]) -> ResultsOut:
     status_code=status.HTTP_201_CREATED,
     responses=errors(422),
 )
-def create_session(body: BlindSessionIn, store: StoreDep, redactor: RedactorDep):
+def create_session(body: BlindSessionIn, runtime: RuntimeDep):
+    store, redactor = runtime.store, runtime.redactor
     if body.seed is not None and not body.reproducible:
         raise ParameterError(
             "seed",
@@ -188,6 +249,8 @@ def create_session(body: BlindSessionIn, store: StoreDep, redactor: RedactorDep)
     if body.reproducible and body.seed is None:
         raise ParameterError("seed", "a reproducible session needs the seed it reproduces")
     seed = secrets.randbits(SEED_BITS) if body.seed is None else int(body.seed)
+    intensities = _fixed_intensities(body, runtime)
+    settings = runtime.settings()
     session = store.create_blind_session(
         body.subject_id,
         body.environments,
@@ -198,6 +261,9 @@ def create_session(body: BlindSessionIn, store: StoreDep, redactor: RedactorDep)
         body.guesser,
         reproducible=body.reproducible,
         operator_blind=body.operator_blind,
+        intensities=intensities,
+        walking_speed_m_s=settings["walking_speed_m_s"],
+        body_weight_support=settings["body_weight_support"],
     )
     return session_out(session, redactor)
 

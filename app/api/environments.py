@@ -1,12 +1,16 @@
 """The world catalogue: the eight presets and the custom worlds an operator defines."""
 
-from fastapi import APIRouter, Response, status
-from pydantic import Field
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Response, status
+from pydantic import BaseModel, Field
 
 from app.api.schemas import PAGE_MAX, EnvironmentOut, Limit, Model, Offset, Text, errors
 from app.deps import RedactorDep, RuntimeDep, StoreDep
 from app.persistence import ConflictError, NotFoundError
 from exo_core.environments import PRESETS
+from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S
+from exo_core.rig import BODY_WEIGHT_SUPPORT_RANGE
 
 router = APIRouter(tags=["environments"])
 
@@ -36,6 +40,65 @@ def list_environments(
 @router.get("/api/environments/{slug}", response_model=EnvironmentOut, responses=errors(404))
 def get_environment(slug: str, runtime: RuntimeDep) -> EnvironmentOut:
     return EnvironmentOut(**runtime.redactor.environment(runtime.resolve_world(slug)))
+
+
+class JointPair(BaseModel):
+    hip: float
+    knee: float
+
+
+class FeasibilityOut(BaseModel):
+    """How much of a world the actuators render at a speed and support, predicted from
+    the controller's own estimates over the gait cycle (torques in Nm)."""
+
+    environment: str
+    walking_speed_m_s: float
+    body_weight_support: float
+    margin: float = Field(description="the share of each limit kept free (0.1: 10 %)")
+    a_max: float = Field(description="the largest intensity within the limits, 0 to 1")
+    feasible: bool = Field(description="false: not even the transparent robot fits")
+    binding: Literal["motor", "rendered", "none"] = Field(
+        description="which limit sets a_max (none: the whole world fits)"
+    )
+    motor_peak_full: JointPair = Field(description="peak motor command at intensity 1")
+    motor_peak_at_max: JointPair = Field(description="peak motor command at a_max")
+    rendered_peak_full: JointPair = Field(description="peak rendered torque at intensity 1")
+    rendered_peak_at_max: JointPair = Field(description="peak rendered torque at a_max")
+    motor_limit: JointPair = Field(description="the safety supervisor's torque limits")
+    render_limit: JointPair = Field(
+        description="where the controller's soft limit starts to bend the rendered torque"
+    )
+
+
+@router.get(
+    "/api/environments/{slug}/feasibility",
+    response_model=FeasibilityOut,
+    responses=errors(404, 409),
+)
+def get_feasibility(
+    slug: str,
+    runtime: RuntimeDep,
+    speed_m_s: Annotated[
+        float | None,
+        Query(ge=SPEED_MIN_M_S, le=SPEED_MAX_M_S, description="default: the current speed"),
+    ] = None,
+    support: Annotated[
+        float | None,
+        Query(
+            ge=BODY_WEIGHT_SUPPORT_RANGE[0],
+            le=BODY_WEIGHT_SUPPORT_RANGE[1],
+            description="body-weight support; default: the current one",
+        ),
+    ] = None,
+) -> FeasibilityOut:
+    """The world's a_max and its predicted peaks at intensity 1 and at a_max."""
+    if runtime.redactor.blinded:
+        # A world's a_max and peaks are its parameters in other units.
+        raise ConflictError(
+            "feasibility is not given during a blinded trial; ask after the session"
+        )
+    env = runtime.resolve_world(slug)
+    return FeasibilityOut(**runtime.feasibility(env, speed_m_s, support).to_dict())
 
 
 @router.post(

@@ -110,7 +110,7 @@ class SafetyOut(BaseModel):
 class StateOut(BaseModel):
     """The latest control tick. Angles rad (OpenSim convention), torques Nm, positions m.
 
-    While a blinded trial is on, ``environment``, ``blend``, the world's parts of the
+    While a blinded trial is on, ``environment``, ``intensity``, ``blend``, the world's parts of the
     torque (``gravity``, ``buoyancy``, ``drag``) and ``render_limited`` are null; the
     totals stay. During an operator-blind session every angle, torque and position pair
     is ``[null, null]`` and ``grf_n`` null as well, from its first trial to its end.
@@ -119,6 +119,9 @@ class StateOut(BaseModel):
     t_s: float = Field(description="simulated time, s")
     walking: bool
     environment: str | None
+    intensity: float | None = Field(
+        description="the world's intensity, 0 (transparent) to 1 (as declared); null while blinded"
+    )
     blend: float | None = Field(description="progress of a world change, 0..1")
     gait_phase: float
     theta: Pair

@@ -2,7 +2,7 @@
 
 import asyncio
 import time
-from typing import Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
@@ -17,7 +17,7 @@ router = APIRouter(tags=["session"])
 
 class SettingsOut(BaseModel):
     walking_speed_m_s: float
-    body_weight_support: float = Field(description="fraction of body weight carried, 0.7-1")
+    body_weight_support: float = Field(description="fraction of body weight carried, 0.85-1")
 
 
 class BlindStatusOut(BaseModel):
@@ -26,9 +26,18 @@ class BlindStatusOut(BaseModel):
     trial_ends_in_s: float | None = Field(description="time left in the presentation")
 
 
+class IntensityOut(BaseModel):
+    value: float = Field(description="the intensity rendered, 0 (transparent) to 1 (as declared)")
+    requested: float | Literal["auto"] = Field(
+        description='what was asked: "auto" (min(1, a_max), following the settings) or a number'
+    )
+    a_max: float = Field(description="the most the actuators render at the current settings")
+
+
 class SessionOut(BaseModel):
     walking: bool
     environment: EnvironmentOut | None = Field(description="null while a blinded trial is on")
+    intensity: IntensityOut | None = Field(description="null while a blinded trial is on")
     blinded: bool
     operator_blind: bool = Field(
         description="an operator-blind session runs: torques and angles are withheld"
@@ -41,16 +50,25 @@ class SessionOut(BaseModel):
         description="the world's torque reached the actuators' soft limit in the last 2 s "
         "(a world beyond the actuators at this speed); null while blinded"
     )
+    notice: str | None = Field(
+        None, description="what the request changed besides what it asked (an intensity lowered)"
+    )
 
 
 class EnvironmentChoiceIn(Model):
     environment: Text = Field(description="slug of a preset or custom world")
+    intensity: Annotated[float, Field(ge=0.0, le=1.0)] | Literal["auto"] = Field(
+        "auto",
+        description="0 (the transparent robot) to 1 (the world as declared), at most the "
+        'world\'s a_max at the current settings; "auto" (default): min(1, a_max)',
+    )
 
 
 class SettingsIn(Model):
     walking_speed_m_s: float | None = Field(None, description="0.3 to 1.5 m/s")
     body_weight_support: float | None = Field(
-        None, description="fraction carried, 0.7 to 1 (less exceeds the actuators)"
+        None, description="fraction carried, 0.85 to 1 (with less, the ground reaction's torque alone nears "
+        "the render limit)"
     )
 
 
@@ -58,10 +76,17 @@ class EstopIn(Model):
     cause: Text = Field("operator", max_length=200, description="why, for the safety log")
 
 
-def session_view(runtime: Runtime) -> SessionOut:
+def session_view(runtime: Runtime, notice: str | None = None) -> SessionOut:
     redactor = runtime.redactor
     world = redactor.world(runtime.world)
     scope = redactor.scope
+    intensity = None
+    if world is not None:
+        intensity = IntensityOut(
+            value=world.intensity,
+            requested=runtime.intensity_request,
+            a_max=runtime.feasibility(world.declared).a_max,
+        )
     blind = None
     if scope is not None:
         blind = BlindStatusOut(
@@ -72,7 +97,10 @@ def session_view(runtime: Runtime) -> SessionOut:
     recording = runtime.recorder.current
     return SessionOut(
         walking=runtime.walking,
-        environment=None if world is None else EnvironmentOut(**redactor.environment(world)),
+        environment=None
+        if world is None
+        else EnvironmentOut(**redactor.environment(world.declared)),
+        intensity=intensity,
         blinded=scope is not None,
         operator_blind=redactor.operator_blind,
         blind=blind,
@@ -81,6 +109,7 @@ def session_view(runtime: Runtime) -> SessionOut:
         recording_id=None if recording is None else recording.id,
         # Only the thickest world reaches the limit: while blinded the flag would name it.
         render_limited=None if scope is not None else runtime.render_limited,
+        notice=notice,
     )
 
 
@@ -93,7 +122,8 @@ def get_session(runtime: RuntimeDep) -> SessionOut:
     "/api/session/environment", response_model=SessionOut, responses=errors(404, 409, 422, 503)
 )
 def set_environment(body: EnvironmentChoiceIn, runtime: RuntimeDep) -> SessionOut:
-    runtime.set_environment(runtime.resolve_world(body.environment))
+    """Blend to a world at an intensity; 422 names a_max for an intensity beyond it."""
+    runtime.set_environment(runtime.resolve_world(body.environment), body.intensity)
     return session_view(runtime)
 
 
@@ -109,10 +139,14 @@ def stop(runtime: RuntimeDep) -> SessionOut:
     return session_view(runtime)
 
 
-@router.put("/api/session/settings", response_model=SessionOut, responses=errors(422, 503))
+@router.put("/api/session/settings", response_model=SessionOut, responses=errors(409, 422, 503))
 def update_settings(body: SettingsIn, runtime: RuntimeDep) -> SessionOut:
-    runtime.update_settings(body.walking_speed_m_s, body.body_weight_support)
-    return session_view(runtime)
+    """Change speed or support. The world stays within the actuators: "auto" follows the
+    new a_max, and a fixed intensity beyond it is lowered to it (``notice`` says so; the
+    reply then waits the 1.5 s blend, which is done before the settings change). 409
+    while a blind session runs."""
+    notice = runtime.update_settings(body.walking_speed_m_s, body.body_weight_support)
+    return session_view(runtime, notice)
 
 
 ESTOP_REPLY_WAIT_S = 0.05

@@ -146,6 +146,14 @@ class StoreBase:
                         "DEFAULT FALSE"
                     )
                 )
+            if "intensities_json" not in columns:
+                for statement in (
+                    "ALTER TABLE blind_sessions ADD COLUMN intensities_json TEXT",
+                    "ALTER TABLE blind_sessions ADD COLUMN walking_speed_m_s FLOAT",
+                    "ALTER TABLE blind_sessions ADD COLUMN body_weight_support FLOAT",
+                    "ALTER TABLE trials ADD COLUMN intensity FLOAT",
+                ):
+                    connection.execute(text(statement))
         (self._data_dir / RECORDINGS_DIR).mkdir(parents=True, exist_ok=True)
         self._make_private()
 

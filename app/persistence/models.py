@@ -127,6 +127,12 @@ class BlindSession(Base):
     reproducible: Mapped[bool]
     # Torques and angles withheld from the operator for the whole session.
     operator_blind: Mapped[bool] = mapped_column(default=False)
+    # Each offered world's intensity, fixed at creation (a JSON object slug -> number),
+    # and the speed and support they were fixed for. Null in sessions made before
+    # intensities existed: those rendered every world as declared.
+    intensities_json: Mapped[str | None] = mapped_column(Text)
+    walking_speed_m_s: Mapped[float | None]
+    body_weight_support: Mapped[float | None]
     reveal: Mapped[str] = mapped_column(String(16))
     trial_duration_s: Mapped[float]
     guesser: Mapped[str] = mapped_column(String(16))
@@ -148,6 +154,7 @@ class Trial(Base):
     )
     n: Mapped[int] = mapped_column(primary_key=True, autoincrement=False)
     world: Mapped[str] = mapped_column(String(SLUG_MAX_LEN))
+    intensity: Mapped[float | None]  # rendered, recorded when the trial starts
     status: Mapped[str] = mapped_column(String(16), index=True)
     started_at: Mapped[datetime | None]
     ended_at: Mapped[datetime | None]

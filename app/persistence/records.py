@@ -103,6 +103,7 @@ class TrialRecord:
     session_id: int
     n: int
     world: str
+    intensity: float | None  # the world's intensity as rendered; None until it starts
     status: str
     started_at: datetime | None
     ended_at: datetime | None
@@ -126,6 +127,11 @@ class BlindSessionRecord:
     seed: int
     reproducible: bool  # the seed was chosen by the caller: the order could be known
     operator_blind: bool  # torques and angles withheld from the operator throughout
+    # Each offered world's intensity, fixed at creation for this speed and support
+    # (empty, and both None, for a session made before intensities: all at 1).
+    intensities: dict[str, float]
+    walking_speed_m_s: float | None
+    body_weight_support: float | None
     reveal: str
     trial_duration_s: float
     guesser: str
@@ -133,6 +139,10 @@ class BlindSessionRecord:
     created_at: datetime
     finished_at: datetime | None
     trials: tuple[TrialRecord, ...]
+
+    def intensity(self, slug: str) -> float:
+        """The intensity world ``slug`` is rendered at in this session."""
+        return self.intensities.get(slug, 1.0)
 
     @property
     def active_trial(self) -> TrialRecord | None:

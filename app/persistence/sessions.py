@@ -1,7 +1,7 @@
 """Blind sessions and their trials: the blinded perception protocol's durable state."""
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
@@ -54,14 +54,18 @@ class BlindSessionsMixin(StoreBase):
         *,
         reproducible: bool = False,
         operator_blind: bool = False,
+        intensities: Mapping[str, float] | None = None,
+        walking_speed_m_s: float | None = None,
+        body_weight_support: float | None = None,
     ) -> BlindSessionRecord:
         """Create a pending session and all its trials, in one transaction.
 
         The schedule is :func:`exo_core.blind.make_schedule` of ``worlds``, ``repeats``
         and ``seed``, so the session can be re-derived from its record; ``reproducible``
         marks a seed the caller chose (the session is then not blind); ``operator_blind``
-        withholds torques and angles from the operator while it runs. Each world is a
-        preset or a custom world slug. ParameterError names the offending field.
+        withholds torques and angles from the operator while it runs; ``intensities``
+        fixes each offered world's intensity, for the speed and support given. Each world
+        is a preset or a custom world slug. ParameterError names the offending field.
         """
         reveal = check.check_choice("reveal", reveal, REVEAL_MODES)
         guesser = check.check_choice("guesser", guesser, GUESSERS)
@@ -76,6 +80,11 @@ class BlindSessionsMixin(StoreBase):
         offered = worlds if isinstance(worlds, str | bytes) else tuple(worlds)
         schedule = make_schedule(offered, repeats, seed)
         offered = tuple(offered)
+        if intensities is not None:
+            if set(intensities) != set(offered):
+                raise ParameterError("intensities", "must give one intensity per offered world")
+            for slug, value in intensities.items():
+                check.check_number(f"intensities.{slug}", value, 0.0, 1.0, "")
         now = utc_now()
         with self._writing() as db:
             if db.get(Subject, subject_id) is None:
@@ -105,6 +114,9 @@ class BlindSessionsMixin(StoreBase):
                 seed=str(seed),
                 reproducible=bool(reproducible),
                 operator_blind=bool(operator_blind),
+                intensities_json=None if intensities is None else json.dumps(dict(intensities)),
+                walking_speed_m_s=walking_speed_m_s,
+                body_weight_support=body_weight_support,
                 reveal=reveal,
                 trial_duration_s=duration,
                 guesser=guesser,
@@ -115,6 +127,13 @@ class BlindSessionsMixin(StoreBase):
             db.add(row)
             db.flush()
             return _session_record(row)
+
+    def running_blind_session(self) -> int | None:
+        """The id of a session that is running (presented a trial, not yet finished)."""
+        with self._reading() as db:
+            return db.scalars(
+                select(BlindSession.id).where(BlindSession.status == SESSION_RUNNING).limit(1)
+            ).first()
 
     def get_blind_session(self, session_id: int) -> BlindSessionRecord | None:
         """The session with all its trials, TRUE worlds included, or None."""
@@ -153,6 +172,8 @@ class BlindSessionsMixin(StoreBase):
             if trial is not None:
                 trial.status = TRIAL_RUNNING
                 trial.started_at = now
+                intensities = json.loads(row.intensities_json or "{}")
+                trial.intensity = intensities.get(trial.world, 1.0)
                 row.status = SESSION_RUNNING
                 return _trial_record(trial)
             row.status = SESSION_COMPLETE
@@ -313,6 +334,7 @@ def _trial_record(row: Trial) -> TrialRecord:
         row.session_id,
         row.n,
         row.world,
+        row.intensity,
         row.status,
         row.started_at,
         row.ended_at,
@@ -330,6 +352,9 @@ def _session_record(row: BlindSession) -> BlindSessionRecord:
         seed=int(row.seed),
         reproducible=row.reproducible,
         operator_blind=row.operator_blind,
+        intensities=json.loads(row.intensities_json or "{}"),
+        walking_speed_m_s=row.walking_speed_m_s,
+        body_weight_support=row.body_weight_support,
         reveal=row.reveal,
         trial_duration_s=row.trial_duration_s,
         guesser=row.guesser,

@@ -49,7 +49,7 @@ from typing import Any
 
 from app.rig_process import realtime
 from app.rig_process.shared import HEADER, SAFETY_STATES, SharedRig, lateness_bin
-from exo_core.environments import Environment
+from exo_core.environments import World
 from exo_core.errors import ParameterError
 from exo_core.rig import PUBLISHED_FIELDS, Rig, RigConfig
 from exo_core.safety import SafetyEvent, SafetyState, SafetyTransitionError
@@ -383,7 +383,7 @@ class RigLoop:
 
     # -- commands ---------------------------------------------------------------------
 
-    def _set_world(self, env: Environment, world_id: int) -> None:
+    def _set_world(self, env: World, world_id: int) -> None:
         self._rig.set_world(env)
         self._world_id = world_id
 

@@ -41,6 +41,7 @@ from app.rig_process.shared import (
     SharedRig,
     lateness_quantile_ms,
 )
+from exo_core.environments import World
 from exo_core.errors import ParameterError
 from exo_core.rig import PUBLISHED_FIELDS, RigConfig, Snapshot, snapshot_of
 from exo_core.safety import SafetyEvent, SafetyTransitionError
@@ -406,13 +407,14 @@ class RigHost:
             self._ready.set()
 
 
-def snapshot_from(row, config: RigConfig, environment: str, cause: str | None) -> Snapshot:
-    """The :class:`Snapshot` a slot holds (the world's slug and the cause come apart)."""
+def snapshot_from(row, config: RigConfig, world: World, cause: str | None) -> Snapshot:
+    """The :class:`Snapshot` a slot holds (the world and the cause come apart)."""
     return snapshot_of(
         row[_PUBLISHED].tolist(),
         config.leg,
         walking=bool(row[SLOT["walking"]]),
-        environment=environment,
+        environment=world.slug,
+        intensity=world.intensity,
         safety_state=SAFETY_STATES[int(row[SLOT["safety_state"]])],
         safety_cause=cause,
     )

@@ -229,8 +229,8 @@ function describeSettings() {
   const speed = Number($("set-speed").value);
   const bws = Number($("set-bws").value);
   $("set-speed-hint").textContent = Number.isFinite(speed) ? `0.3–1.5 · ${(speed * 3.6).toFixed(1)} km/h` : "0.3–1.5";
-  const inRange = Number.isFinite(bws) && bws >= 0.7 && bws <= 1;
-  $("set-bws-hint").textContent = inRange ? `0.7–1 · ${(bws * 100).toFixed(0)} % carried` : "0.7–1";
+  const inRange = Number.isFinite(bws) && bws >= 0.85 && bws <= 1;
+  $("set-bws-hint").textContent = inRange ? `0.85–1 · ${(bws * 100).toFixed(0)} % carried` : "0.85–1";
 }
 
 $("set-speed").addEventListener("input", describeSettings);

@@ -67,10 +67,10 @@ def test_values_are_taken_as_typed(client, route, body, field):
 
 def test_settings_are_checked_by_the_core(client):
     changed = client.put(
-        "/api/session/settings", json={"walking_speed_m_s": 1.0, "body_weight_support": 0.8}
+        "/api/session/settings", json={"walking_speed_m_s": 1.0, "body_weight_support": 0.85}
     )
     assert changed.status_code == 200
-    assert changed.json()["settings"] == {"walking_speed_m_s": 1.0, "body_weight_support": 0.8}
+    assert changed.json()["settings"] == {"walking_speed_m_s": 1.0, "body_weight_support": 0.85}
     fast = client.put("/api/session/settings", json={"walking_speed_m_s": 3})
     assert fast.status_code == 422
     assert fast.json()["detail"] == "walking_speed_m_s: must be in [0.3, 1.5] m/s, got 3.0"
@@ -79,10 +79,10 @@ def test_settings_are_checked_by_the_core(client):
     )
     assert heavy.status_code == 422 and "body_weight_support" in heavy.json()["detail"]
     after = client.get("/api/session").json()["settings"]
-    assert after == {"walking_speed_m_s": 1.0, "body_weight_support": 0.8}  # nothing applied
+    assert after == {"walking_speed_m_s": 1.0, "body_weight_support": 0.85}  # nothing applied
     little = client.put("/api/session/settings", json={"body_weight_support": 0.5})
     assert little.status_code == 422
-    assert little.json()["detail"].startswith("body_weight_support: must be in [0.7, 1]")
+    assert little.json()["detail"].startswith("body_weight_support: must be in [0.85, 1]")
 
 
 def test_estop_latches_until_reset(client):
@@ -164,12 +164,3 @@ def test_health_reports_the_loop(client):
     # machine's stalls may cause) are counted apart and never exceed the ones that ran.
     wait_for(lambda: client.get("/api/health").json()["loop"]["ticks"] >= loop["ticks"] + 50)
     assert 0 <= loop["dropped_ticks"] < loop["ticks"]
-
-
-def test_a_world_beyond_the_actuators_is_said_to_be(client):
-    start_walking(client)
-    assert client.get("/api/session").json()["render_limited"] is False
-    client.put("/api/session/environment", json={"environment": "peanut_butter"})
-    wait_for(lambda: client.get("/api/session").json()["render_limited"], timeout_s=10.0)
-    client.put("/api/session/environment", json={"environment": "earth"})
-    wait_for(lambda: client.get("/api/session").json()["render_limited"] is False, timeout_s=15.0)

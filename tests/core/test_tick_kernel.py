@@ -31,7 +31,7 @@ def _scenario(rig: Rig):
     yield from ticks(3000)
     rig.set_world(PRESETS["water"])
     rig.set_walking_speed(1.0)
-    rig.set_body_weight_support(0.8)
+    rig.set_body_weight_support(0.85)
     yield from ticks(2500)
     rig.stop_walking()
     yield from ticks(1500)
