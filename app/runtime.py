@@ -148,6 +148,7 @@ class Runtime:
         # The intensity the operator asked for: "auto" follows a_max as settings change.
         self._intensity_request: float | str = AUTO
         self._predictors: dict[tuple[float, float], Predictor] = {}
+        self._feasible: dict[tuple[Environment, float, float], Feasibility] = {}
         self._snapshot: Snapshot | None = None
         self._snapshot_key: tuple[int, int] | None = None  # (tick, status generation)
         self._limited_at_s = -math.inf  # simulated time the rendering last hit the soft limit
@@ -327,12 +328,19 @@ class Runtime:
             settings["body_weight_support"] if body_weight_support is None else body_weight_support
         )
         key = (float(speed), float(support))
+        known = self._feasible.get((env, *key))
+        if known is not None:  # every session view asks for the world on
+            return known
         predictor = self._predictors.get(key)
         if predictor is None:
             if len(self._predictors) > 64:  # settings are few; a scripted sweep is not
                 self._predictors.clear()
+                self._feasible.clear()
             predictor = self._predictors[key] = Predictor(self._config, *key)
-        return predictor.of(env)
+        if len(self._feasible) > 1024:
+            self._feasible.clear()
+        result = self._feasible[(env, *key)] = predictor.of(env)
+        return result
 
     def safety_state(self) -> tuple[str, str | None]:
         """The supervisor's state name ("idle", "active", "fault", "estop") and cause, now.

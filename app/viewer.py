@@ -176,7 +176,11 @@ class Viewer:
         runtime, scene, server = self._runtime, self._scene, self._server
         assert scene is not None and server is not None
         view = runtime.view()
-        look = look_for(self._resolve(view["environment"]), blinded=view["blinded"])
+        look = look_for(
+            self._resolve(view["environment"]),
+            blinded=view["blinded"],
+            intensity=1.0 if view["intensity"] is None else view["intensity"],
+        )
         hip, knee = view["theta"]
         # The target angles too are withheld from an operator-blind session's plots.
         target = (

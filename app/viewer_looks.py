@@ -5,6 +5,7 @@ planets by their sky and ground. While a blinded trial is on every world looks t
 (:data:`NEUTRAL`), labelled "hidden".
 """
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -47,10 +48,20 @@ CUSTOM_FLUID: RGB = (90, 160, 170)
 FLUID_MIN_RHO_KG_M3 = 10.0
 
 
-def look_for(env: Environment | None, *, blinded: bool) -> WorldLook:
-    """The look of ``env``; neutral while blinded (or with no world to show)."""
+def look_for(env: Environment | None, *, blinded: bool, intensity: float = 1.0) -> WorldLook:
+    """The look of ``env``; neutral while blinded (or with no world to show). A world
+    below full intensity says so in its label; its colours stay the world's."""
     if blinded or env is None:
         return NEUTRAL
+    look = _look(env)
+    if intensity < 1.0:
+        share = 100.0 * intensity
+        shown = f"{share:.1f}" if share < 10.0 else f"{min(share, 99.0):.0f}"
+        look = dataclasses.replace(look, label=f"{look.label} at {shown} %")
+    return look
+
+
+def _look(env: Environment) -> WorldLook:
     if env.slug in _FLUIDS:
         colour, opacity = _FLUIDS[env.slug]
         return WorldLook(env.name, colour, opacity, *_FLUID_SKY, _FLUID_FLOOR)

@@ -17,7 +17,9 @@ within bounds follows in closed form. ``a_max`` keeps, with ``margin`` to spare:
 
 - the rendered torque under the point where the controller's soft limit starts to bend
   (80 % of its render limit), so nothing is clipped;
-- the motor command under the supervisor's torque limits, so no limit event is logged.
+- the motor command under the supervisor's torque limits, so no limit event is logged;
+- the leg's buoyant lift (a negative apparent weight) under ``MAX_LIFT`` times its Earth
+  weight, beyond which the subject's knee is pushed into its hyperextension limit.
 
 The filters are applied as first-order low-passes on the periodic cycle (in the
 frequency domain), which is what they settle to over a steady walk.
@@ -39,6 +41,12 @@ AUTO = "auto"  # the intensity that renders all of a world, or as much as fits
 DEFAULT_MARGIN = 0.10
 SAMPLES = 1000
 SOFT_LIMIT_KNEE = 0.8  # controller.soft_limit is the identity below this share of its limit
+# In a world denser than the body the leg floats. Where it floats with more than about
+# 0.43 of its Earth weight, the subject, who expects Earth, lets the rendered lift push
+# its knee into the supervisor's hyperextension limit in the first strides (measured:
+# 150 random worlds at their torque limits, exoworlds' virtual subject; from -0.43 g on).
+# The bound keeps 10 % under that; honey, the paper's most buoyant world, floats at 0.36.
+MAX_LIFT = 0.38
 JOINTS = ("hip", "knee")
 
 
@@ -70,7 +78,7 @@ class Feasibility:
     rendered_peak_at_max: tuple[float, float]
     motor_limit: tuple[float, float]  # the supervisor's torque limits
     render_limit: tuple[float, float]  # where the controller's soft limit starts to bend
-    binding: str  # which bound sets a_max: "motor", "rendered" or "none" (a_max = 1)
+    binding: str  # what sets a_max: "motor", "rendered", "lift" or "none" (a_max = 1)
     # The motor command over the cycle is motor_base + a * motor_gain, (samples, 2) in Nm.
     motor_base: np.ndarray = field(repr=False, compare=False)
     motor_gain: np.ndarray = field(repr=False, compare=False)
@@ -109,6 +117,19 @@ class Feasibility:
 
 def _pair(values) -> tuple[float, float]:
     return float(values[0]), float(values[1])
+
+
+def _apparent_weight(env: Environment) -> float:
+    """The leg's weight per unit mass in ``env`` (m/s^2): g (1 - rho_F / rho_H)."""
+    return env.g_m_s2 * (1.0 - env.buoyancy_ratio)
+
+
+def _lift_bound(env: Environment) -> float:
+    """The largest intensity at which the leg's buoyant lift stays within MAX_LIFT."""
+    earth, world = _apparent_weight(AIR), _apparent_weight(env)
+    if world >= earth:
+        return 1.0
+    return min(1.0, earth * (1.0 + MAX_LIFT) / (earth - world))
 
 
 def _largest(c0: np.ndarray, c1: np.ndarray, bound: np.ndarray) -> tuple[float, float]:
@@ -207,9 +228,11 @@ class Predictor:
         motor_bound = scale * np.array(self.motor_limit)
         r_lo, r_hi = _largest(ref0, ref1, render_bound)
         m_lo, m_hi = _largest(motor0, motor1, motor_bound)
+        l_hi = _lift_bound(env)
         feasible = max(r_lo, m_lo) <= 0.0 <= min(r_hi, m_hi)
-        a_max = max(0.0, min(r_hi, m_hi)) if feasible else 0.0
-        binding = "none" if a_max >= 1.0 else ("rendered" if r_hi < m_hi else "motor")
+        a_max = max(0.0, min(r_hi, m_hi, l_hi)) if feasible else 0.0
+        bounds = {"rendered": r_hi, "motor": m_hi, "lift": l_hi}
+        binding = "none" if a_max >= 1.0 else min(bounds, key=bounds.get)
 
         def peak(c0, c1, a):
             return _pair(np.abs(c0 + a * c1).max(axis=0))
@@ -266,11 +289,16 @@ def choose_intensity(requested: float | str, feasibility: Feasibility) -> float:
     if requested > feasibility.a_max + 1e-9:
         f = feasibility
         shown = math.floor(f.a_max * 1000.0) / 1000.0  # never above a_max as printed
+        why = (
+            "the leg would float so strongly that its knee is pushed into hyperextension"
+            if f.binding == "lift"
+            else f"the motor or the rendered torque comes within {100 * f.margin:.0f} % of "
+            "its limit"
+        )
         raise ParameterError(
             "intensity",
             f"{requested:g} is above a_max = {shown:.3f} for {f.environment} at "
             f"{f.walking_speed_m_s:.2f} m/s and {100 * f.body_weight_support:.0f} % support "
-            f"(beyond it the motor or the rendered torque comes within "
-            f'{100 * f.margin:.0f} % of its limit); use at most {shown:.3f} or "auto"',
+            f'(beyond it {why}), so use at most {shown:.3f} or "auto"',
         )
     return float(requested)

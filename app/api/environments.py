@@ -57,8 +57,9 @@ class FeasibilityOut(BaseModel):
     margin: float = Field(description="the share of each limit kept free (0.1: 10 %)")
     a_max: float = Field(description="the largest intensity within the limits, 0 to 1")
     feasible: bool = Field(description="false: not even the transparent robot fits")
-    binding: Literal["motor", "rendered", "none"] = Field(
-        description="which limit sets a_max (none: the whole world fits)"
+    binding: Literal["motor", "rendered", "lift", "none"] = Field(
+        description="what sets a_max: the motor or the rendered torque's limit, the leg's "
+        "buoyant lift (more floats the knee into hyperextension), or none (all of it fits)"
     )
     motor_peak_full: JointPair = Field(description="peak motor command at intensity 1")
     motor_peak_at_max: JointPair = Field(description="peak motor command at a_max")

@@ -67,8 +67,9 @@ class EnvironmentChoiceIn(Model):
 class SettingsIn(Model):
     walking_speed_m_s: float | None = Field(None, description="0.3 to 1.5 m/s")
     body_weight_support: float | None = Field(
-        None, description="fraction carried, 0.85 to 1 (with less, the ground reaction's torque alone nears "
-        "the render limit)"
+        None,
+        description="fraction carried, 0.85 to 1 (with less, the ground reaction's torque "
+        "alone nears the render limit)",
     )
 
 

@@ -5,7 +5,7 @@
 import {
   api, clearFormErrors, currentToken, failed, keepToken, numberOrText, setToken, showFormErrors, showMessage, takeToken,
 } from "/lib.js";
-import { Panels } from "/panels.js";
+import { Panels, percent } from "/panels.js";
 import { BlindPanel } from "/blind.js";
 
 const POLL_MS = 500;
@@ -93,12 +93,15 @@ function renderStatus() {
     $("reset").classList.toggle("attention", stopped);
   }
   if (session) {
+    const world = session.environment;
+    const dose = session.intensity;
     $("st-world").textContent = session.operator_blind
       ? "hidden · operator blind"
-      : session.blinded ? "hidden" : session.environment?.name ?? "–";
+      : session.blinded ? "hidden" : world ? `${world.name} · ${percent(dose.value)}` : "–";
     $("st-world").title = session.operator_blind
       ? "an operator-blind session runs: the world, the torques and the angles are not shown"
-      : session.blinded ? "a blinded trial is on: the world is not shown" : "";
+      : session.blinded ? "a blinded trial is on: the world is not shown"
+      : world ? `${world.name} at intensity ${percent(dose.value)}${dose.requested === "auto" ? " (auto)" : ""}; at most ${percent(dose.a_max)} at ${session.settings.walking_speed_m_s.toFixed(2)} m/s` : "";
     $("st-walking").textContent = session.walking ? "walking" : "standing";
     const extra = [];
     const safety = health?.safety;
@@ -248,6 +251,7 @@ $("settings-form").addEventListener("submit", async (event) => {
     app.session = await api("PUT", "/api/session/settings", body);
     fillSettings(app.session.settings);
     showMessage("Walking settings applied.", "info");
+    if (app.session.notice) showMessage(app.session.notice, "warn");
   } catch (error) {
     showFormErrors(form, error, "Applying the walking settings");
   }

@@ -83,7 +83,7 @@ export async function api(method, path, body) {
 
 // -- messages ---------------------------------------------------------------------------
 
-const MESSAGE_MS = { error: 15000, info: 6000 };
+const MESSAGE_MS = { error: 15000, warn: 12000, info: 6000 };
 const MAX_MESSAGES = 3;
 
 /** Show `text` in the message area; errors stay longer. Returns the element. */

@@ -11,14 +11,24 @@ const SWATCH = {
   earth: "#6eaaeb", moon: "#8c8c94", mars: "#b05630", jupiter: "#c4925f",
 };
 
+/** An intensity or a_max as a percentage: "11 %", "8.4 %". */
+export function percent(x) {
+  const p = 100 * x;
+  return `${p < 10 ? p.toFixed(1) : p >= 99.5 && p < 100 ? "99" : p.toFixed(0)} %`;
+}
+
 export class Panels {
   constructor() {
     this.envs = [];
+    this.feasibility = {}; // slug -> the world's a_max at the settings in settingsKey
+    this.settingsKey = null;
+    this.session = null;
     this.subjects = [];
     this.blinded = null;
     this.lastEvent = undefined;
     this.subjectListeners = [];
     $("world-form").addEventListener("submit", (event) => this.addWorld(event));
+    $("intensity-form").addEventListener("submit", (event) => this.setIntensity(event));
     $("subject-form").addEventListener("submit", (event) => this.addSubject(event));
     $("rec-form").addEventListener("submit", (event) => this.startRecording(event));
     $("rec-stop").addEventListener("click", () => this.stopRecording());
@@ -40,12 +50,18 @@ export class Panels {
   /** Called after every status poll. */
   update(app) {
     const { session, health } = app;
+    this.session = session;
+    const settingsKey = `${session.settings.walking_speed_m_s}|${session.settings.body_weight_support}`;
     if (session.blinded !== this.blinded) {
       // Entering or leaving a blinded trial hides or restores the worlds' parameters.
       this.blinded = session.blinded;
       this.loadWorlds();
+    } else if (settingsKey !== this.settingsKey && !this.blinded) {
+      this.loadFeasibility(); // a new speed or support moves every world's a_max
     }
+    this.settingsKey = settingsKey;
     this.markCurrentWorld(session);
+    this.showIntensity(session);
     const rec = session.recording_id;
     $("rec-state").textContent = rec === null ? "Not recording." : `Recording #${rec} is running.`;
     $("rec-start").disabled = rec !== null;
@@ -84,6 +100,67 @@ export class Panels {
       return;
     }
     this.renderWorlds();
+    this.loadFeasibility();
+  }
+
+  /** Each world's a_max at the current settings, on its card ("max 11 % at 0.56 m/s"). */
+  async loadFeasibility() {
+    if (this.blinded) return;
+    const answers = await Promise.allSettled(
+      this.envs.map((env) => api("GET", `/api/environments/${encodeURIComponent(env.slug)}/feasibility`)),
+    );
+    this.feasibility = {};
+    answers.forEach((answer, i) => {
+      if (answer.status === "fulfilled") this.feasibility[this.envs[i].slug] = answer.value;
+    });
+    for (const card of document.querySelectorAll(".world-card")) {
+      const f = this.feasibility[card.dataset.slug];
+      const line = card.querySelector(".a-max");
+      line.textContent = f ? `max ${percent(f.a_max)} at ${f.walking_speed_m_s.toFixed(2)} m/s` : "";
+      line.title = f
+        ? f.a_max >= 1
+          ? "the whole world fits the actuators at this speed and support"
+          : f.binding === "lift"
+            ? `beyond ${percent(f.a_max)} the leg would float so strongly that the knee is pushed into hyperextension`
+            : `beyond ${percent(f.a_max)} the ${f.binding === "motor" ? "motor torque" : "rendered torque"} would come within ${Math.round(100 * f.margin)} % of its limit`
+        : "";
+    }
+  }
+
+  showIntensity(session) {
+    const input = $("intensity");
+    const form = $("intensity-form");
+    const off = session.blinded || !session.environment;
+    for (const control of form.elements) control.disabled = off;
+    if (off) {
+      input.value = "";
+      $("intensity-hint").textContent = session.blinded ? "hidden during the blind session" : "";
+      return;
+    }
+    const { value, requested, a_max: aMax } = session.intensity;
+    if (document.activeElement !== input) {
+      input.value = requested === "auto" ? "auto" : String(Number(requested.toFixed(3)));
+    }
+    const speed = session.settings.walking_speed_m_s.toFixed(2);
+    $("intensity-hint").textContent = `${session.environment.name} at ${percent(value)}${requested === "auto" ? " (auto)" : ""} · at most ${Number(aMax.toFixed(3))} (${percent(aMax)}) at ${speed} m/s · or auto`;
+  }
+
+  async setIntensity(event) {
+    event.preventDefault();
+    const form = event.currentTarget;
+    clearFormErrors(form);
+    const slug = this.session?.environment?.slug;
+    if (!slug) return;
+    const text = form.elements.intensity.value.trim();
+    const intensity = text.toLowerCase() === "auto" || text === "" ? "auto" : numberOrText(text);
+    try {
+      const session = await api("PUT", "/api/session/environment", { environment: slug, intensity });
+      form.elements.intensity.blur();
+      this.showIntensity(session);
+      showMessage(`${session.environment.name} at ${percent(session.intensity.value)}: the torque blends over.`, "info");
+    } catch (error) {
+      showFormErrors(form, error, "Setting the intensity");
+    }
   }
 
   renderWorlds() {
@@ -115,6 +192,7 @@ export class Panels {
         row("Re", sig(env.re)),
         row("C_D", fmt(env.cd, 2)),
       ),
+      el("span", { class: "a-max" }, ""),
       el("span", { class: "on", hidden: true }, "ON"),
     );
     card.setAttribute("aria-label", `${env.name}${hidden ? "" : `: g ${fmt(env.g)}, density ${fmt(env.rho, 1)}, viscosity ${sig(env.mu)}`}`);
@@ -143,8 +221,10 @@ export class Panels {
 
   async chooseWorld(env) {
     try {
-      await api("PUT", "/api/session/environment", { environment: env.slug });
-      showMessage(`Rendering ${env.name}: the torque blends over from the previous world.`, "info");
+      const session = await api("PUT", "/api/session/environment", { environment: env.slug });
+      this.showIntensity(session);
+      const at = session.intensity.value < 1 ? ` at ${percent(session.intensity.value)}, as much as the actuators render here` : "";
+      showMessage(`Rendering ${env.name}${at}: the torque blends over from the previous world.`, "info");
     } catch (error) {
       failed(`Switching to ${env.name}`, error);
     }

@@ -12,8 +12,9 @@ from tests.app.conftest import make_subject, start_walking, wait_for
 PB_A_MAX = predict(PRESETS["peanut_butter"], RigConfig()).a_max
 
 
-def _limit_events(client) -> list[dict]:
-    return [e for e in client.get("/api/safety-events").json() if e["kind"] == "limit"]
+def _limit_events(client) -> list[str]:
+    events = client.get("/api/safety-events").json()
+    return [f"{e['t_s']:.3f} s {e['joint']}: {e['cause']}" for e in events if e["kind"] == "limit"]
 
 
 def test_feasibility_gives_a_max_and_the_peaks_at_full_and_at_a_max(client):

@@ -123,7 +123,7 @@ def _read_everything(client, ids) -> list[str]:
         document = response.json()
         if path.startswith("/api/environments/"):
             # The client named this world itself; only its parameters could leak.
-            requested = path.rsplit("/", 1)[1]
+            requested = path.split("/")[3]  # /api/environments/{slug}[/feasibility]
             document = {k: v for k, v in document.items() if k not in ("slug", "name")}
             assert requested in PRESETS
         found += leaks(document, f"GET {path}")

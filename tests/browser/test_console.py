@@ -9,6 +9,8 @@ from playwright.sync_api import expect
 
 from app.viewer_looks import look_for
 from exo_core.environments import PRESETS
+from exo_core.feasibility import predict
+from exo_core.rig import RigConfig
 from tests.browser.support import (
     TOKEN,
     dismiss_software_webgl_notice,
@@ -56,7 +58,7 @@ def test_switching_worlds_updates_the_status_and_the_viewer(server, pages):
         env = PRESETS[slug]
         look = look_for(env, blinded=False)
         page.click(f'.world-card[data-slug="{slug}"]')
-        expect(page.locator("#st-world")).to_have_text(env.name)
+        expect(page.locator("#st-world")).to_have_text(f"{env.name} · 100 %")
         expect(page.locator(f'.world-card[data-slug="{slug}"]')).to_have_attribute(
             "aria-pressed", "true"
         )
@@ -85,16 +87,52 @@ def test_switching_worlds_updates_the_status_and_the_viewer(server, pages):
     screenshot(embedded, "console-with-viewer")
 
 
-def test_a_world_beyond_the_actuators_is_said_to_be_in_the_status_bar(server, pages):
+def test_an_intensity_set_from_the_console_shows_in_the_status_bar_and_the_viewer(server, pages):
     server.make_idle()
     page = open_console(pages(), server)
     start_walking(page, server)
+    pb = predict(PRESETS["peanut_butter"], RigConfig())
+    shown = f"{100 * pb.a_max:.0f} %"
+    card = page.locator('.world-card[data-slug="peanut_butter"]')
+    expect(card.locator(".a-max")).to_have_text(f"max {shown} at 0.56 m/s")
+    expect(page.locator('.world-card[data-slug="water"] .a-max')).to_have_text(
+        "max 100 % at 0.56 m/s"
+    )
+    # A world beyond the actuators comes in at as much as they render, never clipped.
+    card.click()
+    expect(page.locator("#st-world")).to_have_text(f"Peanut butter · {shown}")
+    expect(page.locator("#intensity")).to_have_value("auto")
+    # Asking for more than a_max is refused beside the field, with the number.
+    page.fill("#intensity", "0.9")
+    page.click("#intensity-form button[type=submit]")
+    expect(page.locator("#intensity-err")).to_contain_text(
+        f"above a_max = {int(pb.a_max * 1000) / 1000:.3f}"
+    )
+    expect(page.locator("#intensity")).to_have_attribute("aria-invalid", "true")
+    expect(page.locator("#st-world")).to_have_text(f"Peanut butter · {shown}")
 
-    page.click('.world-card[data-slug="peanut_butter"]')
-    expect(page.locator("#st-extra")).to_contain_text("Beyond the actuators")
-    screenshot(page, "console-beyond-the-actuators")
-    page.click('.world-card[data-slug="earth"]')
-    expect(page.locator("#st-extra")).not_to_contain_text("Beyond the actuators", timeout=15000)
+    page.click('.world-card[data-slug="honey"]')
+    expect(page.locator("#st-world")).to_have_text("Honey · 100 %")
+    page.fill("#intensity", "0.4")
+    page.press("#intensity", "Enter")
+    expect(page.locator("#st-world")).to_have_text("Honey · 40 %")
+    expect(page.locator("#intensity-hint")).to_contain_text("Honey at 40 %")
+    wait_for(
+        lambda: viewer_nodes(server)["/world/label"]["text"] == "Honey at 40 %",
+        what="the viewer to label the world at its intensity",
+    )
+    screenshot(page, "console-intensity")
+    # A faster walk would take honey at 0.4 past its a_max there: lowered, with a notice.
+    page.fill("#set-speed", "1.5")
+    page.click("#settings-form button[type=submit]")
+    lowered = predict(PRESETS["honey"], RigConfig(), 1.5, 0.9).a_max
+    expect(page.locator(".message.warn")).to_contain_text("intensity lowered from 40.0 %")
+    expect(page.locator("#st-world")).to_have_text(f"Honey · {100 * lowered:.0f} %")
+    for _ in range(6):  # the status bar never says the world was capped
+        expect(page.locator("#st-extra")).not_to_contain_text("Beyond the actuators")
+        page.wait_for_timeout(500)
+    assert not [e for e in server.api.get("/api/safety-events").json() if e["kind"] == "limit"]
+    server.api.put("/api/session/settings", json={"walking_speed_m_s": 2 / 3.6})
     server.api.post("/api/session/stop")
 
 

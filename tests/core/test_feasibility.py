@@ -1,0 +1,197 @@
+"""World intensity and its feasibility: the world at an intensity, the predicted peaks and
+a_max, and closed-loop walks that agree with them."""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from exo_core import dynamics, headless
+from exo_core.body import PAPER_SUBJECT
+from exo_core.environments import PRESETS, Environment
+from exo_core.errors import ParameterError
+from exo_core.feasibility import AUTO, Predictor, choose_intensity, predict
+from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
+from exo_core.rig import BODY_WEIGHT_SUPPORT_RANGE, Rig, RigConfig
+
+EARTH = PRESETS["earth"]
+
+
+def _torque(env) -> np.ndarray:
+    _, theta, omega, alpha = normal_gait().cycle(200)
+    return dynamics.inverse_dynamics(PAPER_SUBJECT, theta, omega, alpha, env)
+
+
+@pytest.mark.parametrize("slug", ["water", "peanut_butter", "moon", "jupiter"])
+def test_a_world_at_an_intensity_is_earth_plus_that_share_of_its_difference(slug):
+    world = PRESETS[slug]
+    earth, full = _torque(EARTH), _torque(world)
+    for a in (0.0, 0.25, 0.5, 1.0):
+        expected = earth + a * (full - earth)
+        assert np.allclose(_torque(world.at(a)), expected, rtol=1e-12, atol=1e-9), a
+    assert world.at(1.0).intensity == 1.0 and world.intensity == 1.0
+    assert world.at(0.3).slug == slug and world.at(0.3).declared is world
+
+
+def test_a_weightless_world_at_full_intensity_has_no_buoyancy_either():
+    space = Environment("space", "Space", 0.0, 0.0, 1e-3)
+    rendered = space.at(1.0)
+    assert rendered.g_m_s2 == 0.0 and rendered.buoyancy_ratio == 0.0
+    assert np.allclose(_torque(rendered), _torque(space))
+
+
+@pytest.mark.parametrize("bad", [-0.01, 1.01, float("nan"), "1", True])
+def test_an_intensity_outside_0_to_1_is_refused(bad):
+    with pytest.raises(ParameterError, match="intensity"):
+        PRESETS["water"].at(bad)
+
+
+def test_the_compiled_tick_renders_a_world_at_an_intensity_as_python_does():
+    rigs = [Rig(RigConfig(seed=3), compiled=c) for c in (True, False)]
+    for rig in rigs:
+        rig.set_world(PRESETS["honey"].at(0.6))
+        rig.start_walking()
+    for t in range(3000):
+        if t == 1500:
+            for rig in rigs:
+                rig.set_world(PRESETS["honey"].at(0.2))  # a change of intensity blends
+        for rig in rigs:
+            rig.tick()
+    compiled, python = (rig.snapshot for rig in rigs)
+    assert rigs[0].ran_compiled
+    assert compiled.intensity == python.intensity == 0.2
+    assert np.allclose(compiled.tau_ref, python.tau_ref, atol=1e-9)
+    assert np.allclose(compiled.drag, python.drag, atol=1e-9)
+
+
+def test_a_change_of_intensity_never_steps_the_torque():
+    rig = Rig(RigConfig())
+    rig.set_world(PRESETS["honey"])
+    rig.start_walking()
+    for _ in range(4000):
+        rig.tick()
+    rig.set_world(PRESETS["honey"].at(0.0))
+    refs = []
+    for _ in range(2000):
+        rig.tick()
+        refs.append(rig.snapshot.tau_ref)
+    steps = np.abs(np.diff(np.array(refs), axis=0)).max(axis=0)
+    assert np.all(steps < 0.5), steps  # the gait itself moves it by up to ~0.2 Nm a tick
+
+
+def test_peanut_butter_is_beyond_the_actuators_and_a_max_keeps_it_within_them():
+    f = predict(PRESETS["peanut_butter"])
+    assert f.motor_peak_full[0] > 300 and f.motor_peak_full[1] > 150  # about 370 / 190 Nm
+    assert 0.05 < f.a_max < 0.2 and f.feasible
+    for j in range(2):
+        assert f.motor_peak_at_max[j] <= 0.9 * f.motor_limit[j] + 1e-9
+        assert f.rendered_peak_at_max[j] <= 0.9 * f.render_limit[j] + 1e-9
+    # At a_max one of the bounds is met exactly: it is the largest intensity, not a guess.
+    met = [f.rendered_peak_at_max, f.motor_peak_at_max][f.binding == "motor"]
+    limit = [f.render_limit, f.motor_limit][f.binding == "motor"]
+    assert max(m / (0.9 * lim) for m, lim in zip(met, limit, strict=True)) == pytest.approx(1.0)
+
+
+def test_a_faster_walk_or_less_support_lowers_a_max():
+    honey = PRESETS["honey"]
+    assert predict(honey, walking_speed_m_s=0.5556).a_max == 1.0
+    assert predict(honey, walking_speed_m_s=1.5).a_max < 0.5  # drag grows with speed^2
+    jupiter = PRESETS["jupiter"]
+    assert predict(jupiter, body_weight_support=1.0).a_max == 1.0
+    assert predict(jupiter, body_weight_support=0.85).a_max < 0.9  # stance adds the GRF
+
+
+@pytest.mark.parametrize("speed", [SPEED_MIN_M_S, 1.0, SPEED_MAX_M_S])
+def test_the_support_floor_is_where_the_transparent_robot_still_fits(speed):
+    low = BODY_WEIGHT_SUPPORT_RANGE[0]
+    assert predict(EARTH, walking_speed_m_s=speed, body_weight_support=low).feasible
+    # 5 points below it the ground reaction's torque alone leaves no room.
+    assert not predict(EARTH, walking_speed_m_s=speed, body_weight_support=low - 0.05).feasible
+
+
+def test_choose_intensity_names_a_max_for_more():
+    f = predict(PRESETS["peanut_butter"])
+    assert choose_intensity(AUTO, f) == f.a_max
+    assert choose_intensity(f.a_max, f) == f.a_max
+    assert choose_intensity(0, f) == 0.0
+    with pytest.raises(ParameterError, match=r"0.5 is above a_max = 0\.1\d\d"):
+        choose_intensity(0.5, f)
+    with pytest.raises(ParameterError, match="must be a number in"):
+        choose_intensity("half", f)
+    assert choose_intensity(AUTO, predict(PRESETS["water"])) == 1.0
+
+
+# The subject keeps to its target in every world but the thickest, where the drag slows
+# its swing (knee extension ~7 % slower, and drag grows with the square of speed): the
+# prediction for a subject on target then stays above what the rig measures.
+ON_TARGET = [slug for slug in PRESETS if slug != "peanut_butter"]
+
+
+@pytest.fixture(scope="module")
+def walks():
+    config = RigConfig()
+    predictor = Predictor(config, config.walking_speed_m_s, config.body_weight_support)
+    out = {}
+    for slug, env in PRESETS.items():
+        f = predictor.of(env)
+        world = env.at(f.auto_intensity)
+        trace, rig = headless.run(world, 12, config)
+        out[slug] = headless.evaluate(world, trace, rig, f)
+    return out
+
+
+@pytest.mark.parametrize("slug", ON_TARGET)
+def test_the_predicted_peak_is_within_10_percent_of_the_closed_loop_one(walks, slug):
+    report = walks[slug]
+    for joint in ("hip", "knee"):
+        predicted = report["predicted_peak_motor_nm"][joint]
+        measured = report["measured_peak_motor_nm"][joint]
+        assert abs(predicted - measured) <= 0.10 * measured, (joint, predicted, measured)
+
+
+def test_in_the_thickest_world_the_prediction_errs_on_the_safe_side(walks):
+    report = walks["peanut_butter"]
+    for joint in ("hip", "knee"):
+        predicted = report["predicted_peak_motor_nm"][joint]
+        measured = report["measured_peak_motor_nm"][joint]
+        assert measured <= predicted <= 1.45 * measured, (joint, predicted, measured)
+
+
+@pytest.mark.parametrize("slug", list(PRESETS))
+def test_every_preset_at_auto_is_rendered_and_felt_as_declared_at_its_intensity(walks, slug):
+    report = walks[slug]
+    assert report["intensity"] == min(1.0, report["a_max"])
+    assert not report["safety_events"] and not report["render_limited"]
+    for joint in ("hip", "knee"):
+        assert report["rendering_error"][joint] <= 0.05
+        assert report["felt_error_nrms"][joint] <= 0.10
+        assert report["felt_r"][joint] >= 0.98
+
+
+# Above this, even Earth (no world at all) meets the rate limit at the knee's terminal-
+# swing stop, from the frame's inertia compensation: a limit of the controller that no
+# intensity changes, left out here and noted for its own fix.
+PROPERTY_SPEED_MAX_M_S = 1.2
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    g=st.floats(0.0, 50.0),
+    rho=st.floats(0.0, 3000.0),
+    log_mu=st.floats(-6.0, 5.0),
+    speed=st.floats(SPEED_MIN_M_S, PROPERTY_SPEED_MAX_M_S),
+    support=st.floats(*BODY_WEIGHT_SUPPORT_RANGE),
+)
+def test_any_world_at_auto_walks_without_reaching_a_limit(g, rho, log_mu, speed, support):
+    world = Environment("custom", "Custom", g, rho, 10.0**log_mu)
+    config = RigConfig(walking_speed_m_s=speed, body_weight_support=support)
+    f = predict(world, config)
+    assert f.feasible
+    rig = Rig(config)
+    rig.set_world(world.at(f.auto_intensity))
+    rig.start_walking()
+    while rig.strides_completed < 3:
+        rig.tick()
+    events = [e for e in rig.safety.events if e.kind != "transition"]
+    case = f"g {g}, rho {rho}, mu 1e{log_mu}, {speed} m/s, support {support}, a {f.a_max}"
+    assert not events, (case, [(e.t_s, e.kind, e.joint, e.cause) for e in events])
+    assert not rig.controller.limited_ever
