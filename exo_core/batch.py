@@ -160,7 +160,7 @@ class Constants(NamedTuple):
             dt=dt,
             est_cuff_k=(c.cuff_stiffness_hip_nm_rad, c.cuff_stiffness_knee_nm_rad),
             render_limit=(c.render_limit_hip_nm, c.render_limit_knee_nm),
-            a_grf=lag(c.grf_filter_hz),
+            a_grf=lag(2.0 * c.grf_filter_hz),
             a_acc=lag(c.acceleration_filter_hz),
             a_lead=lag(c.lead_filter_hz),
             inertia_compensation=c.inertia_compensation,
@@ -203,6 +203,7 @@ class State(NamedTuple):
     vel: np.ndarray
     tau_int: np.ndarray
     insole: np.ndarray
+    grf_stage: np.ndarray  # the controller's insole filter, first stage
     grf: np.ndarray  # the controller's filtered insole force
     alpha: np.ndarray  # its filtered acceleration estimate
     lead: np.ndarray
@@ -265,7 +266,8 @@ def _controller(i, k, s, engage, first, est, links_est, world, st):
     w, d = world[i].weight, world[i].drag_factor
     world1 = s * (w * ug1 + d * ud1) + (1.0 - s) * air1
     world2 = s * (w * ug2 + d * ud2) + (1.0 - s) * air2
-    st.grf[i] += k.a_grf * (st.insole[i] - st.grf[i])
+    st.grf_stage[i] += k.a_grf * (st.insole[i] - st.grf_stage[i])
+    st.grf[i] += k.a_grf * (st.grf_stage[i] - st.grf[i])
     leg = est[i]
     grf1, grf2 = _grf_torques(leg.thigh_length_m, leg.shank_length_m, th1, th2, st.grf[i])
     ref = (
@@ -494,6 +496,7 @@ class BatchRig:
                 "r": start.copy(),
                 "enc": np.round(start[:, :2] / step) * step,
                 "insole": np.zeros(n),
+                "grf_stage": np.zeros(n),
                 "grf": np.zeros(n),
                 "phase": np.zeros(n),
                 "rate": np.zeros(n),

@@ -52,7 +52,11 @@ class ControllerParameters:
     # motor itself causes: at a fraction of 1 that loop sits on its stability limit.
     inertia_compensation: float = 0.8
     lead_filter_hz: float = 25.0
-    grf_filter_hz: float = 30.0  # the insole is noisy, and its torque goes straight to tau_ref
+    # The insole is noisy, and its torque goes straight to tau_ref and, through the PD
+    # loop, 1 + kp times into the command: two first-order stages at twice this cutoff
+    # (the delay of one at it) take its tick-to-tick steps down by half, so the noise
+    # alone no longer reaches the supervisor's rate limit.
+    grf_filter_hz: float = 30.0
     # Cuff stiffness estimates: the encoders sit on the frame, and the leg is off it by
     # the cuff's deflection, tau_int / K. (Correcting the velocity by d(tau_int)/dt / K
     # too would close a loop through the drag torque that destabilises thick fluids.)
@@ -192,6 +196,7 @@ class WorldController:
         self._lead = [0.0, 0.0]
         self._prev_ref = None
         self._prev_err = [0.0, 0.0]
+        self._grf_stage = 0.0  # the insole filter's first stage
         self._grf = 0.0
         self._engage_start: float | None = None
         self._err_rate = [0.0, 0.0]
@@ -242,9 +247,9 @@ class WorldController:
         air_weight = AIR.g_m_s2 * (1.0 - AIR.buoyancy_ratio)
         ag1, ag2 = air_weight * gu1, air_weight * gu2
         ad1, ad2 = AIR.drag_factor * du1, AIR.drag_factor * du2
-        self._grf += (1.0 - math.exp(-2.0 * math.pi * p.grf_filter_hz * dt_s)) * (
-            frame.grf_n - self._grf
-        )
+        a_grf = 1.0 - math.exp(-4.0 * math.pi * p.grf_filter_hz * dt_s)
+        self._grf_stage += a_grf * (frame.grf_n - self._grf_stage)
+        self._grf += a_grf * (self._grf_stage - self._grf)
         f1, f2 = grf.grf_joint_torques(leg.thigh_length_m, leg.shank_length_m, th1, th2, self._grf)
         raw1 = ag1 + ad1 - (g1 + b1 + d1) - f1
         raw2 = ag2 + ad2 - (g2 + b2 + d2) - f2

@@ -7,7 +7,7 @@ subject's reference gait:
 - the rendered interaction torque of Eq. 6, tau_ref(a) = (G_H + B_H + D_H)^ - W(a) -
   (J^T F_GRF)^, with the world at intensity a (Earth's torque plus a times the world's
   difference from it) and the insole's force at that support, through the controller's
-  30 Hz filter;
+  filter;
 - the motor command of Eq. 5 and Fig. 3: the frame's own compensation (inertia from the
   10 Hz-filtered acceleration, Coriolis, gravity, friction), tau_ref, and the lead that
   cancels the actuator lag. The PD term acts on the tracking error alone and is left out.
@@ -41,11 +41,12 @@ AUTO = "auto"  # the intensity that renders all of a world, or as much as fits
 DEFAULT_MARGIN = 0.10
 SAMPLES = 1000
 SOFT_LIMIT_KNEE = 0.8  # controller.soft_limit is the identity below this share of its limit
-# In a world denser than the body the leg floats. Where it floats with more than about
-# 0.43 of its Earth weight, the subject, who expects Earth, lets the rendered lift push
-# its knee into the supervisor's hyperextension limit in the first strides (measured:
-# 150 random worlds at their torque limits, exoworlds' virtual subject; from -0.43 g on).
-# The bound keeps 10 % under that; honey, the paper's most buoyant world, floats at 0.36.
+# In a world denser than the body the leg floats. Floating with more than about 0.43 of
+# its Earth weight, a subject who still expects Earth lets the rendered lift push its
+# knee into the supervisor's hyperextension limit in its first strides (the virtual
+# subject, 150 random worlds at their torque bounds: from 0.43 on). The bound keeps
+# 10 % under that; it cuts such events by a third, not to none (a fast, thin, floating
+# world can still do it). Honey, the paper's most buoyant world, floats at 0.36.
 MAX_LIFT = 0.38
 JOINTS = ("hip", "knee")
 
@@ -177,7 +178,7 @@ class Predictor:
         force = np.array([grf.vertical_grf_fraction(p) for p in phase])
         # The insole weighs the real subject; the controller filters what it reads.
         force *= config.leg.body_mass_kg * 9.81 * (1.0 - body_weight_support)
-        force = _low_pass(force, dt, c.grf_filter_hz)
+        force = _low_pass(_low_pass(force, dt, 2.0 * c.grf_filter_hz), dt, 2.0 * c.grf_filter_hz)
         self._grf_torque = np.array(
             [
                 grf.grf_joint_torques(leg.thigh_length_m, leg.shank_length_m, *th, f)

@@ -72,11 +72,11 @@ class S(enum.IntEnum):
     PREV_OM1, PREV_OM2, PREV_REF1, PREV_REF2, ACC1, ACC2, LEAD1, LEAD2 = range(61, 69)
     PREV_ERR1, PREV_ERR2, GRF, ENGAGE_START, ERR_RATE1, ERR_RATE2 = range(69, 75)
     REF1, REF2, GRAV1, GRAV2, BUOY1, BUOY2, DRAG1, DRAG2 = range(75, 83)
-    LIMITED, LIMITED_EVER = range(83, 85)
+    LIMITED, LIMITED_EVER, GRF_STAGE = range(83, 86)
     # supervisor
-    OUT1, OUT2, ENC_PREV, LC_PREV, SAFETY_T, PRED1, PRED2 = range(85, 92)
-    SHAPING, RAMP_LEFT, RAMP_FROM1, RAMP_FROM2, DRIVES_ON = range(92, 97)
-    COUNT = 97
+    OUT1, OUT2, ENC_PREV, LC_PREV, SAFETY_T, PRED1, PRED2 = range(86, 93)
+    SHAPING, RAMP_LEFT, RAMP_FROM1, RAMP_FROM2, DRIVES_ON = range(93, 98)
+    COUNT = 98
 
 
 # Tables after the scalars: the subject's learned torque, feedback sums and counts, its
@@ -270,7 +270,8 @@ def _controller(s, k, legs, tables):
     air = k[K.AIR_WEIGHT]
     ag1, ag2 = air * gu1, air * gu2
     ad1, ad2 = k[K.AIR_DRAG] * du1, k[K.AIR_DRAG] * du2
-    s[S.GRF] += k[K.A_GRF] * (s[S.F_GRF] - s[S.GRF])
+    s[S.GRF_STAGE] += k[K.A_GRF] * (s[S.F_GRF] - s[S.GRF_STAGE])
+    s[S.GRF] += k[K.A_GRF] * (s[S.GRF_STAGE] - s[S.GRF])
     f1, f2 = _grf_torques(leg.thigh_length_m, leg.shank_length_m, th1, th2, s[S.GRF])
     raw1 = ag1 + ad1 - (g1 + b1 + d1) - f1
     raw2 = ag2 + ad2 - (g2 + b2 + d2) - f2
@@ -511,7 +512,7 @@ def _constants(
 
     values = {
         K.DT: dt,
-        K.A_GRF: lag(c.grf_filter_hz),
+        K.A_GRF: lag(2.0 * c.grf_filter_hz),
         K.A_ACC: lag(c.acceleration_filter_hz),
         K.A_LEAD: lag(c.lead_filter_hz),
         K.A_VEL: lag(exo.velocity_filter_hz),
@@ -729,6 +730,7 @@ class Kernel:
         s[S.PREV_REF1], s[S.PREV_REF2] = c._prev_ref
         s[S.ACC1], s[S.ACC2], s[S.LEAD1], s[S.LEAD2] = *c._alpha, *c._lead
         s[S.PREV_ERR1], s[S.PREV_ERR2], s[S.GRF] = *c._prev_err, c._grf
+        s[S.GRF_STAGE] = c._grf_stage
         s[S.ENGAGE_START] = math.nan if c._engage_start is None else c._engage_start
         s[S.ERR_RATE1], s[S.ERR_RATE2] = c._err_rate
         s[S.REF1], s[S.REF2] = c.tau_ref
@@ -782,6 +784,7 @@ class Kernel:
         c._prev_ref = (v[S.PREV_REF1], v[S.PREV_REF2])
         c._alpha, c._lead = [v[S.ACC1], v[S.ACC2]], [v[S.LEAD1], v[S.LEAD2]]
         c._prev_err, c._grf = [v[S.PREV_ERR1], v[S.PREV_ERR2]], v[S.GRF]
+        c._grf_stage = v[S.GRF_STAGE]
         c._engage_start = None if math.isnan(v[S.ENGAGE_START]) else v[S.ENGAGE_START]
         c._err_rate = [v[S.ERR_RATE1], v[S.ERR_RATE2]]
         c.tau_ref = (v[S.REF1], v[S.REF2])

@@ -9,7 +9,11 @@ from exo_core.environments import PRESETS
 from exo_core.plant import ExoParameters
 from exo_core.rig import Rig, RigConfig
 
-QUIET = RigConfig(exo=ExoParameters(loadcell_noise_nm=0.0, insole_noise_n=0.0))
+# Noise off, and encoders fine enough that round-off never lands the two on either side
+# of a count (a step there is a velocity spike, real but not arithmetic).
+QUIET = RigConfig(
+    exo=ExoParameters(loadcell_noise_nm=0.0, insole_noise_n=0.0, encoder_counts_per_rev=2**40)
+)
 
 
 @pytest.mark.parametrize("slug", ["honey", "moon"])
