@@ -70,6 +70,12 @@ def _parser() -> argparse.ArgumentParser:
         help="the worlds' intensity, 0-1 (default auto: all of a world, or as much as the "
         "actuators render with 10 %% to spare)",
     )
+    simulate.add_argument(
+        "--familiar",
+        action="store_true",
+        help="the subject knows each world from the start (as after familiarisation) "
+        "instead of adapting to it from Earth's",
+    )
     simulate.add_argument("--seed", type=int, default=0, metavar="S")
     simulate.add_argument("--json", action="store_true")
     simulate.add_argument("--plot", metavar="FILE.png", help="muscle vs Eq. 2 torque per world")

@@ -84,7 +84,7 @@ def run(args) -> int:
             env = PRESETS[slug].at(choose_intensity(requested, feasibility))
         except ParameterError as error:
             raise ValueError(f"--intensity: {error.reason}") from None
-        trace, rig = headless.run(env, args.strides, config)
+        trace, rig = headless.run(env, args.strides, config, familiar=args.familiar)
         runs.append((env, trace, rig))
         reports.append(headless.evaluate(env, trace, rig, feasibility))
         if not args.json:

@@ -49,10 +49,18 @@ class Trace:
     ankle_actual_m: np.ndarray
 
 
-def run(env: World, strides: int, config: RigConfig = RigConfig()) -> tuple[Trace, Rig]:
-    """Walk ``strides`` strides in ``env`` from a standing start; returns the trace."""
+def run(
+    env: World, strides: int, config: RigConfig = RigConfig(), familiar: bool = False
+) -> tuple[Trace, Rig]:
+    """Walk ``strides`` strides in ``env`` from a standing start; returns the trace.
+
+    ``familiar``: the subject knows the world from the start (its internal model is the
+    world's, as after familiarisation) instead of learning it from Earth's.
+    """
     rig = Rig(config)
     rig.set_world(env)
+    if familiar:
+        rig.robot.subject.expect_world(env)
     rig.start_walking()
     rows = []
     while rig.strides_completed < strides:

@@ -121,27 +121,41 @@ def test_choose_intensity_names_a_max_for_more():
     assert choose_intensity(AUTO, predict(PRESETS["water"])) == 1.0
 
 
-# The subject keeps to its target in every world but the thickest, where the drag slows
-# its swing (knee extension ~7 % slower, and drag grows with the square of speed): the
-# prediction for a subject on target then stays above what the rig measures.
-ON_TARGET = [slug for slug in PRESETS if slug != "peanut_butter"]
-
-
-@pytest.fixture(scope="module")
-def walks():
+def _walks(familiar: bool) -> dict[str, dict]:
     config = RigConfig()
     predictor = Predictor(config, config.walking_speed_m_s, config.body_weight_support)
     out = {}
     for slug, env in PRESETS.items():
         f = predictor.of(env)
         world = env.at(f.auto_intensity)
-        trace, rig = headless.run(world, 12, config)
+        trace, rig = headless.run(world, 12, config, familiar=familiar)
         out[slug] = headless.evaluate(world, trace, rig, f)
     return out
 
 
-@pytest.mark.parametrize("slug", ON_TARGET)
-def test_the_predicted_peak_is_within_10_percent_of_the_closed_loop_one(walks, slug):
+@pytest.fixture(scope="module")
+def walks():
+    """The subject adapting to each world from Earth's, as a subject new to it does."""
+    return _walks(familiar=False)
+
+
+@pytest.fixture(scope="module")
+def familiar_walks():
+    """The subject knowing each world, walking its gait: what the prediction is for."""
+    return _walks(familiar=True)
+
+
+@pytest.mark.parametrize("slug", list(PRESETS))
+def test_the_predicted_peak_is_within_10_percent_of_the_closed_loop_one(familiar_walks, slug):
+    report = familiar_walks[slug]
+    for joint in ("hip", "knee"):
+        predicted = report["predicted_peak_motor_nm"][joint]
+        measured = report["measured_peak_motor_nm"][joint]
+        assert abs(predicted - measured) <= 0.10 * measured, (joint, predicted, measured)
+
+
+@pytest.mark.parametrize("slug", [slug for slug in PRESETS if slug != "peanut_butter"])
+def test_a_subject_new_to_the_world_meets_the_prediction_too(walks, slug):
     report = walks[slug]
     for joint in ("hip", "knee"):
         predicted = report["predicted_peak_motor_nm"][joint]
@@ -149,7 +163,10 @@ def test_the_predicted_peak_is_within_10_percent_of_the_closed_loop_one(walks, s
         assert abs(predicted - measured) <= 0.10 * measured, (joint, predicted, measured)
 
 
-def test_in_the_thickest_world_the_prediction_errs_on_the_safe_side(walks):
+def test_in_the_thickest_world_a_new_subject_stays_under_the_prediction(walks):
+    # New to peanut butter, the subject swings slower than its target (knee extension
+    # ~7 % slower, and drag grows with the square of speed): the rig then needs less
+    # than predicted for a subject on target, never more.
     report = walks["peanut_butter"]
     for joint in ("hip", "knee"):
         predicted = report["predicted_peak_motor_nm"][joint]
