@@ -7,7 +7,8 @@ the runtime read too late to find in the ring are counted as lost samples, and t
 recording says how many. Units are in the column names (SI, radians), as the header says.
 
 Blinding: a sample taken while a blinded trial is on is written with its world columns
-(the world, its blend, gravity, buoyancy, drag, render_limited) empty and ``sealed`` 1;
+(the world, its intensity and blend, gravity, buoyancy, drag, render_limited) empty and
+``sealed`` 1;
 during an operator-blind session every torque and angle column is emptied too
 (``sealed`` 2). The values go to a side file (``N.sealed.csv``: row number, level, then
 the values) that no route serves. A download, allowed once nothing is blinded, merges
@@ -41,6 +42,7 @@ _COLUMNS: tuple[tuple[str, str], ...] = (
     ("t_s", ""),
     ("walking", ""),
     ("environment", ""),
+    ("intensity", ""),
     ("blend", ""),
     ("gait_phase", ""),
     ("theta", "rad"),

@@ -79,15 +79,15 @@ def test_auto_renders_peanut_butter_within_the_actuators(client):
 def test_a_faster_speed_lowers_a_fixed_intensity_first_with_a_notice(client):
     start_walking(client)
     client.put("/api/session/environment", json={"environment": "honey", "intensity": 1.0})
-    expected = predict(PRESETS["honey"], RigConfig(), 1.5, 0.9).a_max
+    expected = predict(PRESETS["honey"], RigConfig(), 1.0, 0.9).a_max
     started = time.monotonic()
-    reply = client.put("/api/session/settings", json={"walking_speed_m_s": 1.5})
+    reply = client.put("/api/session/settings", json={"walking_speed_m_s": 1.0})
     assert reply.status_code == 200, reply.text
     body = reply.json()
     assert time.monotonic() - started >= 1.5  # the blend down ran before the speed changed
     assert body["intensity"]["value"] == pytest.approx(expected)
     assert body["intensity"]["requested"] == pytest.approx(expected)
-    assert "lowered from 100.0 %" in body["notice"] and "1.50 m/s" in body["notice"]
+    assert "lowered from 100.0 %" in body["notice"] and "1.00 m/s" in body["notice"]
     time.sleep(3.0)
     assert _limit_events(client) == []
     # Back to a slow walk: a fixed intensity stays where it was put.

@@ -204,7 +204,7 @@ def test_a_recording_through_a_blinded_trial_keeps_the_world_out_of_its_files(cl
     assert len(sealed) >= 150
     for row in sealed:
         assert row["environment"] == row["gravity_hip_nm"] == row["drag_knee_nm"] == ""
-        assert row["render_limited"] == row["blend"] == ""
+        assert row["render_limited"] == row["blend"] == row["intensity"] == ""
         assert row["tau_motor_hip_nm"] != ""  # what the subject feels is still recorded
     assert "honey" in sealed_path.read_text()
     assert sealed_path.stat().st_mode & 0o777 == csv_path.stat().st_mode & 0o777 == 0o600

@@ -113,20 +113,20 @@ def test_an_intensity_set_from_the_console_shows_in_the_status_bar_and_the_viewe
 
     page.click('.world-card[data-slug="honey"]')
     expect(page.locator("#st-world")).to_have_text("Honey · 100 %")
-    page.fill("#intensity", "0.4")
+    page.fill("#intensity", "0.8")
     page.press("#intensity", "Enter")
-    expect(page.locator("#st-world")).to_have_text("Honey · 40 %")
-    expect(page.locator("#intensity-hint")).to_contain_text("Honey at 40 %")
+    expect(page.locator("#st-world")).to_have_text("Honey · 80 %")
+    expect(page.locator("#intensity-hint")).to_contain_text("Honey at 80 %")
     wait_for(
-        lambda: viewer_nodes(server)["/world/label"]["text"] == "Honey at 40 %",
+        lambda: viewer_nodes(server)["/world/label"]["text"] == "Honey at 80 %",
         what="the viewer to label the world at its intensity",
     )
     screenshot(page, "console-intensity")
-    # A faster walk would take honey at 0.4 past its a_max there: lowered, with a notice.
-    page.fill("#set-speed", "1.5")
+    # A faster walk would take honey at 0.8 past its a_max there: lowered, with a notice.
+    page.fill("#set-speed", "1.0")
     page.click("#settings-form button[type=submit]")
-    lowered = predict(PRESETS["honey"], RigConfig(), 1.5, 0.9).a_max
-    expect(page.locator(".message.warn")).to_contain_text("intensity lowered from 40.0 %")
+    lowered = predict(PRESETS["honey"], RigConfig(), 1.0, 0.9).a_max
+    expect(page.locator(".message.warn")).to_contain_text("intensity lowered from 80.0 %")
     expect(page.locator("#st-world")).to_have_text(f"Honey · {100 * lowered:.0f} %")
     for _ in range(6):  # the status bar never says the world was capped
         expect(page.locator("#st-extra")).not_to_contain_text("Beyond the actuators")
