@@ -35,7 +35,11 @@ from exo_core.gait import FourierGait
 
 PHASE_BINS = 100
 LEARNING_LEAD_S = 0.12
-SMOOTHING_BINS = 3
+# The learning filter's half-width (ILC's Q-filter, a circular moving average of 11 bins).
+# With 7 bins the learning diverged slowly from 0.8 m/s up (in Earth at 1 m/s the knee
+# drifted 36 degrees past straight after 60 strides, over a hundred safety events in
+# 200); with 11 it holds at 0.3-1.5 m/s for 300-600 strides and adapts as fast.
+SMOOTHING_BINS = 5
 
 
 @dataclass(frozen=True, slots=True)

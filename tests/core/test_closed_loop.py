@@ -236,3 +236,18 @@ def test_a_stuck_actuators_value_must_be_a_finite_sign():
     rig = Rig(RigConfig())
     with pytest.raises(ParameterError, match="finite"):
         rig.inject_fault("actuator_stuck", "hip", math.nan)
+
+
+@pytest.mark.parametrize("speed", [1.0, 1.2])
+def test_the_subjects_learning_holds_over_a_long_walk_at_a_brisk_pace(speed):
+    # With a narrower learning filter the learned torque grew stride by stride from
+    # 0.8 m/s up, until the knee hyperextended 36 degrees after about 60 strides.
+    rig = Rig(RigConfig(walking_speed_m_s=speed))
+    rig.start_walking()
+    straightest = -math.inf
+    while rig.strides_completed < 120:
+        rig.tick()
+        if rig.strides_completed >= 100:
+            straightest = max(straightest, rig.truth.theta2)
+    assert straightest < 0.0  # still flexed at its straightest, as the gait is
+    assert not [e for e in rig.safety.events if e.kind != "transition"]
