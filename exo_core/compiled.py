@@ -1,18 +1,51 @@
 """The scalar functions the compiled kernels call, compiled from the Python rig's source.
 
 Both kernels (:mod:`exo_core.batch`, :mod:`exo_core.tick_kernel`) inline these, so the
-compiled loops and the Python objects share one definition of the physics. numba caches
-each kernel keyed on the kernel's own file: after editing a function compiled here,
-delete ``exo_core/__pycache__/*.nb[ic]`` (the tests that hold each kernel to the Python
-rig fail until then).
+compiled loops and the Python objects share one definition of the physics.
+
+numba keys a cached kernel on its own file alone, so an edit to a function it inlines
+from another file would go on running the old machine code. Every cached function here
+is keyed on all of ``exo_core``'s sources instead (:class:`PackageStampLocator`): any
+edit to the package recompiles what was compiled from it.
 """
 
+import hashlib
+import os
 import types
+from pathlib import Path
 
 import numba
 import numpy as np
+from numba.core import caching
 
 from exo_core import controller, dynamics, grf, plant, safety
+
+_PACKAGE = Path(__file__).resolve().parent
+
+
+def package_stamp() -> str:
+    """A digest of every source file of ``exo_core``: what the kernels compile from."""
+    digest = hashlib.sha256()
+    for path in sorted(_PACKAGE.rglob("*.py")):
+        digest.update(path.relative_to(_PACKAGE).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+class PackageStampLocator(caching.InTreeCacheLocator):
+    """numba's in-tree cache (``__pycache__`` beside the source), with the function's
+    freshness stamped by its own file and by all of ``exo_core``'s sources."""
+
+    _stamp = package_stamp()
+
+    def get_source_stamp(self):
+        return (super().get_source_stamp(), self._stamp)
+
+
+# The locator numba consults for every cached function from here on (an environment
+# variable set by hand wins); the rig process's heartbeat is cached this way too.
+if not os.environ.get("NUMBA_CACHE_LOCATOR_CLASSES"):
+    numba.config.CACHE_LOCATOR_CLASSES = f"{__name__}.PackageStampLocator"
 
 # A leg as the compiled functions read it: a numpy record with LegModel's field names
 # (a LinkInertia fills the ones it has).
