@@ -117,6 +117,7 @@ class Constants(NamedTuple):
     lead_time_s: float
     torque_kp: float
     torque_kd_s: float
+    command_step: float  # the controller's slew limit over one tick
     # safety (the supervisor's ACTIVE shaping)
     torque_max: tuple[float, float]
     angle_min: tuple[float, float]
@@ -169,6 +170,7 @@ class Constants(NamedTuple):
             lead_time_s=1.0 / (2.0 * math.pi * c.actuator_bandwidth_hz),
             torque_kp=c.torque_kp,
             torque_kd_s=c.torque_kd_s,
+            command_step=c.command_rate_max_nm_s * dt,
             torque_max=(lim.hip_torque_max_nm, lim.knee_torque_max_nm),
             angle_min=(lim.hip_angle_min_rad, lim.knee_angle_min_rad),
             angle_max=(lim.hip_angle_max_rad, lim.knee_angle_max_rad),
@@ -211,6 +213,7 @@ class State(NamedTuple):
     prev_omega: np.ndarray
     prev_ref: np.ndarray
     prev_err: np.ndarray
+    prev_command: np.ndarray  # the controller's last command (NaN: none since engaging)
     out: np.ndarray  # the command after the safety shaping
     tau_ref: np.ndarray
     target: np.ndarray
@@ -293,10 +296,14 @@ def _controller(i, k, s, engage, first, est, links_est, world, st):
         k.est_coulomb,
         k.est_viscous,
     )
-    return (
-        engage * _torque_loop(i, 0, k, comp1, ref[0], tau_int[0], st),
-        engage * _torque_loop(i, 1, k, comp2, ref[1], tau_int[1], st),
-    )
+    u1 = engage * _torque_loop(i, 0, k, comp1, ref[0], tau_int[0], st)
+    u2 = engage * _torque_loop(i, 1, k, comp2, ref[1], tau_int[1], st)
+    prev = st.prev_command[i]
+    if not math.isnan(prev[0]):
+        u1 = min(max(u1, prev[0] - k.command_step), prev[0] + k.command_step)
+        u2 = min(max(u2, prev[1] - k.command_step), prev[1] + k.command_step)
+    prev[0], prev[1] = u1, u2
+    return u1, u2
 
 
 @numba.njit(inline="always", **_JIT)
@@ -497,6 +504,7 @@ class BatchRig:
                 "enc": np.round(start[:, :2] / step) * step,
                 "insole": np.zeros(n),
                 "grf_stage": np.zeros(n),
+                "prev_command": np.full((n, 2), np.nan),
                 "grf": np.zeros(n),
                 "phase": np.zeros(n),
                 "rate": np.zeros(n),

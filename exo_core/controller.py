@@ -65,6 +65,11 @@ class ControllerParameters:
     render_limit_hip_nm: float = 55.0
     render_limit_knee_nm: float = 40.0
     engage_time_s: float = 1.0  # the command fades in after the drives are enabled
+    # The command's own slew limit, 10 % under the supervisor's rate limit (4000 Nm/s):
+    # at a brisk walk the knee's stop at the end of swing jolts the cuff, and the PD loop
+    # would answer faster than the supervisor lets through (from 1.2 m/s, in every world),
+    # which made the safety layer shape the command and log it, a dozen times a minute.
+    command_rate_max_nm_s: float = 3600.0
 
     def __post_init__(self) -> None:
         if self.blend_time_s < 1.0:
@@ -77,6 +82,7 @@ class ControllerParameters:
             "actuator_bandwidth_hz",
             "render_limit_hip_nm",
             "render_limit_knee_nm",
+            "command_rate_max_nm_s",
         ):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ParameterError(name, "must be finite and >= 0")
@@ -200,6 +206,7 @@ class WorldController:
         self._grf = 0.0
         self._engage_start: float | None = None
         self._err_rate = [0.0, 0.0]
+        self._prev_command: tuple[float, float] | None = None
 
     def engage(self, t_s: float) -> None:
         """Fade the command in from zero, starting now (the drives were just enabled)."""
@@ -305,6 +312,12 @@ class WorldController:
                 self._engage_start = None
             u1 *= k
             u2 *= k
+        if self._prev_command is not None:
+            step = p.command_rate_max_nm_s * dt_s
+            c1, c2 = self._prev_command
+            u1 = min(max(u1, c1 - step), c1 + step)
+            u2 = min(max(u2, c2 - step), c2 + step)
+        self._prev_command = (u1, u2)
         total = u1 + u2
         if total - total != 0.0:
             # A non-finite world or estimate: the supervisor faults on the command, and

@@ -72,11 +72,11 @@ class S(enum.IntEnum):
     PREV_OM1, PREV_OM2, PREV_REF1, PREV_REF2, ACC1, ACC2, LEAD1, LEAD2 = range(61, 69)
     PREV_ERR1, PREV_ERR2, GRF, ENGAGE_START, ERR_RATE1, ERR_RATE2 = range(69, 75)
     REF1, REF2, GRAV1, GRAV2, BUOY1, BUOY2, DRAG1, DRAG2 = range(75, 83)
-    LIMITED, LIMITED_EVER, GRF_STAGE = range(83, 86)
+    LIMITED, LIMITED_EVER, GRF_STAGE, PREV_CMD1, PREV_CMD2 = range(83, 88)
     # supervisor
-    OUT1, OUT2, ENC_PREV, LC_PREV, SAFETY_T, PRED1, PRED2 = range(86, 93)
-    SHAPING, RAMP_LEFT, RAMP_FROM1, RAMP_FROM2, DRIVES_ON = range(93, 98)
-    COUNT = 98
+    OUT1, OUT2, ENC_PREV, LC_PREV, SAFETY_T, PRED1, PRED2 = range(88, 95)
+    SHAPING, RAMP_LEFT, RAMP_FROM1, RAMP_FROM2, DRIVES_ON = range(95, 100)
+    COUNT = 100
 
 
 # Tables after the scalars: the subject's learned torque, feedback sums and counts, its
@@ -111,8 +111,8 @@ class K(enum.IntEnum):
     STRENGTH1, STRENGTH2, ADAPT_GAIN, START_STOP = range(52, 56)
     SAT1, SAT2, SUBSTEPS, CK1, CK2, CC1, CC2 = range(56, 63)
     COUL1, COUL2, VISC1, VISC2, ENC_STEP, BIAS1, BIAS2 = range(63, 70)
-    LC_NOISE, INSOLE_NOISE, AIR_BUOY, BODY_MASS, RAMP_TICKS, DAMPING = range(70, 76)
-    COUNT = 76
+    LC_NOISE, INSOLE_NOISE, AIR_BUOY, BODY_MASS, RAMP_TICKS, DAMPING, CMD_STEP = range(70, 77)
+    COUNT = 77
 
 
 # The gait reference over phase at unit stride time, (theta, omega, alpha) x bins x joints.
@@ -316,6 +316,11 @@ def _controller(s, k, legs, tables):
             s[S.ENGAGE_START] = math.nan
         u1 *= fade
         u2 *= fade
+    if not math.isnan(s[S.PREV_CMD1]):
+        step = k[K.CMD_STEP]
+        u1 = min(max(u1, s[S.PREV_CMD1] - step), s[S.PREV_CMD1] + step)
+        u2 = min(max(u2, s[S.PREV_CMD2] - step), s[S.PREV_CMD2] + step)
+    s[S.PREV_CMD1], s[S.PREV_CMD2] = u1, u2
     return u1, u2
 
 
@@ -530,6 +535,7 @@ def _constants(
         K.LEAD_TC: 1.0 / (2.0 * math.pi * c.actuator_bandwidth_hz),
         K.KP: c.torque_kp,
         K.KD: c.torque_kd_s,
+        K.CMD_STEP: c.command_rate_max_nm_s * dt,
         K.BLEND_TIME: c.blend_time_s,
         K.ENGAGE_TIME: c.engage_time_s,
         K.AIR_WEIGHT: AIR.g_m_s2 * (1.0 - AIR.buoyancy_ratio),
@@ -731,6 +737,9 @@ class Kernel:
         s[S.ACC1], s[S.ACC2], s[S.LEAD1], s[S.LEAD2] = *c._alpha, *c._lead
         s[S.PREV_ERR1], s[S.PREV_ERR2], s[S.GRF] = *c._prev_err, c._grf
         s[S.GRF_STAGE] = c._grf_stage
+        s[S.PREV_CMD1], s[S.PREV_CMD2] = (
+            (math.nan, math.nan) if c._prev_command is None else c._prev_command
+        )
         s[S.ENGAGE_START] = math.nan if c._engage_start is None else c._engage_start
         s[S.ERR_RATE1], s[S.ERR_RATE2] = c._err_rate
         s[S.REF1], s[S.REF2] = c.tau_ref
@@ -785,6 +794,7 @@ class Kernel:
         c._alpha, c._lead = [v[S.ACC1], v[S.ACC2]], [v[S.LEAD1], v[S.LEAD2]]
         c._prev_err, c._grf = [v[S.PREV_ERR1], v[S.PREV_ERR2]], v[S.GRF]
         c._grf_stage = v[S.GRF_STAGE]
+        c._prev_command = None if math.isnan(v[S.PREV_CMD1]) else (v[S.PREV_CMD1], v[S.PREV_CMD2])
         c._engage_start = None if math.isnan(v[S.ENGAGE_START]) else v[S.ENGAGE_START]
         c._err_rate = [v[S.ERR_RATE1], v[S.ERR_RATE2]]
         c.tau_ref = (v[S.REF1], v[S.REF2])

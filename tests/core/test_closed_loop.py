@@ -238,10 +238,12 @@ def test_a_stuck_actuators_value_must_be_a_finite_sign():
         rig.inject_fault("actuator_stuck", "hip", math.nan)
 
 
-@pytest.mark.parametrize("speed", [1.0, 1.2])
+@pytest.mark.parametrize("speed", [1.0, 1.2, 1.5])
 def test_the_subjects_learning_holds_over_a_long_walk_at_a_brisk_pace(speed):
     # With a narrower learning filter the learned torque grew stride by stride from
-    # 0.8 m/s up, until the knee hyperextended 36 degrees after about 60 strides.
+    # 0.8 m/s up, until the knee hyperextended 36 degrees after about 60 strides; and
+    # from 1.2 m/s the knee's stop at the end of swing made the torque loop outrun the
+    # supervisor's rate limit until the controller kept its own slew under it.
     rig = Rig(RigConfig(walking_speed_m_s=speed))
     rig.start_walking()
     straightest = -math.inf

@@ -188,9 +188,8 @@ def test_every_preset_at_auto_is_rendered_and_felt_as_declared_at_its_intensity(
 # The prediction is for a subject walking its gait: the subject here knows the world (as
 # after familiarisation), and walks at rehabilitation speeds. Faster, the measured peaks
 # of the heaviest worlds run past the prediction by more than the margin (a 5 g world at
-# 1.1 m/s: +16 %), and from 1.2 m/s even Earth meets the rate limit at the knee's
-# terminal-swing stop; a subject new to a world that floats the leg can be pushed into
-# its knee's range-of-motion limit in its first strides (the README says so).
+# 1.1 m/s: +16 %); a subject new to a world that floats the leg can be pushed into its
+# knee's range-of-motion limit in its first strides (the README says so).
 PROPERTY_SPEED_MAX_M_S = 0.8
 
 
