@@ -1,6 +1,6 @@
 """The live 3D viewer: the leg, the exoskeleton and the world, drawn by viser.
 
-viser runs its own server (its own thread and event loop; architecture §5) on a port of
+viser runs its own server (its own thread and event loop) on a port of
 127.0.0.1 that only :mod:`app.viewer_gate` may use: browsers see the viewer at
 ``/viewer/`` of the API's own origin, behind its token. A second thread of ours redraws
 the scene at 30 Hz from the runtime's latest snapshot, each frame inside

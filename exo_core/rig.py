@@ -1,7 +1,7 @@
 """The rig: simulated robot, controller and safety supervisor, ticked together at 1 kHz.
 
 One tick is ros2_control's read / update / write split with the safety layer in between
-(architecture §3)::
+(docs/architecture.md, section 2)::
 
     frame = robot.read()
     cmd = controller.update(t, dt, frame)

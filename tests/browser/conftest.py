@@ -1,5 +1,5 @@
 """Browser tests: a real ``exoworlds serve`` (API, console and 3D viewer) driven through
-Debian's Chromium by Playwright, headless (architecture §9).
+Debian's Chromium by Playwright, headless.
 
 Every page a test opens is watched: a JavaScript error, an unhandled rejection or a
 failed load of anything but an API answer the console shows in words fails the test.
