@@ -14,7 +14,7 @@ const SWATCH = {
 /** An intensity or a_max as a percentage: "11 %", "8.4 %". */
 export function percent(x) {
   const p = 100 * x;
-  return `${p < 10 ? p.toFixed(1) : p >= 99.5 && p < 100 ? "99" : p.toFixed(0)} %`;
+  return `${p < 10 ? p.toFixed(1) : p >= 99.5 && p < 100 ? "99" : p.toFixed(0)}\u00a0%`;
 }
 
 export class Panels {
@@ -116,7 +116,8 @@ export class Panels {
     for (const card of document.querySelectorAll(".world-card")) {
       const f = this.feasibility[card.dataset.slug];
       const line = card.querySelector(".a-max");
-      line.textContent = f ? `max ${percent(f.a_max)} at ${f.walking_speed_m_s.toFixed(2)} m/s` : "";
+      // No-break spaces keep a number with its unit when the card wraps the line.
+      line.textContent = f ? `max ${percent(f.a_max)} at ${f.walking_speed_m_s.toFixed(2)}\u00a0m/s` : "";
       line.title = f
         ? f.a_max >= 1
           ? "the whole world fits the actuators at this speed and support"
