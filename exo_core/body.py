@@ -177,3 +177,17 @@ PAPER_FIT = LegModel(
 )
 
 BODY_PRESETS: dict[str, LegModel] = {"paper_subject": PAPER_SUBJECT, "paper_fit": PAPER_FIT}
+
+
+@dataclass(frozen=True, slots=True)
+class LinkInertia:
+    """Two-link inertial parameters in the form of Eqs. 7-9 (as in :class:`LegModel`): an
+    exoskeleton's links, which the controller compensates and the simulator moves."""
+
+    thigh_length_m: float
+    x1: float
+    y1: float
+    x2: float
+    y2: float
+    j1: float
+    j2: float

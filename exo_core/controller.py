@@ -24,11 +24,10 @@ import math
 from dataclasses import dataclass
 
 from exo_core import dynamics, grf
-from exo_core.body import LegModel
+from exo_core.body import LegModel, LinkInertia
 from exo_core.dynamics import DRAG_MODELS, DragModel, gravity_scalar
 from exo_core.environments import PRESETS, World
 from exo_core.errors import ParameterError
-from exo_core.plant import LinkInertia
 from exo_core.robot import CommandFrame, SensorFrame
 
 AIR = PRESETS["earth"]

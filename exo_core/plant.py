@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from exo_core import dynamics, grf
-from exo_core.body import LegModel
+from exo_core.body import LegModel, LinkInertia
 from exo_core.dynamics import gravity_scalar
 from exo_core.environments import PRESETS
 from exo_core.errors import ParameterError
@@ -42,19 +42,6 @@ FAULT_KINDS: tuple[str, ...] = (
 # Sensor noise is drawn in blocks of standard normals that the compiled tick
 # (exo_core.tick_kernel) reads as well, so both paths use one stream.
 NOISE_BLOCK = 4096
-
-
-@dataclass(frozen=True, slots=True)
-class LinkInertia:
-    """Two-link inertial parameters in the form of Eqs. 7-9 (as in :class:`LegModel`)."""
-
-    thigh_length_m: float
-    x1: float
-    y1: float
-    x2: float
-    y2: float
-    j1: float
-    j2: float
 
 
 @dataclass(frozen=True, slots=True)

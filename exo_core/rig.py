@@ -26,12 +26,12 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from exo_core import kinematics, tick_kernel
-from exo_core.body import PAPER_SUBJECT, LegModel
+from exo_core.body import PAPER_SUBJECT, LegModel, LinkInertia
 from exo_core.controller import ControllerParameters, WorldController
 from exo_core.environments import PRESETS, World
 from exo_core.errors import ParameterError
 from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
-from exo_core.plant import FAULT_KINDS, ExoParameters, LinkInertia, PlantTruth, SimulatedRobot
+from exo_core.plant import FAULT_KINDS, ExoParameters, PlantTruth, SimulatedRobot
 from exo_core.robot import ZERO_COMMAND, CommandFrame
 from exo_core.safety import (
     SafetyEvent,

@@ -104,12 +104,26 @@ def test_reference_motions_give_a_table2(opensim_dir, name):
 
 
 def test_core_imports_no_server_packages():
+    # Every module of the package, not a sample: one stray import anywhere would do.
     code = (
-        "import sys, exo_core, exo_core.analysis, exo_core.calibration, exo_core.opensim, "
-        "exo_core.safety, exo_core.blind\n"
+        "import importlib, pkgutil, sys, exo_core\n"
+        "for m in pkgutil.iter_modules(exo_core.__path__):\n"
+        "    importlib.import_module('exo_core.' + m.name)\n"
         "bad = [m for m in ('app', 'fastapi', 'pydantic', 'sqlalchemy', 'viser', 'uvicorn', "
         "'starlette') if m in sys.modules]\n"
         "print(','.join(bad))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_the_controller_and_the_supervisor_import_nothing_of_the_simulator():
+    # They are what a hardware driver runs: the simulated robot, subject and kernels stay out.
+    code = (
+        "import sys, exo_core.controller, exo_core.safety, exo_core.robot\n"
+        "print(','.join(sorted(m for m in sys.modules if m.startswith('exo_core.'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    loaded = set(out.stdout.strip().split(","))
+    simulator = {"plant", "subject", "rig", "tick_kernel", "batch", "headless", "compiled"}
+    assert not loaded & {f"exo_core.{name}" for name in simulator}, loaded
