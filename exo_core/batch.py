@@ -39,7 +39,7 @@ from exo_core.compiled import passive_drag as _drag
 from exo_core.compiled import shape_active as _shape_active
 from exo_core.compiled import soft_limit as _soft_limit
 from exo_core.controller import smoothstep
-from exo_core.environments import PRESETS, World
+from exo_core.environments import EARTH_G_M_S2, PRESETS, World
 from exo_core.gait import normal_gait
 from exo_core.rig import RigConfig, _mismatched
 from exo_core.subject import LEARNING_LEAD_S, PHASE_BINS, SMOOTHING_BINS
@@ -359,11 +359,11 @@ def _plant(i, k, leg, links, command, noise_tau, noise_insole, st):
     """One step of element ``i``'s leg and frame (semi-implicit Euler), then its sensors."""
     h, r, motor = st.h[i], st.r[i], st.motor[i]
     body, frame = leg[i], links[i]
-    force = _stance_fraction(st.phase[i]) * body.body_mass_kg * 9.81 * (1.0 - k.support)
+    force = _stance_fraction(st.phase[i]) * body.body_mass_kg * EARTH_G_M_S2 * (1.0 - k.support)
     ug1, ug2, ud1, ud2 = _unit_loads(body, h[0], h[1], h[2], h[3])
     air = (k.air[0] * ug1 + k.air[1] * ud1, k.air[0] * ug2 + k.air[1] * ud2)
     grf_torque = _grf_torques(body.thigh_length_m, body.shank_length_m, h[0], h[1], force)
-    frame_gravity = _gravity(frame, r[0], r[1], 9.81)
+    frame_gravity = _gravity(frame, r[0], r[1], EARTH_G_M_S2)
     for j in range(2):
         u = min(max(command[j], -k.saturation[j]), k.saturation[j])
         motor[j] += k.a_motor * (u - motor[j])

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from exo_core import dynamics, grf
 from exo_core.body import LegModel, LinkInertia
 from exo_core.dynamics import DRAG_MODELS, DragModel, gravity_scalar
-from exo_core.environments import PRESETS, World
+from exo_core.environments import EARTH_G_M_S2, PRESETS, World
 from exo_core.errors import ParameterError
 from exo_core.robot import CommandFrame, SensorFrame
 
@@ -125,7 +125,7 @@ def frame_compensation(
     hv = l1 * (links.x2 * s2 + links.y2 * c2)
     m11 = links.j1 + links.j2 + 2.0 * coupling
     m12 = links.j2 + coupling
-    gr1, gr2 = gravity_scalar(links, theta1, theta2, 9.81)
+    gr1, gr2 = gravity_scalar(links, theta1, theta2, EARTH_G_M_S2)
     comp1 = (
         m11 * alpha1
         + m12 * alpha2

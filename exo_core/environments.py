@@ -163,16 +163,16 @@ World = Environment | RenderedWorld
 # (1.8e-5 Pa s at 20 C); it is kept because it reproduces Table I's Re = 733, C_D = 1.03.
 _AIR_RHO = 1.20
 _AIR_MU = 1.80e-4
-_EARTH_G = 9.81
+EARTH_G_M_S2 = 9.81  # standard gravity as the paper rounds it; the real leg's world
 
 PRESETS: dict[str, Environment] = {
     env.slug: env
     for env in (
-        Environment("water", "Water", _EARTH_G, 998.2, 1.00e-3, preset=True),
-        Environment("olive_oil", "Olive oil", _EARTH_G, 800.0, 1.00e-1, preset=True),
-        Environment("honey", "Honey", _EARTH_G, 1420.0, 5.0, preset=True),
-        Environment("peanut_butter", "Peanut butter", _EARTH_G, 1283.0, 250.0, preset=True),
-        Environment("earth", "The Earth", _EARTH_G, _AIR_RHO, _AIR_MU, preset=True),
+        Environment("water", "Water", EARTH_G_M_S2, 998.2, 1.00e-3, preset=True),
+        Environment("olive_oil", "Olive oil", EARTH_G_M_S2, 800.0, 1.00e-1, preset=True),
+        Environment("honey", "Honey", EARTH_G_M_S2, 1420.0, 5.0, preset=True),
+        Environment("peanut_butter", "Peanut butter", EARTH_G_M_S2, 1283.0, 250.0, preset=True),
+        Environment("earth", "The Earth", EARTH_G_M_S2, _AIR_RHO, _AIR_MU, preset=True),
         Environment("moon", "Moon", 1.63, _AIR_RHO, _AIR_MU, preset=True),
         Environment("mars", "Mars", 3.71, _AIR_RHO, _AIR_MU, preset=True),
         Environment("jupiter", "Jupiter", 24.5, _AIR_RHO, _AIR_MU, preset=True),

@@ -32,7 +32,7 @@ import numpy as np
 
 from exo_core import dynamics, grf
 from exo_core.controller import AIR, frame_compensation
-from exo_core.environments import INTENSITY_RANGE, Environment
+from exo_core.environments import EARTH_G_M_S2, INTENSITY_RANGE, Environment
 from exo_core.errors import ParameterError
 from exo_core.gait import normal_gait
 from exo_core.rig import RigConfig, controller_estimates
@@ -177,7 +177,7 @@ class Predictor:
         phase = t / gait.stride_time_s
         force = np.array([grf.vertical_grf_fraction(p) for p in phase])
         # The insole weighs the real subject; the controller filters what it reads.
-        force *= config.leg.body_mass_kg * 9.81 * (1.0 - body_weight_support)
+        force *= config.leg.body_mass_kg * EARTH_G_M_S2 * (1.0 - body_weight_support)
         force = _low_pass(_low_pass(force, dt, 2.0 * c.grf_filter_hz), dt, 2.0 * c.grf_filter_hz)
         self._grf_torque = np.array(
             [

@@ -24,7 +24,7 @@ import numpy as np
 from exo_core import dynamics, grf
 from exo_core.body import LegModel, LinkInertia
 from exo_core.dynamics import gravity_scalar
-from exo_core.environments import PRESETS
+from exo_core.environments import EARTH_G_M_S2, PRESETS
 from exo_core.errors import ParameterError
 from exo_core.gait import FourierGait
 from exo_core.grf import grf_joint_torques
@@ -158,7 +158,7 @@ def leg_accelerations(leg, th1, th2, om1, om2, tau1, tau2, force, buoyancy, drag
     """The human leg's joint accelerations under ``tau`` (muscles plus cuffs, Nm), the
     ground reaction (J^T F of the vertical ``force`` at the ankle, N) and Earth's air:
     its weight less ``buoyancy`` (1 - rho_F/rho_H) and its drag (Nm)."""
-    gh1, gh2 = gravity_scalar(leg, th1, th2, 9.81)
+    gh1, gh2 = gravity_scalar(leg, th1, th2, EARTH_G_M_S2)
     f1, f2 = grf_joint_torques(leg.thigh_length_m, leg.shank_length_m, th1, th2, force)
     return _accelerations(
         leg,
@@ -173,7 +173,7 @@ def leg_accelerations(leg, th1, th2, om1, om2, tau1, tau2, force, buoyancy, drag
 def frame_accelerations(links, q1, q2, w1, w2, motor1, motor2, cuff1, cuff2, coulomb, viscous):
     """The exoskeleton links' joint accelerations under the motors and the cuffs (Nm),
     their weight and the joints' Coulomb and viscous friction (per joint, hip first)."""
-    gr1, gr2 = gravity_scalar(links, q1, q2, 9.81)
+    gr1, gr2 = gravity_scalar(links, q1, q2, EARTH_G_M_S2)
     fr1 = coulomb[0] * math.tanh(w1 / 0.05) + viscous[0] * w1
     fr2 = coulomb[1] * math.tanh(w2 / 0.05) + viscous[1] * w2
     return _accelerations(links, q2, w1, w2, motor1 - fr1 - cuff1 - gr1, motor2 - fr2 - cuff2 - gr2)
@@ -335,7 +335,7 @@ class SimulatedRobot:
         force = (
             grf.vertical_grf_fraction(phase)
             * leg.body_mass_kg
-            * 9.81
+            * EARTH_G_M_S2
             * (1.0 - self.body_weight_support)
         )
         # Air acts on the real leg too: tiny, but the controller removes it (Eq. 6).

@@ -41,6 +41,7 @@ from exo_core.compiled import smoothstep as _smoothstep
 from exo_core.compiled import soft_limit as _soft_limit
 from exo_core.compiled import stance_fraction as _stance
 from exo_core.controller import AIR, WorldController
+from exo_core.environments import EARTH_G_M_S2
 from exo_core.plant import NOISE_BLOCK, PlantTruth, SimulatedRobot
 from exo_core.robot import CommandFrame, SensorFrame
 from exo_core.safety import SafetyState, SafetySupervisor
@@ -355,7 +356,7 @@ def _plant(s, k, legs, noise):
     dt = k[K.DT]
     leg, links = legs[TRUE_LEG], legs[TRUE_LINKS]
     tau_m1, tau_m2 = _subject(s, k, legs)
-    force = _stance(s[S.PHASE]) * k[K.BODY_MASS] * 9.81 * (1.0 - s[S.SUPPORT])
+    force = _stance(s[S.PHASE]) * k[K.BODY_MASS] * EARTH_G_M_S2 * (1.0 - s[S.SUPPORT])
     d1, d2 = _drag(leg, s[S.TH2], s[S.OM1], s[S.OM2], k[K.AIR_DRAG])
     cmd1 = cmd2 = 0.0
     if s[S.DRIVES_ON] != 0.0:
