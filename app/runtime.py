@@ -84,6 +84,7 @@ def _shown(text: str, limit: int = 40) -> str:
 __all__ = ["EstopResult", "LoopStats", "RigUnavailable", "Runtime"]
 
 LOOP_STALL = "loop_stall"
+SETTINGS_TOLERANCE = 0.005  # m/s and support fraction: half the console's last digit
 STALL_RANGE_MS = (1.0, 2000.0)
 
 
@@ -585,13 +586,15 @@ class Runtime:
             settings = self.settings()
             fixed_for = (session.walking_speed_m_s, session.body_weight_support)
             now = (settings["walking_speed_m_s"], settings["body_weight_support"])
+            # Within what the console shows (two decimals): a speed typed back as 0.56
+            # is the session's 0.5556.
             if fixed_for[0] is not None and any(
-                abs(a - b) > 1e-9 for a, b in zip(fixed_for, now, strict=True)
+                abs(a - b) > SETTINGS_TOLERANCE for a, b in zip(fixed_for, now, strict=True)
             ):
                 raise ConflictError(
-                    f"session {session_id}'s intensities were fixed at {fixed_for[0]:.3g} m/s "
-                    f"and {fixed_for[1]:.3g} support; the rig is at {now[0]:.3g} m/s and "
-                    f"{now[1]:.3g}: set those back (PUT /api/session/settings) to run it"
+                    f"session {session_id}'s intensities were fixed at {fixed_for[0]!r} m/s "
+                    f"and {fixed_for[1]!r} support; the rig is at {now[0]!r} m/s and "
+                    f"{now[1]!r}: set those back (PUT /api/session/settings) to run it"
                 )
             state = self.safety_state()[0]
             if state != "active":

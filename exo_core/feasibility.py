@@ -290,15 +290,17 @@ def choose_intensity(requested: float | str, feasibility: Feasibility) -> float:
     if requested > feasibility.a_max + 1e-9:
         f = feasibility
         shown = math.floor(f.a_max * 1000.0) / 1000.0  # never above a_max as printed
-        why = (
-            "the leg would float so strongly that its knee is pushed into hyperextension"
-            if f.binding == "lift"
-            else f"the motor or the rendered torque comes within {100 * f.margin:.0f} % of "
-            "its limit"
+        why = {
+            "lift": "the leg would float so strongly that its knee is pushed into hyperextension",
+            "motor": f"the motor torque would come within {100 * f.margin:.0f} % of the "
+            "safety limit",
+        }.get(
+            f.binding,
+            f"the rendered torque would come within {100 * f.margin:.0f} % of the soft limit",
         )
         raise ParameterError(
             "intensity",
-            f"{requested:g} is above a_max = {shown:.3f} for {f.environment} at "
+            f"{requested:g} is above a_max = {f.a_max:.4f} for {f.environment} at "
             f"{f.walking_speed_m_s:.2f} m/s and {100 * f.body_weight_support:.0f} % support "
             f'(beyond it {why}), so use at most {shown:.3f} or "auto"',
         )

@@ -11,7 +11,16 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Path, Query, status
 from pydantic import BaseModel, BeforeValidator, Field
 
-from app.api.schemas import ID_MAX, BodyId, Model, RecordId, Text, decimal_digits, errors
+from app.api.schemas import (
+    ID_MAX,
+    BodyId,
+    Model,
+    RecordId,
+    Text,
+    _intensity,
+    decimal_digits,
+    errors,
+)
 from app.deps import RedactorDep, RuntimeDep, StoreDep
 from app.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
 from app.persistence.records import SEED_BITS, SEED_MAX, SESSION_FINISHED
@@ -45,6 +54,21 @@ def _seed(value: Any) -> int | None:
     return value
 
 
+def _intensities(value: Any) -> Any:
+    """ "auto", or a map slug -> intensity, each checked as one intensity is."""
+    if isinstance(value, dict):
+        checked = {}
+        for slug, item in value.items():
+            try:
+                checked[slug] = _intensity(item)
+            except ValueError as error:
+                raise ValueError(f"{str(slug)[:40]!r}: {error}") from None
+        return checked
+    if _intensity(value) != "auto":
+        raise ValueError('must be "auto" or a map of world slug to intensity')
+    return "auto"
+
+
 class BlindSessionIn(Model):
     subject_id: BodyId
     environments: list[Text] = Field(
@@ -74,7 +98,7 @@ class BlindSessionIn(Model):
     reveal: Literal["at_end", "after_each"] = "at_end"
     trial_duration_s: float = Field(30.0, description="presentation per trial, 1 to 600 s")
     guesser: Literal["human", "virtual"] = "human"
-    intensities: Literal["auto"] | dict[Text, float | Literal["auto"]] = Field(
+    intensities: Annotated[str | dict[str, float | str], BeforeValidator(_intensities)] = Field(
         "auto",
         description='each offered world\'s intensity, 0 to its a_max: "auto" for all (each '
         'world at min(1, a_max)), or a map slug -> number or "auto" (a world left out is '

@@ -49,6 +49,8 @@ def validation_detail(error: RequestValidationError) -> str:
     lines = []
     for item in error.errors():
         message = item.get("msg", "invalid")
+        # Our validators' own words, without pydantic's label in front.
+        message = message.removeprefix("Value error, ")
         if item.get("type") == "missing":
             message = "is required"
         lines.append(f"{_location(tuple(item.get('loc', ())))}: {message}")

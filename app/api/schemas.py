@@ -24,6 +24,20 @@ def _storable(text: str) -> str:
 Text = Annotated[str, AfterValidator(_storable)]
 
 
+def _intensity(value: Any) -> Any:
+    """An intensity as sent: a number from 0 to 1, or "auto" (in any case)."""
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return "auto"
+    if isinstance(value, int | float) and not isinstance(value, bool) and 0.0 <= value <= 1.0:
+        return float(value)
+    shown = repr(value) if len(repr(value)) <= 40 else f"{repr(value)[:40]}..."
+    raise ValueError(f'must be a number from 0 to 1 or "auto", got {shown}')
+
+
+Intensity = Annotated[float | str, BeforeValidator(_intensity)]
+"""0 (the transparent robot) to 1 (the world as declared), or "auto"."""
+
+
 def decimal_digits(value: Any) -> Any:
     """A path's id as written: pydantic would take ``1.0``, ``01``, ``+1``, `` 1`` and
     ``1_000`` for numbers, so one record would have many addresses."""

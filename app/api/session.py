@@ -2,13 +2,21 @@
 
 import asyncio
 import time
-from typing import Annotated, Literal
+from typing import Literal
 
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
 
 from app.api.health import safety_view
-from app.api.schemas import EnvironmentOut, Model, SafetyOut, StateOut, Text, errors
+from app.api.schemas import (
+    EnvironmentOut,
+    Intensity,
+    Model,
+    SafetyOut,
+    StateOut,
+    Text,
+    errors,
+)
 from app.deps import RuntimeDep
 from app.runtime import Runtime
 
@@ -57,7 +65,7 @@ class SessionOut(BaseModel):
 
 class EnvironmentChoiceIn(Model):
     environment: Text = Field(description="slug of a preset or custom world")
-    intensity: Annotated[float, Field(ge=0.0, le=1.0)] | Literal["auto"] = Field(
+    intensity: Intensity = Field(
         "auto",
         description="0 (the transparent robot) to 1 (the world as declared), at most the "
         'world\'s a_max at the current settings; "auto" (default): min(1, a_max)',

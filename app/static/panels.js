@@ -11,10 +11,21 @@ const SWATCH = {
   earth: "#6eaaeb", moon: "#8c8c94", mars: "#b05630", jupiter: "#c4925f",
 };
 
-/** An intensity or a_max as a percentage: "11 %", "8.4 %". */
+/** An intensity as a percentage: "11 %", "8.4 %" (never "100 %" short of all of it). */
 export function percent(x) {
   const p = 100 * x;
   return `${p < 10 ? p.toFixed(1) : p >= 99.5 && p < 100 ? "99" : p.toFixed(0)}\u00a0%`;
+}
+
+/** A maximum as a percentage, rounded down, so that every value shown is accepted. */
+export function percentDown(x) {
+  const p = 100 * x;
+  return `${p < 10 ? (Math.floor(p * 10) / 10).toFixed(1) : Math.floor(p)}\u00a0%`;
+}
+
+/** A maximum intensity to three decimals, rounded down (the server's "use at most"). */
+function fractionDown(x) {
+  return String(Math.floor(x * 1000 + 1e-9) / 1000);
 }
 
 export class Panels {
@@ -29,6 +40,10 @@ export class Panels {
     this.subjectListeners = [];
     $("world-form").addEventListener("submit", (event) => this.addWorld(event));
     $("intensity-form").addEventListener("submit", (event) => this.setIntensity(event));
+    $("intensity").addEventListener("input", () => {
+      this.intensityTyped = this.session?.environment?.slug ?? null;
+    });
+    this.intensityTyped = null; // the world's slug while the field holds unapplied text
     $("subject-form").addEventListener("submit", (event) => this.addSubject(event));
     $("rec-form").addEventListener("submit", (event) => this.startRecording(event));
     $("rec-stop").addEventListener("click", () => this.stopRecording());
@@ -58,6 +73,7 @@ export class Panels {
       this.loadWorlds();
     } else if (settingsKey !== this.settingsKey && !this.blinded) {
       this.loadFeasibility(); // a new speed or support moves every world's a_max
+      if (this.settingsKey !== null) clearFormErrors($("intensity-form")); // about the old a_max
     }
     this.settingsKey = settingsKey;
     this.markCurrentWorld(session);
@@ -117,13 +133,13 @@ export class Panels {
       const f = this.feasibility[card.dataset.slug];
       const line = card.querySelector(".a-max");
       // No-break spaces keep a number with its unit when the card wraps the line.
-      line.textContent = f ? `max ${percent(f.a_max)} at ${f.walking_speed_m_s.toFixed(2)}\u00a0m/s` : "";
+      line.textContent = f ? `max ${percentDown(f.a_max)} at ${f.walking_speed_m_s.toFixed(2)}\u00a0m/s` : "";
       line.title = f
         ? f.a_max >= 1
           ? "the whole world fits the actuators at this speed and support"
           : f.binding === "lift"
-            ? `beyond ${percent(f.a_max)} the leg would float so strongly that the knee is pushed into hyperextension`
-            : `beyond ${percent(f.a_max)} the ${f.binding === "motor" ? "motor torque" : "rendered torque"} would come within ${Math.round(100 * f.margin)} % of its limit`
+            ? `beyond ${percentDown(f.a_max)} the leg would float so strongly that the knee is pushed into hyperextension`
+            : `beyond ${percentDown(f.a_max)} the ${f.binding === "motor" ? "motor torque" : "rendered torque"} would come within ${Math.round(100 * f.margin)} % of its limit`
         : "";
     }
   }
@@ -139,11 +155,15 @@ export class Panels {
       return;
     }
     const { value, requested, a_max: aMax } = session.intensity;
-    if (document.activeElement !== input) {
+    // What the therapist typed stays until it is applied or the world changes, so a
+    // refused value can be read beside its error.
+    const slug = session.environment.slug;
+    if (this.intensityTyped && this.intensityTyped !== slug) this.intensityTyped = null;
+    if (document.activeElement !== input && !this.intensityTyped) {
       input.value = requested === "auto" ? "auto" : String(Number(requested.toFixed(3)));
     }
     const speed = session.settings.walking_speed_m_s.toFixed(2);
-    $("intensity-hint").textContent = `${session.environment.name} at ${percent(value)}${requested === "auto" ? " (auto)" : ""} · at most ${Number(aMax.toFixed(3))} (${percent(aMax)}) at ${speed} m/s · or auto`;
+    $("intensity-hint").textContent = `${session.environment.name} at ${percent(value)}${requested === "auto" ? " (auto)" : ""} · at most ${fractionDown(aMax)} (${percentDown(aMax)}) at ${speed} m/s · or auto (also when empty)`;
   }
 
   async setIntensity(event) {
@@ -156,6 +176,7 @@ export class Panels {
     const intensity = text.toLowerCase() === "auto" || text === "" ? "auto" : numberOrText(text);
     try {
       const session = await api("PUT", "/api/session/environment", { environment: slug, intensity });
+      this.intensityTyped = null;
       form.elements.intensity.blur();
       this.showIntensity(session);
       showMessage(`${session.environment.name} at ${percent(session.intensity.value)}: the torque blends over.`, "info");
@@ -221,10 +242,16 @@ export class Panels {
   }
 
   async chooseWorld(env) {
+    const on = this.session?.environment;
+    if (on && on.slug === env.slug) {
+      // A click on the world already on must not undo the intensity set for it.
+      showMessage(`${env.name} is already on, at ${percent(this.session.intensity.value)}; set its intensity in the field above.`, "info");
+      return;
+    }
     try {
       const session = await api("PUT", "/api/session/environment", { environment: env.slug });
       this.showIntensity(session);
-      const at = session.intensity.value < 1 ? ` at ${percent(session.intensity.value)}, as much as the actuators render here` : "";
+      const at = session.intensity.value < 1 ? ` at ${percent(session.intensity.value)}, as much as the actuators render here` : " at full intensity";
       showMessage(`Rendering ${env.name}${at}: the torque blends over from the previous world.`, "info");
     } catch (error) {
       failed(`Switching to ${env.name}`, error);

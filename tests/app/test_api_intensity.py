@@ -53,11 +53,19 @@ def test_an_intensity_above_a_max_is_refused_with_the_number(client):
     assert detail.startswith("intensity: 0.5 is above a_max = ")
     assert f"{int(PB_A_MAX * 1000) / 1000:.3f}" in detail
     assert client.get("/api/session").json()["environment"]["slug"] == "earth"  # unchanged
-    for bad in (1.5, -0.1, "full", True):
+    for bad in (1.5, -0.1, "full", True, "5%"):
         reply = client.put(
             "/api/session/environment", json={"environment": "water", "intensity": bad}
         )
-        assert reply.status_code == 422 and "intensity" in reply.json()["detail"], bad
+        assert reply.status_code == 422, bad
+        # One plain line, not pydantic's union of type names.
+        assert reply.json()["detail"] == (
+            f'intensity: must be a number from 0 to 1 or "auto", got {bad!r}'
+        ), bad
+    shouted = client.put(
+        "/api/session/environment", json={"environment": "water", "intensity": "AUTO"}
+    )
+    assert shouted.status_code == 200 and shouted.json()["intensity"]["requested"] == "auto"
 
 
 def test_auto_renders_peanut_butter_within_the_actuators(client):
@@ -128,6 +136,10 @@ def test_a_blind_session_fixes_every_worlds_intensity_at_creation(client):
     assert refused.json()["detail"].startswith("intensities.peanut_butter: 0.9 is above a_max")
     stray = _blind(client, subject, intensities={"moon": 0.5})
     assert stray.status_code == 422 and "not offered" in stray.json()["detail"]
+    junk = _blind(client, subject, intensities={"water": "lots"})
+    assert junk.json()["detail"] == (
+        """intensities: 'water': must be a number from 0 to 1 or "auto", got 'lots'"""
+    )
 
 
 def test_a_blinded_trial_leaks_no_intensity_and_locks_the_settings(client):
@@ -178,5 +190,6 @@ def test_a_session_runs_only_at_the_settings_its_intensities_were_fixed_for(clie
     client.put("/api/session/settings", json={"walking_speed_m_s": 1.0})
     refused = client.post(f"/api/blind-sessions/{session['id']}/next")
     assert refused.status_code == 409 and "set those back" in refused.json()["detail"]
-    client.put("/api/session/settings", json={"walking_speed_m_s": 2.0 / 3.6})
+    # Set back as the console shows it, to two decimals, it is the session's speed again.
+    client.put("/api/session/settings", json={"walking_speed_m_s": 0.56})
     assert client.post(f"/api/blind-sessions/{session['id']}/next").status_code == 200

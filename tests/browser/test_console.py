@@ -106,7 +106,7 @@ def test_an_intensity_set_from_the_console_shows_in_the_status_bar_and_the_viewe
     page.fill("#intensity", "0.9")
     page.click("#intensity-form button[type=submit]")
     expect(page.locator("#intensity-err")).to_contain_text(
-        f"above a_max = {int(pb.a_max * 1000) / 1000:.3f}"
+        f"use at most {int(pb.a_max * 1000) / 1000:.3f}"
     )
     expect(page.locator("#intensity")).to_have_attribute("aria-invalid", "true")
     expect(page.locator("#st-world")).to_have_text(f"Peanut butter · {shown}")
