@@ -65,9 +65,8 @@ from app.virtual_guesser import VirtualGuesser
 from exo_core.environments import PRESETS, Environment, World
 from exo_core.errors import ParameterError
 from exo_core.feasibility import AUTO, Feasibility, Predictor, choose_intensity
-from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S
 from exo_core.plant import ExoParameters
-from exo_core.rig import FAULT_KINDS, RigConfig, Snapshot
+from exo_core.rig import FAULT_KINDS, RigConfig, Snapshot, check_support, check_walking_speed
 from exo_core.safety import SafetyEvent, SafetyLimits
 
 log = logging.getLogger("exoworlds")
@@ -478,7 +477,9 @@ class Runtime:
                 if body_weight_support is None
                 else body_weight_support
             )
-            self._check_settings(speed, support)
+            # The rig's own checks, before a prediction is made for the values.
+            check_support(support)
+            check_walking_speed(speed)
             world, request = self._world, self._intensity_request
             feasibility = self.feasibility(world.declared, speed, support)
             notice = None
@@ -512,16 +513,6 @@ class Runtime:
         if notice is not None:
             log.warning("%s", notice)
         return notice
-
-    @staticmethod
-    def _check_settings(speed: Any, support: Any) -> None:
-        """The rig's own checks, before a prediction is made for the values."""
-        RigConfig(walking_speed_m_s=speed, body_weight_support=support)
-        if not (isinstance(speed, int | float) and SPEED_MIN_M_S <= speed <= SPEED_MAX_M_S):
-            raise ParameterError(
-                "walking_speed_m_s",
-                f"must be in [{SPEED_MIN_M_S}, {SPEED_MAX_M_S}] m/s, got {speed!r}",
-            )
 
     def inject_fault(self, kind: str, joint: str, value: float | None) -> float:
         """Break a part of the simulated robot; return the sim time it happened at (s).

@@ -73,16 +73,15 @@ class Feasibility:
     margin: float
     a_max: float  # the largest intensity in [0, 1] within the bounds (0 if none is)
     feasible: bool  # False: not even the transparent robot stays within them
-    motor_peak_full: tuple[float, float]  # peak |motor command| at a = 1
-    motor_peak_at_max: tuple[float, float]
-    rendered_peak_full: tuple[float, float]  # peak |tau_ref| at a = 1
-    rendered_peak_at_max: tuple[float, float]
     motor_limit: tuple[float, float]  # the supervisor's torque limits
     render_limit: tuple[float, float]  # where the controller's soft limit starts to bend
     binding: str  # what sets a_max: "motor", "rendered", "lift" or "none" (a_max = 1)
-    # The motor command over the cycle is motor_base + a * motor_gain, (samples, 2) in Nm.
+    # Over the cycle, the motor command is motor_base + a * motor_gain and the rendered
+    # torque rendered_base + a * rendered_gain: (samples, 2) in Nm.
     motor_base: np.ndarray = field(repr=False, compare=False)
     motor_gain: np.ndarray = field(repr=False, compare=False)
+    rendered_base: np.ndarray = field(repr=False, compare=False)
+    rendered_gain: np.ndarray = field(repr=False, compare=False)
 
     @property
     def auto_intensity(self) -> float:
@@ -91,7 +90,27 @@ class Feasibility:
 
     def motor_peak(self, intensity: float) -> tuple[float, float]:
         """The predicted peak |motor command| at ``intensity``."""
-        return _pair(np.abs(self.motor_base + intensity * self.motor_gain).max(axis=0))
+        return _peak(self.motor_base, self.motor_gain, intensity)
+
+    def rendered_peak(self, intensity: float) -> tuple[float, float]:
+        """The predicted peak |tau_ref| at ``intensity``."""
+        return _peak(self.rendered_base, self.rendered_gain, intensity)
+
+    @property
+    def motor_peak_full(self) -> tuple[float, float]:
+        return self.motor_peak(1.0)
+
+    @property
+    def motor_peak_at_max(self) -> tuple[float, float]:
+        return self.motor_peak(self.a_max)
+
+    @property
+    def rendered_peak_full(self) -> tuple[float, float]:
+        return self.rendered_peak(1.0)
+
+    @property
+    def rendered_peak_at_max(self) -> tuple[float, float]:
+        return self.rendered_peak(self.a_max)
 
     def to_dict(self) -> dict:
         pairs = (
@@ -118,6 +137,10 @@ class Feasibility:
 
 def _pair(values) -> tuple[float, float]:
     return float(values[0]), float(values[1])
+
+
+def _peak(base: np.ndarray, gain: np.ndarray, intensity: float) -> tuple[float, float]:
+    return _pair(np.abs(base + intensity * gain).max(axis=0))
 
 
 def _apparent_weight(env: Environment) -> float:
@@ -217,11 +240,10 @@ class Predictor:
 
     def of(self, env: Environment) -> Feasibility:
         """The prediction for ``env`` as declared (intensity 1) and at its ``a_max``."""
-        # tau_ref(a) = air - (W_E + a (W_W - W_E)) - F: the estimate of Earth's air is the
-        # controller's AIR, so at a = 0 only the ground reaction is left.
-        earth = self._air
-        ref0 = self._air - earth - self._grf_torque
-        ref1 = -(self._world_torque(env) - earth)
+        # tau_ref(a) = air - (W_E + a (W_W - W_E)) - F, and the controller's estimate of
+        # the air is Earth (AIR): at a = 0 only the ground reaction is left.
+        ref0 = -self._grf_torque
+        ref1 = -(self._world_torque(env) - self._air)
         motor0 = self._compensation + self._with_lead(ref0)
         motor1 = self._with_lead(ref1)
         scale = 1.0 - self.margin
@@ -235,9 +257,6 @@ class Predictor:
         bounds = {"rendered": r_hi, "motor": m_hi, "lift": l_hi}
         binding = "none" if a_max >= 1.0 else min(bounds, key=bounds.get)
 
-        def peak(c0, c1, a):
-            return _pair(np.abs(c0 + a * c1).max(axis=0))
-
         return Feasibility(
             environment=env.slug,
             walking_speed_m_s=self.speed,
@@ -245,15 +264,13 @@ class Predictor:
             margin=self.margin,
             a_max=a_max,
             feasible=feasible,
-            motor_peak_full=peak(motor0, motor1, 1.0),
-            motor_peak_at_max=peak(motor0, motor1, a_max),
-            rendered_peak_full=peak(ref0, ref1, 1.0),
-            rendered_peak_at_max=peak(ref0, ref1, a_max),
             motor_limit=self.motor_limit,
             render_limit=self.render_limit,
             binding=binding,
             motor_base=motor0,
             motor_gain=motor1,
+            rendered_base=ref0,
+            rendered_gain=ref1,
         )
 
 

@@ -107,10 +107,20 @@ class RigConfig:
             raise ParameterError("parameter_mismatch", "must be in [0, 0.5]")
         if self.world not in PRESETS:
             raise ParameterError("world", f"unknown preset {self.world!r}")
-        _check_support(self.body_weight_support)
+        check_support(self.body_weight_support)
 
 
-def _check_support(fraction: float) -> None:
+def check_walking_speed(speed_m_s: float) -> None:
+    """ParameterError unless ``speed_m_s`` is a walking speed the rig takes."""
+    if not (isinstance(speed_m_s, int | float) and SPEED_MIN_M_S <= speed_m_s <= SPEED_MAX_M_S):
+        raise ParameterError(
+            "walking_speed_m_s",
+            f"must be in [{SPEED_MIN_M_S}, {SPEED_MAX_M_S}] m/s, got {speed_m_s!r}",
+        )
+
+
+def check_support(fraction: float) -> None:
+    """ParameterError unless ``fraction`` is a body-weight support the rig takes."""
     low, high = BODY_WEIGHT_SUPPORT_RANGE
     if not (isinstance(fraction, int | float) and low <= fraction <= high):
         raise ParameterError(
@@ -352,15 +362,11 @@ class Rig:
         self.robot.subject.walking = False
 
     def set_walking_speed(self, speed_m_s: float) -> None:
-        if not (isinstance(speed_m_s, int | float) and SPEED_MIN_M_S <= speed_m_s <= SPEED_MAX_M_S):
-            raise ParameterError(
-                "walking_speed_m_s",
-                f"must be in [{SPEED_MIN_M_S}, {SPEED_MAX_M_S}] m/s, got {speed_m_s!r}",
-            )
+        check_walking_speed(speed_m_s)
         self.robot.subject.set_stride_time(normal_gait(speed_m_s, 1.746).stride_time_s)
 
     def set_body_weight_support(self, fraction: float) -> None:
-        _check_support(fraction)
+        check_support(fraction)
         self.robot.set_body_weight_support(fraction)
 
     def inject_fault(self, kind: str, joint: str, value: float | None = None) -> None:

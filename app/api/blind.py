@@ -17,9 +17,9 @@ from app.api.schemas import (
     Model,
     RecordId,
     Text,
-    _intensity,
     decimal_digits,
     errors,
+    intensity_value,
 )
 from app.deps import RedactorDep, RuntimeDep, StoreDep
 from app.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
@@ -60,11 +60,11 @@ def _intensities(value: Any) -> Any:
         checked = {}
         for slug, item in value.items():
             try:
-                checked[slug] = _intensity(item)
+                checked[slug] = intensity_value(item)
             except ValueError as error:
                 raise ValueError(f"{str(slug)[:40]!r}: {error}") from None
         return checked
-    if _intensity(value) != "auto":
+    if intensity_value(value) != "auto":
         raise ValueError('must be "auto" or a map of world slug to intensity')
     return "auto"
 
@@ -245,8 +245,7 @@ def _fixed_intensities(body: BlindSessionIn, runtime: Runtime) -> dict[str, floa
         try:
             world = runtime.resolve_world(slug)
         except NotFoundError:
-            fixed[slug] = 1.0  # the store refuses the session, naming every unknown world
-            continue
+            continue  # the store refuses the session, naming every unknown world
         feasibility = runtime.feasibility(world)
         try:
             fixed[slug] = choose_intensity(wanted, feasibility)

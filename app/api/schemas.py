@@ -24,7 +24,7 @@ def _storable(text: str) -> str:
 Text = Annotated[str, AfterValidator(_storable)]
 
 
-def _intensity(value: Any) -> Any:
+def intensity_value(value: Any) -> Any:
     """An intensity as sent: a number from 0 to 1, or "auto" (in any case)."""
     if isinstance(value, str) and value.strip().lower() == "auto":
         return "auto"
@@ -34,7 +34,7 @@ def _intensity(value: Any) -> Any:
     raise ValueError(f'must be a number from 0 to 1 or "auto", got {shown}')
 
 
-Intensity = Annotated[float | str, BeforeValidator(_intensity)]
+Intensity = Annotated[float | str, BeforeValidator(intensity_value)]
 """0 (the transparent robot) to 1 (the world as declared), or "auto"."""
 
 

@@ -80,11 +80,6 @@ class BlindSessionsMixin(StoreBase):
         offered = worlds if isinstance(worlds, str | bytes) else tuple(worlds)
         schedule = make_schedule(offered, repeats, seed)
         offered = tuple(offered)
-        if intensities is not None:
-            if set(intensities) != set(offered):
-                raise ParameterError("intensities", "must give one intensity per offered world")
-            for slug, value in intensities.items():
-                check.check_number(f"intensities.{slug}", value, 0.0, 1.0, "")
         now = utc_now()
         with self._writing() as db:
             if db.get(Subject, subject_id) is None:
@@ -107,6 +102,11 @@ class BlindSessionsMixin(StoreBase):
                     f"unknown worlds {shown}{more}; use preset slugs {list(PRESETS)} "
                     "or the slug of a custom world",
                 )
+            if intensities is not None:
+                if set(intensities) != set(offered):
+                    raise ParameterError("intensities", "must give one intensity per offered world")
+                for slug, value in intensities.items():
+                    check.check_number(f"intensities.{slug}", value, 0.0, 1.0, "")
             row = BlindSession(
                 subject_id=subject_id,
                 worlds_json=json.dumps(list(offered)),

@@ -121,6 +121,13 @@ def test_choose_intensity_names_a_max_for_more():
     assert choose_intensity(AUTO, predict(PRESETS["water"])) == 1.0
 
 
+def _peaks(report: dict):
+    """(joint, predicted, measured) motor peaks of a report."""
+    for joint in ("hip", "knee"):
+        predicted = report["predicted_peak_motor_nm"][joint]
+        yield joint, predicted, report["measured_peak_motor_nm"][joint]
+
+
 def _walks(familiar: bool) -> dict[str, dict]:
     config = RigConfig()
     predictor = Predictor(config, config.walking_speed_m_s, config.body_weight_support)
@@ -148,18 +155,14 @@ def familiar_walks():
 @pytest.mark.parametrize("slug", list(PRESETS))
 def test_the_predicted_peak_is_within_10_percent_of_the_closed_loop_one(familiar_walks, slug):
     report = familiar_walks[slug]
-    for joint in ("hip", "knee"):
-        predicted = report["predicted_peak_motor_nm"][joint]
-        measured = report["measured_peak_motor_nm"][joint]
+    for joint, predicted, measured in _peaks(report):
         assert abs(predicted - measured) <= 0.10 * measured, (joint, predicted, measured)
 
 
 @pytest.mark.parametrize("slug", [slug for slug in PRESETS if slug != "peanut_butter"])
 def test_a_subject_new_to_the_world_meets_the_prediction_too(walks, slug):
     report = walks[slug]
-    for joint in ("hip", "knee"):
-        predicted = report["predicted_peak_motor_nm"][joint]
-        measured = report["measured_peak_motor_nm"][joint]
+    for joint, predicted, measured in _peaks(report):
         assert abs(predicted - measured) <= 0.10 * measured, (joint, predicted, measured)
 
 
@@ -168,9 +171,7 @@ def test_in_the_thickest_world_a_new_subject_stays_under_the_prediction(walks):
     # ~7 % slower, and drag grows with the square of speed): the rig then needs less
     # than predicted for a subject on target, never more.
     report = walks["peanut_butter"]
-    for joint in ("hip", "knee"):
-        predicted = report["predicted_peak_motor_nm"][joint]
-        measured = report["measured_peak_motor_nm"][joint]
+    for joint, predicted, measured in _peaks(report):
         assert measured <= predicted <= 1.45 * measured, (joint, predicted, measured)
 
 
