@@ -105,38 +105,26 @@ def _mujoco_leg(env, leg, dt_s: float):
 def bench_tick() -> dict:
     """Median and p99 of one full rig tick, beside MuJoCo's mj_step of the same leg.
 
-    The rig walks in water, where the tick runs compiled. Back to back (the figures the
-    targets are about), then paced by a 0.9 ms sleep as in the 1 kHz loop, for both;
-    beside them, the same tick kept in Python (what a tick costs in which the supervisor
-    acts) and the snapshot the server publishes after every tick.
+    The rig walks in water. Back to back (the figures the targets are about), then paced
+    by a 0.9 ms sleep as in the 1 kHz loop, for both; beside them, the snapshot the
+    server publishes after every tick.
     """
     from exo_core.rig import Rig, RigConfig
 
-    def walking(compiled: bool) -> Rig:
-        rig = Rig(RigConfig(), compiled=compiled)
-        rig.set_world(PRESETS["water"])
-        rig.start_walking()
-        for _ in range(2000):  # past the engage ramp and the world blend
-            rig.tick()
-        return rig
-
-    rig = walking(compiled=True)
+    rig = Rig(RigConfig())
+    rig.set_world(PRESETS["water"])
+    rig.start_walking()
+    for _ in range(2000):  # past the engage ramp and the world blend
+        rig.tick()
     mujoco, model, data = _mujoco_leg(PRESETS["water"], rig.config.leg, rig.dt_s)
     for _ in range(1000):
         mujoco.mj_step(model, data)
 
-    compiled_ticks = 0
-
-    def tick() -> None:
-        nonlocal compiled_ticks
-        rig.tick()
-        compiled_ticks += rig.ran_compiled
-
+    tick = rig.tick
     tick_ns = _per_call_ns(tick, 20_000)
     step_ns = _per_call_ns(lambda: mujoco.mj_step(model, data), 20_000)
     paced_tick_ns = _per_call_ns(tick, 2_000, pause_s=0.0009)
     paced_step_ns = _per_call_ns(lambda: mujoco.mj_step(model, data), 2_000, pause_s=0.0009)
-    python_ns = _per_call_ns(walking(compiled=False).tick, 5_000)
 
     def publish() -> None:
         rig.tick()
@@ -153,8 +141,6 @@ def bench_tick() -> dict:
         "paced_tick_median_us": float(np.median(paced_tick_ns)) / 1e3,
         "paced_tick_p99_us": float(np.percentile(paced_tick_ns, 99)) / 1e3,
         "paced_mujoco_step_median_us": float(np.median(paced_step_ns)) / 1e3,
-        "compiled_share": compiled_ticks / (len(tick_ns) + len(paced_tick_ns)),
-        "python_tick_median_us": float(np.median(python_ns)) / 1e3,
         "snapshot_median_us": float(np.median(publish_ns)) / 1e3 - tick_median,
     }
 

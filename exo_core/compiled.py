@@ -1,9 +1,13 @@
-"""The scalar functions the compiled kernels call, compiled from the Python rig's source.
+"""How the rig's stages are compiled, and the model's functions they share.
 
-Both kernels (:mod:`exo_core.batch`, :mod:`exo_core.tick_kernel`) inline these, so the
-compiled loops and the Python objects share one definition of the physics.
+Every stage of a tick (:mod:`exo_core.controller`, :mod:`exo_core.subject`,
+:mod:`exo_core.plant`, :mod:`exo_core.safety`, put together by :mod:`exo_core.tick`) is
+written once, as a function numba compiles. The model's scalar functions (gravity, drag,
+the ground reaction's torques, forward dynamics) are written once too, in plain Python
+for the model's own callers, and compiled here as leaves the stages inline (``leaf``);
+a stage module compiles its own leaves the same way.
 
-numba keys a cached kernel on its own file alone, so an edit to a function it inlines
+numba keys a cached function on its own file alone, so an edit to a function it inlines
 from another file would go on running the old machine code. Every cached function here
 is keyed on all of ``exo_core``'s sources instead (:class:`PackageStampLocator`): any
 edit to the package recompiles what was compiled from it.
@@ -18,7 +22,7 @@ import numba
 import numpy as np
 from numba.core import caching
 
-from exo_core import controller, dynamics, grf, plant, safety
+from exo_core import dynamics, grf
 
 _PACKAGE = Path(__file__).resolve().parent
 
@@ -69,31 +73,25 @@ LEG_DTYPE = np.dtype(
 )
 
 JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
-_leaf = numba.njit(inline="always", **JIT)
+stage = numba.njit(inline="always", **JIT)
+"""Compile a stage (a function over the state ``s`` and the constants ``k``)."""
+leaf = stage
 
 
-def _leaf_calling(function, **compiled):
+def leaf_calling(function, **compiled):
     """``function`` compiled, with the module functions it calls swapped for compiled ones."""
     globals_ = {**function.__globals__, **compiled}
-    return _leaf(types.FunctionType(function.__code__, globals_, function.__name__))
+    return leaf(types.FunctionType(function.__code__, globals_, function.__name__))
 
 
-gravity = _leaf(dynamics.gravity_scalar)
-strip_integrals = _leaf(dynamics._strip_integrals)
-passive_drag = _leaf_calling(dynamics.passive_drag_scalar, _strip_integrals=strip_integrals)
-accelerations = _leaf(plant._accelerations)
-stance_fraction = _leaf(grf.vertical_grf_fraction)
-grf_torques = _leaf(grf.grf_joint_torques)
-leg_accelerations = _leaf_calling(
-    plant.leg_accelerations,
-    gravity_scalar=gravity,
-    grf_joint_torques=grf_torques,
-    _accelerations=accelerations,
-)
-frame_accelerations = _leaf_calling(
-    plant.frame_accelerations, gravity_scalar=gravity, _accelerations=accelerations
-)
-soft_limit = _leaf(controller.soft_limit)
-smoothstep = _leaf(controller.smoothstep)
-shape_active = _leaf(safety._shape_active)
-frame_compensation = _leaf_calling(controller.frame_compensation, gravity_scalar=gravity)
+def leg_record(leg) -> tuple:
+    """A LegModel or LinkInertia as a LEG_DTYPE record's values (absent fields: 0)."""
+    return tuple(float(getattr(leg, name, 0.0)) for name in LEG_DTYPE.names)
+
+
+gravity = leaf(dynamics.gravity_scalar)
+strip_integrals = leaf(dynamics._strip_integrals)
+passive_drag = leaf_calling(dynamics.passive_drag_scalar, _strip_integrals=strip_integrals)
+paper_drag = leaf(dynamics.paper_drag_scalar)
+stance_fraction = leaf(grf.vertical_grf_fraction)
+grf_torques = leaf(grf.grf_joint_torques)

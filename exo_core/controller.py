@@ -18,17 +18,28 @@ Every tick, from the measured kinematics only (it never sees the simulation's tr
 
 The estimated parameters (``leg``, ``links``) may differ from the truth; that mismatch
 is how a real identification error shows up.
+
+The tick is :func:`controller_stage`, compiled, over the rig's state
+(:mod:`exo_core.layout`): it reads the sensor frame there and returns the command.
+:class:`WorldController` is the view of its part of that state. Nothing here knows the
+simulator: the frame slots are written by whatever robot the rig drives.
 """
 
 import math
 from dataclasses import dataclass
 
-from exo_core import dynamics, grf
+import numpy as np
+
 from exo_core.body import LegModel, LinkInertia
+from exo_core.compiled import gravity as _gravity
+from exo_core.compiled import grf_torques as _grf_torques
+from exo_core.compiled import leaf, leaf_calling, stage
+from exo_core.compiled import paper_drag as _paper_drag
+from exo_core.compiled import passive_drag as _passive_drag
 from exo_core.dynamics import DRAG_MODELS, DragModel, gravity_scalar
 from exo_core.environments import EARTH_G_M_S2, PRESETS, World
 from exo_core.errors import ParameterError
-from exo_core.robot import CommandFrame, SensorFrame
+from exo_core.layout import EST_LEG, EST_LINKS, K, S
 
 AIR = PRESETS["earth"]
 
@@ -145,31 +156,188 @@ def frame_compensation(
     return comp1, comp2
 
 
+_smoothstep = leaf(smoothstep)
+_soft_limit = leaf(soft_limit)
+_frame_compensation = leaf_calling(frame_compensation, gravity_scalar=_gravity)
+
+
+def controller_constants(k: np.ndarray, p: ControllerParameters, dt_s: float) -> None:
+    """Fill the controller's constants in ``k``: its settings and its filters' gains."""
+
+    def lag(hz: float) -> float:
+        return 1.0 - math.exp(-2.0 * math.pi * hz * dt_s)
+
+    values = {
+        K.DT: dt_s,
+        # The insole filter's two stages, each at twice grf_filter_hz (see its comment).
+        K.A_GRF: lag(2.0 * p.grf_filter_hz),
+        K.A_ACC: lag(p.acceleration_filter_hz),
+        K.A_LEAD: lag(p.lead_filter_hz),
+        K.EST_K1: p.cuff_stiffness_hip_nm_rad,
+        K.EST_K2: p.cuff_stiffness_knee_nm_rad,
+        K.RENDER1: p.render_limit_hip_nm,
+        K.RENDER2: p.render_limit_knee_nm,
+        K.INERTIA_COMP: p.inertia_compensation,
+        K.EST_COUL1: p.coulomb_hip_nm,
+        K.EST_COUL2: p.coulomb_knee_nm,
+        K.EST_VISC1: p.viscous_hip_nm_s_rad,
+        K.EST_VISC2: p.viscous_knee_nm_s_rad,
+        K.LEAD_TC: 1.0 / (2.0 * math.pi * p.actuator_bandwidth_hz),
+        K.KP: p.torque_kp,
+        K.KD: p.torque_kd_s,
+        K.CMD_STEP: p.command_rate_max_nm_s * dt_s,
+        K.BLEND_TIME: p.blend_time_s,
+        K.ENGAGE_TIME: p.engage_time_s,
+        K.AIR_WEIGHT: AIR.g_m_s2 * (1.0 - AIR.buoyancy_ratio),
+        K.AIR_DRAG: AIR.drag_factor,
+        K.DRAG_MODEL: float(p.drag_model == "paper"),  # else passive
+    }
+    for index, value in values.items():
+        k[index] = value
+
+
+@stage
+def clear_filters(s):
+    """Forget the filters' history (a NaN reading, say, would otherwise stay in it)."""
+    s[S.PRIMED] = 0.0
+    s[S.ACC1] = s[S.ACC2] = s[S.LEAD1] = s[S.LEAD2] = 0.0
+    s[S.PREV_ERR1] = s[S.PREV_ERR2] = s[S.ERR_RATE1] = s[S.ERR_RATE2] = 0.0
+    s[S.GRF_STAGE] = s[S.GRF] = 0.0
+    s[S.ENGAGE_START] = math.nan
+    s[S.PREV_CMD1] = s[S.PREV_CMD2] = math.nan
+
+
+@stage
+def controller_stage(s, k, legs):
+    """Eqs. 5-6 and the torque loop on the sensor frame in ``s``; returns the command
+    (Nm). A broken reading or a non-finite result returns NaN (the supervisor faults on
+    it) and clears the filters, or the command would stay broken after a repair."""
+    dt = k[K.DT]
+    ti1, ti2 = s[S.F_TI1], s[S.F_TI2]
+    om1, om2 = s[S.F_OM1], s[S.F_OM2]
+    total = s[S.F_TH1] + s[S.F_TH2] + om1 + om2 + ti1 + ti2 + s[S.F_GRF]
+    if total - total != 0.0:
+        clear_filters(s)
+        return math.nan, math.nan
+    # The leg's posture, from the frame's and the cuff's: what the world acts on.
+    th1 = s[S.F_TH1] - ti1 / k[K.EST_K1]
+    th2 = s[S.F_TH2] - ti2 / k[K.EST_K2]
+    blend = _smoothstep((s[S.F_T] - s[S.BLEND_START]) / k[K.BLEND_TIME])
+    s[S.BLEND] = blend
+    # Every world's G, B and D are g, -rho/rho_H * g and rho * C_D times the same
+    # unit-world torques, so one evaluation serves the world, the blend and the air.
+    leg = legs[EST_LEG]
+    gu1, gu2 = _gravity(leg, th1, th2, 1.0)
+    if k[K.DRAG_MODEL] != 0.0:
+        du1, du2 = _paper_drag(leg, th2, om1, om2, 1.0)
+    else:
+        du1, du2 = _passive_drag(leg, th2, om1, om2, 1.0)
+    gravity = s[S.WORLD_G] * blend
+    buoyancy = -s[S.WORLD_RATIO] * gravity
+    drag = s[S.WORLD_DRAG] * blend
+    if blend < 1.0:
+        rest = 1.0 - blend
+        gravity += s[S.SOURCE_G] * rest
+        buoyancy -= s[S.SOURCE_RG] * rest
+        drag += s[S.SOURCE_DRAG] * rest
+    g1, g2 = gravity * gu1, gravity * gu2
+    b1, b2 = buoyancy * gu1, buoyancy * gu2
+    d1, d2 = drag * du1, drag * du2
+    s[S.GRAV1], s[S.GRAV2], s[S.BUOY1], s[S.BUOY2], s[S.DRAG1], s[S.DRAG2] = g1, g2, b1, b2, d1, d2
+    air = k[K.AIR_WEIGHT]
+    ag1, ag2 = air * gu1, air * gu2
+    ad1, ad2 = k[K.AIR_DRAG] * du1, k[K.AIR_DRAG] * du2
+    s[S.GRF_STAGE] += k[K.A_GRF] * (s[S.F_GRF] - s[S.GRF_STAGE])
+    s[S.GRF] += k[K.A_GRF] * (s[S.GRF_STAGE] - s[S.GRF])
+    f1, f2 = _grf_torques(leg.thigh_length_m, leg.shank_length_m, th1, th2, s[S.GRF])
+    raw1 = ag1 + ad1 - (g1 + b1 + d1) - f1
+    raw2 = ag2 + ad2 - (g2 + b2 + d2) - f2
+    ref1 = _soft_limit(raw1, k[K.RENDER1])
+    ref2 = _soft_limit(raw2, k[K.RENDER2])
+    limited = ref1 != raw1 or ref2 != raw2
+    s[S.LIMITED] = 1.0 if limited else 0.0
+    if limited:
+        s[S.LIMITED_EVER] = 1.0
+    s[S.REF1], s[S.REF2] = ref1, ref2
+
+    # From here on, the frame's own state: Eq. 5 compensates the exoskeleton itself.
+    # Acceleration and the reference's rate, through first-order filters: both come from
+    # differences of noisy measurements.
+    th1, th2 = s[S.F_TH1], s[S.F_TH2]
+    a_acc, a_lead = k[K.A_ACC], k[K.A_LEAD]
+    if s[S.PRIMED] != 0.0:
+        s[S.ACC1] += a_acc * ((om1 - s[S.PREV_OM1]) / dt - s[S.ACC1])
+        s[S.ACC2] += a_acc * ((om2 - s[S.PREV_OM2]) / dt - s[S.ACC2])
+        s[S.LEAD1] += a_lead * ((ref1 - s[S.PREV_REF1]) / dt - s[S.LEAD1])
+        s[S.LEAD2] += a_lead * ((ref2 - s[S.PREV_REF2]) / dt - s[S.LEAD2])
+    s[S.PREV_OM1], s[S.PREV_OM2], s[S.PREV_REF1], s[S.PREV_REF2] = om1, om2, ref1, ref2
+    s[S.PRIMED] = 1.0
+
+    comp1, comp2 = _frame_compensation(
+        legs[EST_LINKS],
+        th1,
+        th2,
+        om1,
+        om2,
+        k[K.INERTIA_COMP] * s[S.ACC1],
+        k[K.INERTIA_COMP] * s[S.ACC2],
+        (k[K.EST_COUL1], k[K.EST_COUL2]),
+        (k[K.EST_VISC1], k[K.EST_VISC2]),
+    )
+    # Fig. 3: PD on the interaction-torque error, plus a lead for the actuator lag.
+    e1 = ref1 - ti1
+    e2 = ref2 - ti2
+    s[S.ERR_RATE1] += a_lead * ((e1 - s[S.PREV_ERR1]) / dt - s[S.ERR_RATE1])
+    s[S.ERR_RATE2] += a_lead * ((e2 - s[S.PREV_ERR2]) / dt - s[S.ERR_RATE2])
+    s[S.PREV_ERR1], s[S.PREV_ERR2] = e1, e2
+    tc = k[K.LEAD_TC]
+    u1 = comp1 + ref1 + tc * s[S.LEAD1] + k[K.KP] * e1 + k[K.KD] * s[S.ERR_RATE1]
+    u2 = comp2 + ref2 + tc * s[S.LEAD2] + k[K.KP] * e2 + k[K.KD] * s[S.ERR_RATE2]
+    if not math.isnan(s[S.ENGAGE_START]):
+        fade = _smoothstep((s[S.F_T] - s[S.ENGAGE_START]) / k[K.ENGAGE_TIME])
+        if fade >= 1.0:
+            s[S.ENGAGE_START] = math.nan
+        u1 *= fade
+        u2 *= fade
+    if not math.isnan(s[S.PREV_CMD1]):
+        step = k[K.CMD_STEP]
+        u1 = min(max(u1, s[S.PREV_CMD1] - step), s[S.PREV_CMD1] + step)
+        u2 = min(max(u2, s[S.PREV_CMD2] - step), s[S.PREV_CMD2] + step)
+    s[S.PREV_CMD1], s[S.PREV_CMD2] = u1, u2
+    total = u1 + u2
+    if total - total != 0.0:
+        # A non-finite world or estimate: the filters must not keep it, or no later world
+        # could be rendered.
+        clear_filters(s)
+    return u1, u2
+
+
 class WorldController:
-    """Renders a world on the leg; ``update`` runs once per tick."""
+    """The controller's part of a rig's state ``s`` (constants ``k``), seen as an object:
+    the world it renders, its blend and what it rendered in the latest tick."""
 
     def __init__(
         self,
+        s: np.ndarray,
+        k: np.ndarray,
         leg: LegModel,
         links: LinkInertia,
         params: ControllerParameters = ControllerParameters(),
         world: World = AIR,
     ):
+        self._s = s
         self.leg = leg
         self.links = links
         self.params = params
-        self._sources: list[tuple[World, float]] = []
+        controller_constants(k, params, k[K.DT])
         self._target = world
-        self._blend_start = -math.inf
-        self._blend = 1.0
-        self._clear_filters()
-        # Published each tick for telemetry (Nm).
-        self.tau_ref = (0.0, 0.0)
-        self.gravity = (0.0, 0.0)
-        self.buoyancy = (0.0, 0.0)
-        self.drag = (0.0, 0.0)
-        self.limited = False
-        self.limited_ever = False  # since construction: a report says so
+        s[S.WORLD_G], s[S.WORLD_RATIO], s[S.WORLD_DRAG] = (
+            world.g_m_s2,
+            world.buoyancy_ratio,
+            world.drag_factor,
+        )
+        s[S.BLEND_START], s[S.BLEND] = -math.inf, 1.0
+        clear_filters(s)
 
     @property
     def world(self) -> World:
@@ -179,147 +347,59 @@ class WorldController:
     @property
     def blend(self) -> float:
         """Progress of the latest world change, 0..1 (1: the world is fully rendered)."""
-        return self._blend
+        return float(self._s[S.BLEND])
 
     def set_world(self, env: World, t_s: float) -> None:
         """Start blending to ``env`` (a world, or a world at an intensity) from whatever is
-        rendered now, without a step."""
-        s = self._blend
-        weights: dict[World, float] = {}
-        for source, w in self._sources:
-            weights[source] = weights.get(source, 0.0) + w * (1.0 - s)
-        weights[self._target] = weights.get(self._target, 0.0) + s
-        self._sources = [(e, w) for e, w in weights.items() if w > 1e-12]
+        rendered now, without a step. The torque is linear in the three coefficients, so
+        what is rendered now is one mix of them: the new blend starts from it."""
+        s = self._s
+        b = s[S.BLEND]
+        now = self._target.g_m_s2, self._target.buoyancy_ratio * self._target.g_m_s2
+        rendered = (*now, self._target.drag_factor)
+        if b < 1.0:
+            rendered = tuple(
+                x * b + s[source] * (1.0 - b)
+                for x, source in zip(
+                    rendered, (S.SOURCE_G, S.SOURCE_RG, S.SOURCE_DRAG), strict=True
+                )
+            )
+        s[S.SOURCE_G], s[S.SOURCE_RG], s[S.SOURCE_DRAG] = rendered
         self._target = env
-        self._blend_start = t_s
-        self._blend = 0.0
-
-    def _clear_filters(self) -> None:
-        """Forget the filters' history (a NaN reading, say, would otherwise stay in it)."""
-        self._prev_omega = None
-        self._alpha = [0.0, 0.0]
-        self._lead = [0.0, 0.0]
-        self._prev_ref = None
-        self._prev_err = [0.0, 0.0]
-        self._grf_stage = 0.0  # the insole filter's first stage
-        self._grf = 0.0
-        self._engage_start: float | None = None
-        self._err_rate = [0.0, 0.0]
-        self._prev_command: tuple[float, float] | None = None
+        s[S.WORLD_G], s[S.WORLD_RATIO], s[S.WORLD_DRAG] = (
+            env.g_m_s2,
+            env.buoyancy_ratio,
+            env.drag_factor,
+        )
+        s[S.BLEND_START], s[S.BLEND] = t_s, 0.0
 
     def engage(self, t_s: float) -> None:
         """Fade the command in from zero, starting now (the drives were just enabled)."""
-        self._clear_filters()
-        self._engage_start = t_s
+        clear_filters(self._s)
+        self._s[S.ENGAGE_START] = t_s
 
-    def update(self, t_s: float, dt_s: float, frame: SensorFrame) -> CommandFrame:
-        p, leg = self.params, self.leg
-        ti1, ti2 = frame.tau_int1, frame.tau_int2
-        total = frame.theta1 + frame.theta2 + frame.omega1 + frame.omega2 + ti1 + ti2 + frame.grf_n
-        if total - total != 0.0:
-            # A broken reading: the supervisor faults on it; the filters must not keep it,
-            # or the command would stay broken after the sensor is repaired.
-            self._clear_filters()
-            return CommandFrame(math.nan, math.nan)
-        # The leg's posture, from the frame's and the cuff's: what the world acts on.
-        th1 = frame.theta1 - ti1 / p.cuff_stiffness_hip_nm_rad
-        th2 = frame.theta2 - ti2 / p.cuff_stiffness_knee_nm_rad
-        om1, om2 = frame.omega1, frame.omega2
-        model = p.drag_model
+    @property
+    def tau_ref(self) -> tuple[float, float]:
+        return float(self._s[S.REF1]), float(self._s[S.REF2])
 
-        s = smoothstep((t_s - self._blend_start) / p.blend_time_s)
-        self._blend = s
-        # Every world's G, B and D are g, -rho/rho_H * g and rho * C_D times the same
-        # unit-world torques, so one evaluation serves the world, the blend and the air.
-        gu1, gu2 = dynamics.gravity_scalar(leg, th1, th2, 1.0)
-        du1, du2 = dynamics.drag_scalar(leg, th2, om1, om2, 1.0, model)
-        env = self._target
-        gravity = env.g_m_s2 * s
-        buoyancy = -env.buoyancy_ratio * gravity
-        drag = env.drag_factor * s
-        if s >= 1.0:
-            self._sources = []
-        else:
-            for source, w in self._sources:
-                weight = w * (1.0 - s)
-                gravity += source.g_m_s2 * weight
-                buoyancy -= source.buoyancy_ratio * source.g_m_s2 * weight
-                drag += source.drag_factor * weight
-        g1, g2 = gravity * gu1, gravity * gu2
-        b1, b2 = buoyancy * gu1, buoyancy * gu2
-        d1, d2 = drag * du1, drag * du2
-        self.gravity, self.buoyancy, self.drag = (g1, g2), (b1, b2), (d1, d2)
+    @property
+    def gravity(self) -> tuple[float, float]:
+        return float(self._s[S.GRAV1]), float(self._s[S.GRAV2])
 
-        air_weight = AIR.g_m_s2 * (1.0 - AIR.buoyancy_ratio)
-        ag1, ag2 = air_weight * gu1, air_weight * gu2
-        ad1, ad2 = AIR.drag_factor * du1, AIR.drag_factor * du2
-        a_grf = 1.0 - math.exp(-4.0 * math.pi * p.grf_filter_hz * dt_s)
-        self._grf_stage += a_grf * (frame.grf_n - self._grf_stage)
-        self._grf += a_grf * (self._grf_stage - self._grf)
-        f1, f2 = grf.grf_joint_torques(leg.thigh_length_m, leg.shank_length_m, th1, th2, self._grf)
-        raw1 = ag1 + ad1 - (g1 + b1 + d1) - f1
-        raw2 = ag2 + ad2 - (g2 + b2 + d2) - f2
-        ref1 = soft_limit(raw1, p.render_limit_hip_nm)
-        ref2 = soft_limit(raw2, p.render_limit_knee_nm)
-        self.limited = ref1 != raw1 or ref2 != raw2
-        self.limited_ever = self.limited_ever or self.limited
-        self.tau_ref = (ref1, ref2)
+    @property
+    def buoyancy(self) -> tuple[float, float]:
+        return float(self._s[S.BUOY1]), float(self._s[S.BUOY2])
 
-        # From here on, the frame's own state: Eq. 5 compensates the exoskeleton itself.
-        th1, th2, om1, om2 = frame.theta1, frame.theta2, frame.omega1, frame.omega2
-        # Acceleration and the reference's rate, through first-order filters: both come
-        # from differences of noisy measurements.
-        a_acc = 1.0 - math.exp(-2.0 * math.pi * p.acceleration_filter_hz * dt_s)
-        a_lead = 1.0 - math.exp(-2.0 * math.pi * p.lead_filter_hz * dt_s)
-        if self._prev_omega is not None:
-            self._alpha[0] += a_acc * ((om1 - self._prev_omega[0]) / dt_s - self._alpha[0])
-            self._alpha[1] += a_acc * ((om2 - self._prev_omega[1]) / dt_s - self._alpha[1])
-            self._lead[0] += a_lead * ((ref1 - self._prev_ref[0]) / dt_s - self._lead[0])
-            self._lead[1] += a_lead * ((ref2 - self._prev_ref[1]) / dt_s - self._lead[1])
-        self._prev_omega = (om1, om2)
-        self._prev_ref = (ref1, ref2)
+    @property
+    def drag(self) -> tuple[float, float]:
+        return float(self._s[S.DRAG1]), float(self._s[S.DRAG2])
 
-        # Eq. 5: the exoskeleton's own dynamics and friction, from the estimates.
-        comp1, comp2 = frame_compensation(
-            self.links,
-            th1,
-            th2,
-            om1,
-            om2,
-            p.inertia_compensation * self._alpha[0],
-            p.inertia_compensation * self._alpha[1],
-            (p.coulomb_hip_nm, p.coulomb_knee_nm),
-            (p.viscous_hip_nm_s_rad, p.viscous_knee_nm_s_rad),
-        )
+    @property
+    def limited(self) -> bool:
+        """Whether the soft limit bent tau_ref in the latest tick."""
+        return bool(self._s[S.LIMITED])
 
-        # Fig. 3: PD on the interaction-torque error, plus a lead for the actuator lag.
-        e1 = ref1 - ti1
-        e2 = ref2 - ti2
-        self._err_rate[0] += a_lead * ((e1 - self._prev_err[0]) / dt_s - self._err_rate[0])
-        self._err_rate[1] += a_lead * ((e2 - self._prev_err[1]) / dt_s - self._err_rate[1])
-        self._prev_err = [e1, e2]
-        tc = 1.0 / (2.0 * math.pi * p.actuator_bandwidth_hz)
-        u1 = (
-            comp1 + ref1 + tc * self._lead[0] + p.torque_kp * e1 + p.torque_kd_s * self._err_rate[0]
-        )
-        u2 = (
-            comp2 + ref2 + tc * self._lead[1] + p.torque_kp * e2 + p.torque_kd_s * self._err_rate[1]
-        )
-        if self._engage_start is not None:
-            k = smoothstep((t_s - self._engage_start) / p.engage_time_s)
-            if k >= 1.0:
-                self._engage_start = None
-            u1 *= k
-            u2 *= k
-        if self._prev_command is not None:
-            step = p.command_rate_max_nm_s * dt_s
-            c1, c2 = self._prev_command
-            u1 = min(max(u1, c1 - step), c1 + step)
-            u2 = min(max(u2, c2 - step), c2 + step)
-        self._prev_command = (u1, u2)
-        total = u1 + u2
-        if total - total != 0.0:
-            # A non-finite world or estimate: the supervisor faults on the command, and
-            # the filters must not keep it, or no later world could be rendered.
-            self._clear_filters()
-        return CommandFrame(u1, u2)
+    @property
+    def limited_ever(self) -> bool:
+        """Whether it ever did, since construction: a report says so."""
+        return bool(self._s[S.LIMITED_EVER])

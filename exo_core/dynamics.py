@@ -93,6 +93,28 @@ def passive_drag_scalar(
     return thigh + k2 * (l1 * cos2 * i0 + i1), k2 * i1
 
 
+def paper_drag_scalar(
+    leg: LegModel, theta2: float, omega1: float, omega2: float, drag_factor: float
+) -> tuple[float, float]:
+    """Eq. 18's drag torques as printed, negated (see the module docstring), in Nm, for
+    ``drag_factor`` = rho_F * C_D (kg/m^3)."""
+    l1 = leg.thigh_length_m
+    l2 = leg.shank_length_m
+    k2 = drag_factor * leg.r2
+    omega12 = omega1 + omega2
+    l1_sq = l1 * l1
+    thigh = drag_factor * leg.r1 * l1_sq * l1_sq * 0.25 * omega1 * abs(omega1)
+    sgn1 = math.copysign(1.0, omega1) if omega1 else 0.0
+    sgn12 = math.copysign(1.0, omega12) if omega12 else 0.0
+    l2_sq = l2 * l2
+    tau_d2 = k2 * (
+        l1_sq * l2_sq * 0.5 * omega1 * abs(omega1)
+        + l2_sq * l2_sq * 0.25 * omega12 * abs(omega12)
+        + l1 * l2_sq * l2 / 3.0 * omega1 * omega12 * math.cos(theta2) * (sgn1 + sgn12)
+    )
+    return thigh - tau_d2, tau_d2
+
+
 def drag_scalar(
     leg: LegModel,
     theta2: float,
@@ -105,21 +127,7 @@ def drag_scalar(
     if model == "passive":
         return passive_drag_scalar(leg, theta2, omega1, omega2, drag_factor)
     if model == "paper":
-        l1 = leg.thigh_length_m
-        l2 = leg.shank_length_m
-        k2 = drag_factor * leg.r2
-        omega12 = omega1 + omega2
-        l1_sq = l1 * l1
-        thigh = drag_factor * leg.r1 * l1_sq * l1_sq * 0.25 * omega1 * abs(omega1)
-        sgn1 = math.copysign(1.0, omega1) if omega1 else 0.0
-        sgn12 = math.copysign(1.0, omega12) if omega12 else 0.0
-        l2_sq = l2 * l2
-        tau_d2 = k2 * (
-            l1_sq * l2_sq * 0.5 * omega1 * abs(omega1)
-            + l2_sq * l2_sq * 0.25 * omega12 * abs(omega12)
-            + l1 * l2_sq * l2 / 3.0 * omega1 * omega12 * math.cos(theta2) * (sgn1 + sgn12)
-        )
-        return thigh - tau_d2, tau_d2
+        return paper_drag_scalar(leg, theta2, omega1, omega2, drag_factor)
     raise ValueError(f"drag model must be one of {DRAG_MODELS}, got {model!r}")
 
 

@@ -14,6 +14,10 @@ encoders, differentiate them through a low-pass filter, add noise and bias to th
 cells and read the insole's vertical force. Integration is semi-implicit Euler in
 ``substeps`` per tick; all noise comes from one seeded stream of normals, so a seed fixes
 a run.
+
+The step is :func:`plant_stage`, compiled, over the rig's state (:mod:`exo_core.layout`);
+it moves the subject on first (:func:`exo_core.subject.subject_stage`) and writes the
+sensor frame the next tick reads. :class:`SimulatedRobot` is the view of that state.
 """
 
 import math
@@ -21,15 +25,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from exo_core import dynamics, grf
 from exo_core.body import LegModel, LinkInertia
+from exo_core.compiled import gravity as _gravity
+from exo_core.compiled import grf_torques, leaf, leaf_calling, stage
+from exo_core.compiled import passive_drag as _drag
+from exo_core.compiled import stance_fraction as _stance
 from exo_core.dynamics import gravity_scalar
 from exo_core.environments import EARTH_G_M_S2, PRESETS
 from exo_core.errors import ParameterError
 from exo_core.gait import FourierGait
 from exo_core.grf import grf_joint_torques
-from exo_core.robot import CommandFrame, SensorFrame
-from exo_core.subject import SubjectParameters, VirtualSubject
+from exo_core.layout import TRUE_LEG, TRUE_LINKS, K, S
+from exo_core.robot import SensorFrame
+from exo_core.subject import SubjectParameters, VirtualSubject, subject_stage
 
 JOINTS = ("hip", "knee")
 FAULT_KINDS: tuple[str, ...] = (
@@ -39,9 +47,10 @@ FAULT_KINDS: tuple[str, ...] = (
     "actuator_stuck",
     "loop_stall",
 )
-# Sensor noise is drawn in blocks of standard normals that the compiled tick
-# (exo_core.tick_kernel) reads as well, so both paths use one stream.
+# Sensor noise is drawn in blocks of standard normals the compiled step reads; a tick
+# reads up to three, and the block is refilled in place when fewer are left.
 NOISE_BLOCK = 4096
+NOISE_PER_TICK = 3
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,11 +188,194 @@ def frame_accelerations(links, q1, q2, w1, w2, motor1, motor2, cuff1, cuff2, cou
     return _accelerations(links, q2, w1, w2, motor1 - fr1 - cuff1 - gr1, motor2 - fr2 - cuff2 - gr2)
 
 
+_accelerations = leaf(_accelerations)
+_leg_accelerations = leaf_calling(
+    leg_accelerations,
+    gravity_scalar=_gravity,
+    grf_joint_torques=grf_torques,
+    _accelerations=_accelerations,
+)
+_frame_accelerations = leaf_calling(
+    frame_accelerations, gravity_scalar=_gravity, _accelerations=_accelerations
+)
+
+AIR = PRESETS["earth"]  # what the real leg walks in
+
+
+def plant_constants(k: np.ndarray, exo: ExoParameters, dt_s: float) -> None:
+    """Fill the plant's constants in ``k``: the hardware and its sensors' filters."""
+    values = {
+        K.DT: dt_s,
+        K.A_VEL: 1.0 - math.exp(-2.0 * math.pi * exo.velocity_filter_hz * dt_s),
+        K.A_MOTOR: 1.0 - math.exp(-2.0 * math.pi * exo.actuator_bandwidth_hz * dt_s / exo.substeps),
+        K.SAT1: exo.saturation_hip_nm,
+        K.SAT2: exo.saturation_knee_nm,
+        K.SUBSTEPS: exo.substeps,
+        K.CK1: exo.cuff_stiffness_hip_nm_rad,
+        K.CK2: exo.cuff_stiffness_knee_nm_rad,
+        K.CC1: exo.cuff_damping_hip_nm_s_rad,
+        K.CC2: exo.cuff_damping_knee_nm_s_rad,
+        K.COUL1: exo.coulomb_hip_nm,
+        K.COUL2: exo.coulomb_knee_nm,
+        K.VISC1: exo.viscous_hip_nm_s_rad,
+        K.VISC2: exo.viscous_knee_nm_s_rad,
+        K.ENC_STEP: 2.0 * math.pi / exo.encoder_counts_per_rev,
+        K.BIAS1: exo.loadcell_bias_hip_nm,
+        K.BIAS2: exo.loadcell_bias_knee_nm,
+        K.LC_NOISE: exo.loadcell_noise_nm,
+        K.INSOLE_NOISE: exo.insole_noise_n,
+        # Air acts on the real leg too: tiny, but the controller removes it (Eq. 6).
+        K.AIR_BUOY: 1.0 - AIR.buoyancy_ratio,
+        K.AIR_DRAG: AIR.drag_factor,
+        K.TRANSPARENT: float(exo.transparent),
+        K.CMD_TIMEOUT: exo.command_timeout_s,
+    }
+    for index, value in values.items():
+        k[index] = value
+
+
+@stage
+def quantise(k, angle):
+    step = k[K.ENC_STEP]
+    return round(angle / step) * step
+
+
+@stage
+def deactivate(s):
+    """Safe torque off: the drives stop producing torque at once."""
+    s[S.DRIVES_ON] = 0.0
+    s[S.MOTOR1] = s[S.MOTOR2] = 0.0
+
+
+@stage
+def plant_stage(s, k, legs, noise):
+    """Advance the plant by one tick: the subject, the leg and the frame, then the sensors."""
+    dt = k[K.DT]
+    leg, links = legs[TRUE_LEG], legs[TRUE_LINKS]
+    tau_m1, tau_m2 = subject_stage(s, k, legs)
+    force = _stance(s[S.PHASE]) * leg.body_mass_kg * EARTH_G_M_S2 * (1.0 - s[S.SUPPORT])
+    d1, d2 = _drag(leg, s[S.TH2], s[S.OM1], s[S.OM2], k[K.AIR_DRAG])
+    active = s[S.DRIVES_ON] != 0.0
+    cmd1 = cmd2 = 0.0
+    if active:
+        cmd1 = max(-k[K.SAT1], min(k[K.SAT1], s[S.CMD1]))
+        cmd2 = max(-k[K.SAT2], min(k[K.SAT2], s[S.CMD2]))
+    n = int(k[K.SUBSTEPS])
+    h = dt / n
+    lag = k[K.A_MOTOR]
+    buoy = k[K.AIR_BUOY]
+    transparent = k[K.TRANSPARENT] != 0.0
+    coulomb, viscous = (k[K.COUL1], k[K.COUL2]), (k[K.VISC1], k[K.VISC2])
+    a1 = a2 = cuff1 = cuff2 = 0.0
+    for _ in range(n):
+        th1, th2, om1, om2 = s[S.TH1], s[S.TH2], s[S.OM1], s[S.OM2]
+        q1, q2, w1, w2 = s[S.Q1], s[S.Q2], s[S.W1], s[S.W2]
+        s[S.MOTOR1] += lag * (cmd1 - s[S.MOTOR1])
+        s[S.MOTOR2] += lag * (cmd2 - s[S.MOTOR2])
+        if active:  # a stuck drive produces its torque only while powered
+            if not math.isnan(s[S.STUCK1]):
+                s[S.MOTOR1] = s[S.STUCK1]
+            if not math.isnan(s[S.STUCK2]):
+                s[S.MOTOR2] = s[S.STUCK2]
+        if transparent:
+            cuff1, cuff2 = s[S.MOTOR1], s[S.MOTOR2]
+        else:
+            cuff1 = k[K.CK1] * (q1 - th1) + k[K.CC1] * (w1 - om1)
+            cuff2 = k[K.CK2] * (q2 - th2) + k[K.CC2] * (w2 - om2)
+        a1, a2 = _leg_accelerations(
+            leg, th1, th2, om1, om2, tau_m1 + cuff1, tau_m2 + cuff2, force, buoy, d1, d2
+        )
+        om1 += a1 * h
+        om2 += a2 * h
+        s[S.TH1], s[S.TH2], s[S.OM1], s[S.OM2] = th1 + om1 * h, th2 + om2 * h, om1, om2
+        if transparent:
+            s[S.Q1], s[S.Q2], s[S.W1], s[S.W2] = s[S.TH1], s[S.TH2], om1, om2
+            continue
+        b1, b2 = _frame_accelerations(
+            links, q1, q2, w1, w2, s[S.MOTOR1], s[S.MOTOR2], cuff1, cuff2, coulomb, viscous
+        )
+        w1 += b1 * h
+        w2 += b2 * h
+        s[S.Q1], s[S.Q2], s[S.W1], s[S.W2] = q1 + w1 * h, q2 + w2 * h, w1, w2
+    s[S.T] += dt
+    s[S.ALPHA1], s[S.ALPHA2], s[S.MUSCLE1], s[S.MUSCLE2] = a1, a2, tau_m1, tau_m2
+    s[S.CUFF1], s[S.CUFF2], s[S.FORCE] = cuff1, cuff2, force
+    measure(s, k, noise, cuff1, cuff2, force)
+
+
+@stage
+def measure(s, k, noise, cuff1, cuff2, force):
+    """The sensor frame of the plant's state: encoders (quantised, differentiated through
+    a low-pass), load cells (bias and noise), the insole, the drives' torques."""
+    dt = k[K.DT]
+    fresh_encoder = True
+    for j in range(2):
+        frozen = s[S.FROZEN1 + j]
+        if math.isnan(frozen):
+            reading = quantise(k, s[S.Q1 + j])
+        else:
+            fresh_encoder = False
+            reading = frozen
+        s[S.VEL1 + j] += k[K.A_VEL] * ((reading - s[S.ENC1 + j]) / dt - s[S.VEL1 + j])
+        s[S.ENC1 + j] = reading
+    if fresh_encoder:
+        s[S.ENC_SEQ] += 1.0
+    at = int(s[S.NOISE_AT])
+    lc1 = cuff1 + k[K.BIAS1] + k[K.LC_NOISE] * noise[at]
+    lc2 = cuff2 + k[K.BIAS2] + k[K.LC_NOISE] * noise[at + 1]
+    at += 2
+    lc1 += s[S.LC_BIAS1]
+    lc2 += s[S.LC_BIAS2]
+    if s[S.LC_NAN1] != 0.0:
+        lc1 = math.nan
+    if s[S.LC_NAN2] != 0.0:
+        lc2 = math.nan
+    s[S.LC_SEQ] += 1.0
+    insole = 0.0
+    if force > 0:
+        insole = max(0.0, force + k[K.INSOLE_NOISE] * noise[at])
+        at += 1
+    s[S.NOISE_AT] = at
+    s[S.F_T], s[S.F_TH1], s[S.F_TH2] = s[S.T], s[S.ENC1], s[S.ENC2]
+    s[S.F_OM1], s[S.F_OM2], s[S.F_TI1], s[S.F_TI2] = s[S.VEL1], s[S.VEL2], lc1, lc2
+    s[S.F_GRF], s[S.F_ENC_SEQ], s[S.F_LC_SEQ] = insole, s[S.ENC_SEQ], s[S.LC_SEQ]
+    s[S.F_TM1], s[S.F_TM2] = s[S.MOTOR1], s[S.MOTOR2]
+
+
+@stage
+def coast_stage(s, k, legs, noise):
+    """A tick in which the controller sent nothing (a stalled loop): the drives hold their
+    last command until it is ``command_timeout_s`` old, then disable their torque
+    (latched until activated again), as servo drives do; the plant moves on."""
+    s[S.CMD_AGE] += k[K.DT]
+    if s[S.DRIVES_ON] != 0.0 and s[S.CMD_AGE] > k[K.CMD_TIMEOUT] + 1e-12:
+        deactivate(s)
+        s[S.TIMED_OUT] = 1.0
+    plant_stage(s, k, legs, noise)
+
+
+_FAULT_SLOTS = {
+    "encoder_frozen": (S.FROZEN1, S.FROZEN2),
+    "loadcell_bias": (S.LC_BIAS1, S.LC_BIAS2),
+    "loadcell_nan": (S.LC_NAN1, S.LC_NAN2),
+    "actuator_stuck": (S.STUCK1, S.STUCK2),
+}
+_NO_FAULT = {
+    "encoder_frozen": math.nan,
+    "loadcell_bias": 0.0,
+    "loadcell_nan": 0.0,
+    "actuator_stuck": math.nan,
+}
+
+
 class SimulatedRobot:
-    """The exoskeleton and its wearer in simulation; see the module docstring."""
+    """The plant's part of a rig's state ``s`` (constants ``k``, its noise block), seen as
+    the robot; see the module docstring."""
 
     def __init__(
         self,
+        s: np.ndarray,
+        k: np.ndarray,
         leg: LegModel,
         gait: FourierGait,
         exo: ExoParameters = ExoParameters(),
@@ -191,87 +383,70 @@ class SimulatedRobot:
         seed: int = 0,
         dt_s: float = 0.001,
         body_weight_support: float = 0.9,
+        noise: np.ndarray | None = None,
     ):
+        self._s, self._k = s, k
         self.leg = leg
         self.exo = exo
         self.links = exo.links(leg.thigh_length_m, leg.shank_length_m)
         self.dt_s = dt_s
-        self.subject = VirtualSubject(leg, gait, subject, dt_s)
-        self.body_weight_support = body_weight_support
-        self._air = PRESETS["earth"]
+        plant_constants(k, exo, dt_s)
+        self.subject = VirtualSubject(s, k, leg, gait, subject, dt_s)
+        s[S.SUPPORT] = body_weight_support
         self._rng = np.random.default_rng(seed)
-        self.noise = self._rng.standard_normal(NOISE_BLOCK)
-        self.noise_at = 0  # the next unread value of ``noise``
-        self._active = False
-        self._command = (0.0, 0.0)
-        self._command_age_s = 0.0  # time since the last write, counted only while coasting
-        self.command_timed_out = False
-        self._faults: dict[tuple[str, int], float] = {}
+        # The noise block: by default a NOISE_BLOCK of its own, else the one given (a
+        # batch's row); filled from the seed's stream either way.
+        self.noise = np.empty(NOISE_BLOCK) if noise is None else noise
+        self.noise[:] = self._rng.standard_normal(len(self.noise))
+        s[S.NOISE_AT] = 0  # the next unread value of ``noise``
+        self.clear_faults()
         ref = self.subject.reference(0.0)
         # Human and robot start aligned at the reference's heel-strike pose, at rest.
-        self._h = [ref[0], ref[1], 0.0, 0.0]
-        self._r = [ref[0], ref[1], 0.0, 0.0]
-        self._motor = [0.0, 0.0]
-        self._t = 0.0
-        self._enc_seq = 0
-        self._lc_seq = 0
-        self._enc = [self._quantise(ref[0]), self._quantise(ref[1])]
-        self._vel = [0.0, 0.0]
-        self._truth = PlantTruth(
-            0.0, ref[0], ref[1], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        )
-        self._frame = self._measure(0.0, 0.0, 0.0)
+        s[S.TH1], s[S.TH2], s[S.Q1], s[S.Q2] = ref[0], ref[1], ref[0], ref[1]
+        s[S.ENC1], s[S.ENC2] = quantise(k, ref[0]), quantise(k, ref[1])
+        measure(s, k, self.noise, 0.0, 0.0, 0.0)
 
     # -- RobotInterface ---------------------------------------------------------------
 
     def activate(self) -> None:
         """Power the drives (this also re-arms drives that timed out)."""
-        self._active = True
-        self.command_timed_out = False
+        self._s[S.DRIVES_ON] = 1.0
+        self._s[S.TIMED_OUT] = 0.0
 
     def deactivate(self) -> None:
         """Safe torque off: the drives stop producing torque at once."""
-        self._active = False
-        self._motor = [0.0, 0.0]
+        deactivate(self._s)
 
     @property
     def active(self) -> bool:
-        return self._active
+        return bool(self._s[S.DRIVES_ON])
+
+    @property
+    def command_timed_out(self) -> bool:
+        """Whether the drives disabled their torque for want of a fresh command."""
+        return bool(self._s[S.TIMED_OUT])
 
     def read(self) -> SensorFrame:
-        return self._frame
-
-    def write(self, command: CommandFrame) -> None:
-        self._command = (command.tau1, command.tau2)
-        self._command_age_s = 0.0
-
-    def coast(self, dt_s: float | None = None) -> None:
-        """Advance one tick in which the controller sent nothing (a stalled loop).
-
-        The drives hold their last command until it is ``command_timeout_s`` old, then
-        disable their torque (latched until :meth:`activate`), as servo drives do.
-        """
-        dt = self.dt_s if dt_s is None else dt_s
-        self._command_age_s += dt
-        if self._active and self._command_age_s > self.exo.command_timeout_s + 1e-12:
-            self.deactivate()
-            self.command_timed_out = True
-        self.step(dt)
+        return frame_of(self._s)
 
     # -- simulation only ----------------------------------------------------------------
 
     @property
     def truth(self) -> PlantTruth:
-        return self._truth
+        return truth_of(self._s)
 
     @property
     def t_s(self) -> float:
-        return self._t
+        return float(self._s[S.T])
+
+    @property
+    def body_weight_support(self) -> float:
+        return float(self._s[S.SUPPORT])
 
     def set_body_weight_support(self, fraction: float) -> None:
         if not (isinstance(fraction, int | float) and 0.0 <= fraction <= 1.0):
             raise ParameterError("body_weight_support", f"must be in [0, 1], got {fraction!r}")
-        self.body_weight_support = float(fraction)
+        self._s[S.SUPPORT] = float(fraction)
 
     def inject_fault(self, kind: str, joint: str, value: float | None = None) -> None:
         """Break a sensor or an actuator (``loop_stall`` belongs to the runtime, not here)."""
@@ -293,143 +468,50 @@ class SimulatedRobot:
             sign = -1.0 if value is not None and value < 0 else 1.0
             value = sign * (self.exo.saturation_hip_nm, self.exo.saturation_knee_nm)[j]
         elif kind == "encoder_frozen":
-            value = self._enc[j]
+            value = self._s[S.ENC1 + j]
         else:
             value = math.nan
+        self._s[_FAULT_SLOTS[kind][j]] = 1.0 if kind == "loadcell_nan" else float(value)
         self._faults[(kind, j)] = float(value)
 
     def clear_faults(self) -> None:
-        self._faults.clear()
+        for kind, slots in _FAULT_SLOTS.items():
+            for slot in slots:
+                self._s[slot] = _NO_FAULT[kind]
+        self._faults: dict[tuple[str, int], float] = {}
 
     @property
     def faults(self) -> dict[tuple[str, int], float]:
+        """The injected faults by (kind, joint index): a bias's or a stuck drive's torque
+        (Nm), a frozen encoder's angle (rad), NaN for a broken load cell."""
         return dict(self._faults)
 
     def refill_noise(self) -> None:
         """Move the unread normals to the front and draw the rest afresh, in place."""
-        rest = NOISE_BLOCK - self.noise_at
-        self.noise[:rest] = self.noise[self.noise_at :]
-        self.noise[rest:] = self._rng.standard_normal(NOISE_BLOCK - rest)
-        self.noise_at = 0
+        at = int(self._s[S.NOISE_AT])
+        rest = len(self.noise) - at
+        self.noise[:rest] = self.noise[at:]
+        self.noise[rest:] = self._rng.standard_normal(len(self.noise) - rest)
+        self._s[S.NOISE_AT] = 0
 
-    def _normal(self) -> float:
-        if self.noise_at == NOISE_BLOCK:
-            self.refill_noise()
-        z = float(self.noise[self.noise_at])
-        self.noise_at += 1
-        return z
 
-    def _quantise(self, angle: float) -> float:
-        step = 2.0 * math.pi / self.exo.encoder_counts_per_rev
-        return round(angle / step) * step
+def truth_of(s) -> PlantTruth:
+    """The plant's truth from a state (array or list)."""
+    return PlantTruth(*(float(s[i]) for i in _TRUTH))
 
-    def step(self, dt_s: float | None = None) -> None:
-        """Advance the plant by one tick (``dt_s``, default the tick the robot was built for)."""
-        dt = self.dt_s if dt_s is None else dt_s
-        exo, leg, links = self.exo, self.leg, self.links
-        h_state, r_state, motor = self._h, self._r, self._motor
-        subject = self.subject
 
-        tau_m1, tau_m2 = subject.update(*h_state)
-        phase = subject.phase
-        force = (
-            grf.vertical_grf_fraction(phase)
-            * leg.body_mass_kg
-            * EARTH_G_M_S2
-            * (1.0 - self.body_weight_support)
-        )
-        # Air acts on the real leg too: tiny, but the controller removes it (Eq. 6).
-        air = self._air
-        d1, d2 = dynamics.drag_scalar(leg, h_state[1], h_state[2], h_state[3], air.drag_factor)
-        stuck = self._faults
-        if self._active:
-            cmd1 = max(-exo.saturation_hip_nm, min(exo.saturation_hip_nm, self._command[0]))
-            cmd2 = max(-exo.saturation_knee_nm, min(exo.saturation_knee_nm, self._command[1]))
-        else:
-            cmd1 = cmd2 = 0.0
-        n = exo.substeps
-        h = dt / n
-        lag = 1.0 - math.exp(-2.0 * math.pi * exo.actuator_bandwidth_hz * h)
-        k1, k2 = exo.cuff_stiffness_hip_nm_rad, exo.cuff_stiffness_knee_nm_rad
-        c1, c2 = exo.cuff_damping_hip_nm_s_rad, exo.cuff_damping_knee_nm_s_rad
-        buoy = 1.0 - air.buoyancy_ratio
-        coulomb = (exo.coulomb_hip_nm, exo.coulomb_knee_nm)
-        viscous = (exo.viscous_hip_nm_s_rad, exo.viscous_knee_nm_s_rad)
-        for _ in range(n):
-            th1, th2, om1, om2 = h_state
-            q1, q2, w1, w2 = r_state
-            motor[0] += lag * (cmd1 - motor[0])
-            motor[1] += lag * (cmd2 - motor[1])
-            if stuck and self._active:  # a drive without power produces nothing
-                for (kind, j), value in stuck.items():
-                    if kind == "actuator_stuck":
-                        motor[j] = value
-            if exo.transparent:
-                cuff1, cuff2 = motor
-            else:
-                cuff1 = k1 * (q1 - th1) + c1 * (w1 - om1)
-                cuff2 = k2 * (q2 - th2) + c2 * (w2 - om2)
-            a1, a2 = leg_accelerations(
-                leg, th1, th2, om1, om2, tau_m1 + cuff1, tau_m2 + cuff2, force, buoy, d1, d2
-            )
-            om1 += a1 * h
-            om2 += a2 * h
-            h_state[:] = (th1 + om1 * h, th2 + om2 * h, om1, om2)
-            if exo.transparent:
-                r_state[:] = h_state
-                continue
-            b1, b2 = frame_accelerations(
-                links, q1, q2, w1, w2, motor[0], motor[1], cuff1, cuff2, coulomb, viscous
-            )
-            w1 += b1 * h
-            w2 += b2 * h
-            r_state[:] = (q1 + w1 * h, q2 + w2 * h, w1, w2)
-        self._t += dt
-        self._truth = PlantTruth(
-            self._t, *h_state, a1, a2, tau_m1, tau_m2, cuff1, cuff2, motor[0], motor[1], force
-        )
-        self._frame = self._measure(cuff1, cuff2, force)
+def frame_of(s) -> SensorFrame:
+    """The sensor frame the next tick reads, from a state (array or list)."""
+    values = [float(s[i]) for i in _FRAME]
+    values[8], values[9] = int(values[8]), int(values[9])  # the sample counters
+    return SensorFrame(*values)
 
-    def _measure(self, cuff1: float, cuff2: float, force: float) -> SensorFrame:
-        exo, faults = self.exo, self._faults
-        dt = self.dt_s
-        alpha = 1.0 - math.exp(-2.0 * math.pi * exo.velocity_filter_hz * dt)
-        enc, vel = self._enc, self._vel
-        fresh_encoder = True
-        for j in (0, 1):
-            frozen = faults.get(("encoder_frozen", j)) if faults else None
-            if frozen is not None:
-                fresh_encoder = False
-                reading = frozen
-            else:
-                reading = self._quantise(self._r[j])
-            vel[j] += alpha * ((reading - enc[j]) / dt - vel[j])
-            enc[j] = reading
-        if fresh_encoder:
-            self._enc_seq += 1
-        noise = exo.loadcell_noise_nm
-        lc1 = cuff1 + exo.loadcell_bias_hip_nm + noise * self._normal()
-        lc2 = cuff2 + exo.loadcell_bias_knee_nm + noise * self._normal()
-        if faults:
-            lc1 += faults.get(("loadcell_bias", 0), 0.0)
-            lc2 += faults.get(("loadcell_bias", 1), 0.0)
-            if ("loadcell_nan", 0) in faults:
-                lc1 = math.nan
-            if ("loadcell_nan", 1) in faults:
-                lc2 = math.nan
-        self._lc_seq += 1
-        insole = max(0.0, force + exo.insole_noise_n * self._normal()) if force > 0 else 0.0
-        return SensorFrame(
-            self._t,
-            enc[0],
-            enc[1],
-            vel[0],
-            vel[1],
-            lc1,
-            lc2,
-            insole,
-            self._enc_seq,
-            self._lc_seq,
-            self._motor[0],
-            self._motor[1],
-        )
+
+_TRUTH = tuple(
+    int(i)
+    for i in (
+        *(S.T, S.TH1, S.TH2, S.OM1, S.OM2, S.ALPHA1, S.ALPHA2, S.MUSCLE1, S.MUSCLE2),
+        *(S.CUFF1, S.CUFF2, S.MOTOR1, S.MOTOR2, S.FORCE),
+    )
+)
+_FRAME = tuple(range(int(S.F_T), int(S.F_TM2) + 1))

@@ -1,46 +1,50 @@
 """The rig: simulated robot, controller and safety supervisor, ticked together at 1 kHz.
 
-One tick is ros2_control's read / update / write split with the safety layer in between
-(docs/architecture.md, section 2)::
-
-    frame = robot.read()
-    cmd = controller.update(t, dt, frame)
-    cmd = safety.filter(frame, cmd, tick_late_s=...)
-    robot.write(cmd)
-    robot.step(dt)
-
-Nothing reaches the robot except through ``safety.filter``. While nothing is out of the
-ordinary (the subject walks or stands, a stop ramps down), the same tick runs compiled
-(:mod:`exo_core.tick_kernel`) on arrays; the first tick in which the supervisor would
-act runs here in Python, on objects brought up to date, and so does every operator
-action. Reading ``robot``, ``controller`` or ``safety`` brings the objects up to date
-too (the next tick copies them back into the arrays); a reference to them kept across
-ticks is not kept up to date, so read them through the rig each time, and change them
-only through the rig's methods.
+Every tick is :func:`exo_core.tick.tick`, compiled, on the rig's state (one float array,
+laid out by :mod:`exo_core.layout`): controller, supervisor, write, plant, with nothing
+reaching the robot except through the supervisor (docs/architecture.md, "The tick").
+``robot``, ``controller`` and ``safety`` are views of that state: what they show is the
+latest tick's, and they are changed through the rig's methods (operator actions).
 :attr:`Rig.snapshot` is the latest tick's state for the console, immutable.
 """
 
 import dataclasses
 import math
+import operator
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
-from exo_core import kinematics, tick_kernel
+import numpy as np
+
+from exo_core import kinematics
 from exo_core.body import PAPER_SUBJECT, LegModel, LinkInertia
+from exo_core.compiled import LEG_DTYPE, leg_record
 from exo_core.controller import ControllerParameters, WorldController
 from exo_core.environments import PRESETS, World
 from exo_core.errors import ParameterError
 from exo_core.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
-from exo_core.plant import FAULT_KINDS, ExoParameters, PlantTruth, SimulatedRobot
-from exo_core.robot import ZERO_COMMAND, CommandFrame
+from exo_core.layout import CONSTANTS_SIZE, EST_LEG, EST_LINKS, TRUE_LEG, TRUE_LINKS, S, state_size
+from exo_core.plant import (
+    FAULT_KINDS,
+    NOISE_PER_TICK,
+    ExoParameters,
+    PlantTruth,
+    SimulatedRobot,
+    deactivate,
+    truth_of,
+)
+from exo_core.robot import CommandFrame
 from exo_core.safety import (
     SafetyEvent,
     SafetyLimits,
     SafetyState,
     SafetySupervisor,
     SafetyTransitionError,
+    transition,
 )
-from exo_core.subject import SubjectParameters
+from exo_core.subject import SubjectParameters, history_cap
+from exo_core.tick import coast as _coast
+from exo_core.tick import tick as _tick
 
 __all__ = ["FAULT_KINDS", "PUBLISHED_FIELDS", "Rig", "RigConfig", "Snapshot"]
 
@@ -227,15 +231,29 @@ def controller_estimates(config: RigConfig) -> tuple[LegModel, LinkInertia]:
 class Rig:
     """A simulated exoskeleton session under control; see the module docstring.
 
-    ``compiled=False`` keeps every tick in Python (the reference the compiled tick is
-    tested against).
+    ``state`` and ``noise``: where the rig's state and its block of sensor noise live (a
+    row of a batch, say); by default arrays of its own.
     """
 
-    def __init__(self, config: RigConfig = RigConfig(), compiled: bool = True):
+    def __init__(
+        self,
+        config: RigConfig = RigConfig(),
+        state: np.ndarray | None = None,
+        noise: np.ndarray | None = None,
+    ):
         self.config = config
         self.dt_s = config.dt_s
+        size = state_size(history_cap(config.subject, config.dt_s))
+        if state is None:
+            state = np.zeros(size)
+        elif state.shape != (size,):
+            raise ValueError(f"a rig's state has {size} numbers, got {state.shape}")
+        self._s = s = state
+        self._k = k = np.zeros(CONSTANTS_SIZE)
         gait = normal_gait(config.walking_speed_m_s, 1.746)
         self._robot = SimulatedRobot(
+            s,
+            k,
             config.leg,
             gait,
             config.exo,
@@ -243,173 +261,175 @@ class Rig:
             config.seed,
             config.dt_s,
             config.body_weight_support,
+            noise,
         )
         estimate, links_estimate = controller_estimates(config)
         self.estimated_leg = estimate
         self._controller = WorldController(
-            estimate, links_estimate, config.controller, world=PRESETS[config.world]
+            s, k, estimate, links_estimate, config.controller, world=PRESETS[config.world]
         )
-        self._safety = SafetySupervisor(config.limits, config.dt_s)
-        self._last_command = ZERO_COMMAND
-        self._kernel = (
-            tick_kernel.Kernel(self._robot, self._controller, self._safety)
-            if compiled and tick_kernel.covers(self._robot, self._controller)
-            else None
-        )
-        self._compiled = False  # True while the kernel's arrays hold the state
-        self.ran_compiled = False  # whether the latest tick ran in the kernel
+        self._safety = SafetySupervisor(config.limits, config.dt_s, s, k)
+        self.legs = np.zeros(4, LEG_DTYPE)
+        for row, leg in (
+            (TRUE_LEG, config.leg),
+            (TRUE_LINKS, self._robot.links),
+            (EST_LEG, estimate),
+            (EST_LINKS, links_estimate),
+        ):
+            self.legs[row] = leg_record(leg)
+        # The frames' shank lengths are the leg's (the links record only the thigh's).
+        self.legs[TRUE_LINKS]["shank_length_m"] = config.leg.shank_length_m
+        self.legs[EST_LINKS]["shank_length_m"] = estimate.shank_length_m
+        self._refill_at = len(self._robot.noise) - NOISE_PER_TICK
         self._snapshot: Snapshot | None = None  # built on first read after each tick
+        self._compile()
 
-    # -- the objects, always up to date when seen --------------------------------------
+    def _compile(self) -> None:
+        """Compile (or load from the cache) now, not in the first tick or the first
+        operator action: that takes from a tenth of a second to many, far past a tick's
+        deadline. Each compiled function the rig calls runs once, on a copy of the state."""
+        s, noise = self._s.copy(), self._robot.noise.copy()
+        _tick(s, self._k, self.legs, noise, 0.0)
+        _coast(s, self._k, self.legs, noise)
+        transition(s, self._k, s[S.SAFETY])
+        deactivate(s)
 
-    def _objects(self) -> None:
-        """Bring the objects up to date after compiled ticks; the next tick is Python's."""
-        if self._compiled:
-            self._last_command = self.last_command
-            self._kernel.restore()
-            self._compiled = False
+    @property
+    def state(self) -> np.ndarray:
+        """The rig's state (read-only by convention: change it through the methods)."""
+        return self._s
+
+    @property
+    def constants(self) -> np.ndarray:
+        return self._k
+
+    # -- the views -------------------------------------------------------------------
 
     @property
     def robot(self) -> SimulatedRobot:
-        self._objects()
         return self._robot
 
     @property
     def controller(self) -> WorldController:
-        self._objects()
         return self._controller
 
     @property
     def safety(self) -> SafetySupervisor:
-        self._objects()
         return self._safety
-
-    # -- what the console reads every tick, without leaving the compiled tick ----------
 
     @property
     def t_s(self) -> float:
-        return self._kernel.t_s if self._compiled else self._robot.t_s
+        return float(self._s[_T])
 
     @property
     def world(self) -> World:
-        return self._controller.world  # only operator actions change it
+        return self._controller.world
 
     @property
     def walking(self) -> bool:
-        return self._robot.subject.walking  # only operator actions change it
+        return self._robot.subject.walking
 
     @property
     def body_weight_support(self) -> float:
-        return self._robot.body_weight_support  # only operator actions change it
+        return self._robot.body_weight_support
 
     @property
     def strides_completed(self) -> int:
-        if self._compiled:
-            return self._kernel.strides_completed
-        return self._robot.subject.strides_completed
+        return int(self._s[_STRIDES])
 
     @property
     def truth(self) -> PlantTruth:
-        return self._kernel.truth() if self._compiled else self._robot.truth
+        return truth_of(self._s)
 
     @property
     def last_command(self) -> CommandFrame:
         """What the supervisor let through to the robot in the latest tick (Nm)."""
-        return self._kernel.command if self._compiled else self._last_command
+        return CommandFrame(float(self._s[_OUT1]), float(self._s[_OUT2]))
 
     @property
     def safety_state(self) -> tuple[SafetyState, str | None]:
-        """The supervisor's state and cause (compiled ticks never change them)."""
+        """The supervisor's state and cause."""
         return self._safety.state, self._safety.cause
 
     def drain_safety_events(self) -> list[SafetyEvent]:
-        """The supervisor's undrained events (only Python ticks and actions log any)."""
+        """The supervisor's undrained events."""
         return self._safety.drain_events()
 
     # -- operator actions ----------------------------------------------------------
 
     def start_walking(self) -> None:
         """Enable the drives and the rendering; the subject starts to walk."""
-        self.safety.activate(self.t_s)  # refuses from FAULT or ESTOP
-        self.robot.activate()
-        self.controller.engage(self.t_s)
-        self.robot.subject.walking = True
+        self._safety.activate(self.t_s)  # refuses from FAULT or ESTOP
+        self._robot.activate()
+        self._controller.engage(self.t_s)
+        self._robot.subject.walking = True
 
     def stop_walking(self) -> None:
         """The subject stops; the torque ramps to zero and the drives stay powered."""
-        self.robot.subject.walking = False
-        if self.safety.state is SafetyState.ACTIVE:
-            self.safety.deactivate(self.t_s)
+        self._robot.subject.walking = False
+        if self._safety.state is SafetyState.ACTIVE:
+            self._safety.deactivate(self.t_s)
 
     def set_world(self, env: World) -> None:
-        self.controller.set_world(env, self.t_s)
+        self._controller.set_world(env, self.t_s)
 
     def estop(self, cause: str = "operator") -> None:
-        self.safety.estop(self.t_s, cause)
-        self.robot.subject.walking = False
+        self._safety.estop(self.t_s, cause)
+        self._robot.subject.walking = False
 
     def reset(self) -> None:
         """Leave FAULT or ESTOP (see SafetySupervisor.reset); refused while a simulated
         fault is still injected, since the drives would be re-armed onto it. The subject
         stands afterwards: IDLE renders nothing, so walking on would be walking unaided
         (start walking again to go on)."""
-        if self.robot.faults:
-            kinds = ", ".join(sorted({kind for kind, _ in self.robot.faults}))
+        if self._robot.faults:
+            kinds = ", ".join(sorted({kind for kind, _ in self._robot.faults}))
             raise SafetyTransitionError(
                 f"reset refused: simulated faults still injected ({kinds}); clear them first"
             )
-        self.safety.reset(self.t_s)
-        self.robot.subject.walking = False
+        self._safety.reset(self.t_s)
+        self._robot.subject.walking = False
 
     def set_walking_speed(self, speed_m_s: float) -> None:
         check_walking_speed(speed_m_s)
-        self.robot.subject.set_stride_time(normal_gait(speed_m_s, 1.746).stride_time_s)
+        self._robot.subject.set_stride_time(normal_gait(speed_m_s, 1.746).stride_time_s)
 
     def set_body_weight_support(self, fraction: float) -> None:
         check_support(fraction)
-        self.robot.set_body_weight_support(fraction)
+        self._robot.set_body_weight_support(fraction)
 
     def inject_fault(self, kind: str, joint: str, value: float | None = None) -> None:
-        self.robot.inject_fault(kind, joint, value)
+        self._robot.inject_fault(kind, joint, value)
 
     def clear_faults(self) -> None:
-        self.robot.clear_faults()
+        self._robot.clear_faults()
 
     # -- the tick ------------------------------------------------------------------
 
     def tick(self, tick_late_s: float = 0.0) -> None:
-        """Read, control, filter, write, step: one tick of ``dt_s``."""
+        """Read, control, supervise, write, step: one tick of ``dt_s``."""
         self._snapshot = None
-        if self._compiled or (self._kernel is not None and self._enter_compiled()):
-            if self._kernel.run(tick_late_s):
-                self.ran_compiled = True
-                return
-            self._objects()  # the kernel left the state as it was: Python takes this tick
-        self.ran_compiled = False
-        robot, safety = self._robot, self._safety
-        frame = robot.read()
-        cmd = self._controller.update(frame.t_s, self.dt_s, frame)
-        cmd = safety.filter(frame, cmd, tick_late_s=tick_late_s)
-        if safety.power_off_requested and robot.active:
-            robot.deactivate()
-        robot.write(cmd)
-        robot.step(self.dt_s)
-        self._last_command = cmd
+        s = self._s
+        if s[_NOISE_AT] > self._refill_at:
+            self._robot.refill_noise()
+        _tick(s, self._k, self.legs, self._robot.noise, tick_late_s)
+        if s[_EVENT]:
+            self._safety.take_events()
 
     def coast(self, ticks: int) -> None:
         """Advance ``ticks`` ticks with no controller and no fresh command: what the robot
-        and the subject go through while the control loop is stalled (see
-        :meth:`SimulatedRobot.coast`: the drives hold their command for at most their
-        timeout, then disable their torque)."""
-        self._objects()
+        and the subject go through while the control loop is stalled (the drives hold
+        their command for at most their timeout, then disable their torque)."""
         self._snapshot = None
+        s = self._s
         for _ in range(ticks):
-            self._robot.coast(self.dt_s)
-            self._safety.coast()
+            if s[_NOISE_AT] > self._refill_at:
+                self._robot.refill_noise()
+            _coast(s, self._k, self.legs, self._robot.noise)
 
     @property
     def drives_on(self) -> bool:
-        """Whether the drives are powered (only Python ticks and actions change it)."""
+        """Whether the drives are powered."""
         return self._robot.active
 
     @property
@@ -417,18 +437,11 @@ class Rig:
         """Whether the drives disabled their torque for want of a fresh command."""
         return self._robot.command_timed_out
 
-    def _enter_compiled(self) -> bool:
-        if not self._kernel.ready():
-            return False
-        self._kernel.export()
-        self._compiled = True
-        return True
-
     def published(self) -> tuple:
         """The latest tick's numbers for the console as one flat tuple (the order of
         :data:`PUBLISHED_FIELDS`), without building a :class:`Snapshot`: what the rig
         process writes into shared memory every tick."""
-        return self._kernel.published() if self._compiled else self._published_objects()
+        return _PUBLISHED(self._s[:_SCALARS].tolist())
 
     @property
     def snapshot(self) -> Snapshot:
@@ -436,48 +449,36 @@ class Rig:
         they are when it is first read (built once per tick, on demand; the control loop
         reads it right after each tick)."""
         if self._snapshot is None:
-            self._snapshot = self._snapshot_of(self.published())
+            safety = self._safety
+            self._snapshot = snapshot_of(
+                self.published(),
+                self.config.leg,
+                walking=self.walking,
+                environment=self._controller.world.slug,
+                intensity=self._controller.world.intensity,
+                safety_state=safety.state.name,
+                safety_cause=safety.cause,
+            )
         return self._snapshot
 
-    def _published_objects(self) -> tuple:
-        """The console's numbers from the objects, in Kernel.published's order."""
-        robot, c = self._robot, self._controller
-        truth, subject, frame = robot.truth, robot.subject, robot.read()
-        return (
-            truth.t_s,
-            truth.theta1,
-            truth.theta2,
-            truth.omega1,
-            truth.omega2,
-            subject.target[0],
-            subject.target[1],
-            frame.tau_int1,
-            frame.tau_int2,
-            *c.tau_ref,
-            truth.tau_motor1,
-            truth.tau_motor2,
-            truth.tau_muscle1,
-            truth.tau_muscle2,
-            *c.gravity,
-            *c.buoyancy,
-            *c.drag,
-            frame.grf_n,
-            c.limited,
-            c.blend,
-            subject.phase,
-        )
 
-    def _snapshot_of(self, v) -> Snapshot:
-        safety = self._safety
-        return snapshot_of(
-            v,
-            self.config.leg,
-            walking=self._robot.subject.walking,
-            environment=self._controller.world.slug,
-            intensity=self._controller.world.intensity,
-            safety_state=safety.state.name,
-            safety_cause=safety.cause,
+# Python reads members of an IntEnum slowly (a quarter of a microsecond each); what is
+# read every tick takes plain indices once.
+_T, _STRIDES, _OUT1, _OUT2, _NOISE_AT, _EVENT = (
+    int(i) for i in (S.T, S.STRIDES, S.OUT1, S.OUT2, S.NOISE_AT, S.EVENT)
+)
+_SCALARS = int(S.COUNT)
+_PUBLISHED = operator.itemgetter(
+    *(
+        int(i)
+        for i in (
+            *(S.T, S.TH1, S.TH2, S.OM1, S.OM2, S.TGT0, S.TGT1, S.F_TI1, S.F_TI2, S.REF1),
+            *(S.REF2, S.MOTOR1, S.MOTOR2, S.MUSCLE1, S.MUSCLE2, S.GRAV1, S.GRAV2, S.BUOY1),
+            *(S.BUOY2, S.DRAG1, S.DRAG2, S.F_GRF, S.LIMITED, S.BLEND, S.PHASE),
         )
+    )
+)
+"""A state's scalars (as a list) in PUBLISHED_FIELDS' order."""
 
 
 def snapshot_of(

@@ -23,12 +23,13 @@ States (CORC-style, with a stop reachable from any state)::
 Joint index 1 is the hip, 2 the knee; torques are positive towards positive joint angles.
 Angle conventions live in :mod:`exo_core.kinematics`.
 
-``filter`` runs in every tick the rig does not run compiled (every tick in which it acts),
-so it is plain float math on attributes cached in ``__init__``; strings and events are
-only built on the rare paths (faults, limit onsets). :mod:`exo_core.tick_kernel` mirrors
-its checks and shaping for the nominal ticks and hands back any tick in which it acts.
-Time never comes from a clock here: events carry the frame's ``t_s`` or the caller's ``t_s``,
-so a recorded run replays exactly.
+The checks, the shaping, the stop ramp and the limits' latching are one compiled stage,
+:func:`supervise`, over the rig's state (:mod:`exo_core.layout`), run in every tick;
+it writes what it found into the state's event slots. :class:`SafetySupervisor` is the
+view of that state: the operator's transitions, and the log, whose sentences it writes
+from those slots after the tick (strings are built only on the rare paths: faults and
+limit onsets). Time never comes from a clock here: events carry the frame's ``t_s`` or
+the caller's ``t_s``, so a recorded run replays exactly.
 """
 
 import math
@@ -37,8 +38,13 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Literal
 
+import numpy as np
+
+from exo_core import layout
+from exo_core.compiled import leaf, stage
 from exo_core.errors import ParameterError
-from exo_core.robot import ZERO_COMMAND, CommandFrame, SensorFrame
+from exo_core.layout import CONSTANTS_SIZE, SCALARS, K, S
+from exo_core.robot import CommandFrame, SensorFrame
 
 HIP_ACTUATOR_SATURATION_NM = 80.0
 """Hip actuator peak torque (Nm); the hip limit must stay at or below it so a clamp is real."""
@@ -286,27 +292,241 @@ def _shape_active(
     return tau, acted
 
 
-def _nonfinite(x: float) -> bool:
-    """True for NaN and +-inf; exact for ints of any size (no float conversion)."""
-    return x - x != 0
+_shape = leaf(_shape_active)
+
+# What the supervisor checks, in the order it checks them; a finding's code is
+# 4 * its key's index + its kind, so findings on one key share a key (the log's "same
+# fault still there" rule) and code 0 is none.
+_KEYS = (
+    ("t_s", None, ""),
+    ("theta1", "hip", "rad"),
+    ("theta2", "knee", "rad"),
+    ("omega1", "hip", "rad/s"),
+    ("omega2", "knee", "rad/s"),
+    ("tau_int1", "hip", "Nm"),
+    ("tau_int2", "knee", "Nm"),
+    ("grf_n", None, "N"),
+    ("encoder_seq", None, ""),
+    ("loadcell_seq", None, ""),
+    ("tau1", "hip", ""),
+    ("tau2", "knee", ""),
+    ("tick_late_s", None, ""),
+    ("drive_hip", "hip", ""),
+    ("drive_knee", "knee", ""),
+)
+_NONFINITE, _IMPLAUSIBLE, _STALLED = 1, 2, 3
+_ENC_KEY, _LC_KEY, _LATE_KEY, _DRIVE_KEY = 8, 9, 12, 13
+
+
+def safety_constants(k: np.ndarray, limits: SafetyLimits, dt_s: float) -> None:
+    """Fill the supervisor's constants in ``k``: its limits, per tick where they are rates."""
+    lim = limits
+    ticks = lim.ramp_time_s / dt_s
+    values = {
+        K.TMAX1: lim.hip_torque_max_nm,
+        K.TMAX2: lim.knee_torque_max_nm,
+        K.STEP1: lim.hip_torque_rate_max_nm_s * dt_s,
+        K.STEP2: lim.knee_torque_rate_max_nm_s * dt_s,
+        K.VMAX1: lim.hip_velocity_max_rad_s,
+        K.VMAX2: lim.knee_velocity_max_rad_s,
+        K.AMIN1: lim.hip_angle_min_rad,
+        K.AMAX1: lim.hip_angle_max_rad,
+        K.AMIN2: lim.knee_angle_min_rad,
+        K.AMAX2: lim.knee_angle_max_rad,
+        K.PMIN1: lim.hip_angle_plausible_min_rad,
+        K.PMAX1: lim.hip_angle_plausible_max_rad,
+        K.PMIN2: lim.knee_angle_plausible_min_rad,
+        K.PMAX2: lim.knee_angle_plausible_max_rad,
+        K.PVEL: lim.velocity_plausible_max_rad_s,
+        K.PTAU: lim.loadcell_torque_plausible_max_nm,
+        K.PGRF_MIN: lim.grf_plausible_min_n,
+        K.PGRF_MAX: lim.grf_plausible_max_n,
+        K.STALE: lim.sensor_stale_frames,
+        K.OVERRUN: lim.tick_overrun_max_s,
+        K.DRIVE_TOL: math.inf if lim.actuator_tolerance_nm is None else lim.actuator_tolerance_nm,
+        K.A_DRIVE: 1.0 - math.exp(-2.0 * math.pi * lim.actuator_bandwidth_hz * dt_s),
+        # ceil so a ramp is never shorter than ramp_time_s; round first so 0.2/0.001 stays 200.
+        K.RAMP_TICKS: max(
+            1, round(ticks) if abs(ticks - round(ticks)) < 1e-9 else math.ceil(ticks)
+        ),
+        K.DAMPING: lim.damping_nm_s_rad if lim.stop_mode == "damping" else math.nan,
+        K.REARM: max(1, round(LIMIT_REARM_S / dt_s)),
+    }
+    for index, value in values.items():
+        k[index] = value
+
+
+@stage
+def transition(s, k, to):
+    """Change state; leaving ACTIVE starts the stop ramp from the last output. Between stop
+    states the ramp simply continues, so a second stop never makes the ramp longer."""
+    frm = s[S.SAFETY]
+    s[S.SAFETY] = to
+    if frm == layout.ACTIVE:
+        s[S.RAMP_FROM1], s[S.RAMP_FROM2] = s[S.OUT1], s[S.OUT2]
+        nonzero = s[S.OUT1] != 0.0 or s[S.OUT2] != 0.0
+        s[S.RAMP_LEFT] = k[K.RAMP_TICKS] if nonzero else 0.0
+        s[S.LATCHED1] = s[S.LATCHED2] = s[S.QUIET1] = s[S.QUIET2] = 0.0
+
+
+@stage
+def _find_fault(s, k, u1, u2, tick_late_s):
+    """The first failed check on the frame in ``s``, the command and the tick's lateness,
+    as (code, the value that failed, what was expected of it); code 0: none."""
+    values = (
+        s[S.F_T], s[S.F_TH1], s[S.F_TH2], s[S.F_OM1], s[S.F_OM2], s[S.F_TI1], s[S.F_TI2],
+        s[S.F_GRF], s[S.F_ENC_SEQ], s[S.F_LC_SEQ], u1, u2, tick_late_s,
+    )  # fmt: skip
+    total = 0.0
+    for v in values:
+        total += v
+    if total - total != 0.0:
+        for key in range(len(values)):
+            if values[key] - values[key] != 0.0:
+                return 4 * key + _NONFINITE, values[key], 0.0
+        # Only finite values whose sum overflowed get here; the range checks judge them.
+    bounds = (
+        (k[K.PMIN1], k[K.PMAX1]), (k[K.PMIN2], k[K.PMAX2]), (-k[K.PVEL], k[K.PVEL]),
+        (-k[K.PVEL], k[K.PVEL]), (-k[K.PTAU], k[K.PTAU]), (-k[K.PTAU], k[K.PTAU]),
+        (k[K.PGRF_MIN], k[K.PGRF_MAX]),
+    )  # fmt: skip
+    for i in range(len(bounds)):
+        lo, hi = bounds[i]
+        if not lo <= values[i + 1] <= hi:
+            return 4 * (i + 1) + _IMPLAUSIBLE, values[i + 1], 0.0
+    if s[S.ENC_STILL] >= k[K.STALE]:
+        return 4 * _ENC_KEY + _STALLED, s[S.ENC_STILL], 0.0
+    if s[S.LC_STILL] >= k[K.STALE]:
+        return 4 * _LC_KEY + _STALLED, s[S.LC_STILL], 0.0
+    if tick_late_s > k[K.OVERRUN]:
+        return 4 * _LATE_KEY + _STALLED, tick_late_s, 0.0
+    # A drive whose reported torque strays from what it was sent, frame after frame.
+    tol = k[K.DRIVE_TOL]
+    for j in range(2):
+        measured, expected = s[S.F_TM1 + j], s[S.PRED1 + j]
+        if abs(measured - expected) > tol:
+            # A drive that ignores its command cannot ramp down: only cutting its power can.
+            s[S.POWER_OFF] = 1.0
+            s[S.PRED1] = s[S.PRED2] = 0.0
+            return 4 * (_DRIVE_KEY + j) + _STALLED, measured, expected
+    return 0, 0.0, 0.0
+
+
+@stage
+def _track_limits(s, k, j, acted):
+    """Note limits that start acting on joint ``j``; re-arm after LIMIT_REARM_S quiet."""
+    latched = int(s[S.LATCHED1 + j])
+    new = acted & ~latched
+    if new:
+        s[S.EVENT] = 1.0
+        s[S.EV_LIMIT1 + j] = new
+        s[S.EV_T] = s[S.F_T]
+        s[S.EV_TH1 + j], s[S.EV_OM1 + j] = s[S.F_TH1 + j], s[S.F_OM1 + j]
+    if acted:
+        s[S.LATCHED1 + j] = latched | acted
+        s[S.QUIET1 + j] = 0.0
+    else:
+        s[S.QUIET1 + j] += 1.0
+        if s[S.QUIET1 + j] >= k[K.REARM]:
+            s[S.LATCHED1 + j] = 0.0
+
+
+@stage
+def _stopped_output(s, k, frame_ok):
+    """Output (Nm) outside ACTIVE: the linear stop ramp, then zero or rate-limited damping."""
+    if s[S.RAMP_LEFT] > 0.0:
+        s[S.RAMP_LEFT] -= 1.0
+        # Scaling the start value by an exact tick fraction makes the ramp linear and land
+        # exactly on zero, instead of accumulating rounding from repeated steps.
+        fraction = s[S.RAMP_LEFT] / k[K.RAMP_TICKS]
+        return s[S.RAMP_FROM1] * fraction, s[S.RAMP_FROM2] * fraction
+    damping = k[K.DAMPING]
+    if math.isnan(damping):  # stop_mode "zero"
+        return 0.0, 0.0
+    # Damping on a velocity that failed the checks would act on garbage: aim for zero.
+    want1 = -damping * s[S.F_OM1] if frame_ok else 0.0
+    want2 = -damping * s[S.F_OM2] if frame_ok else 0.0
+    prev1, prev2 = s[S.OUT1], s[S.OUT2]
+    tmax1, tmax2, step1, step2 = k[K.TMAX1], k[K.TMAX2], k[K.STEP1], k[K.STEP2]
+    want1 = min(tmax1, max(-tmax1, want1, prev1 - step1), prev1 + step1)
+    want2 = min(tmax2, max(-tmax2, want2, prev2 - step2), prev2 + step2)
+    return want1, want2
+
+
+@stage
+def supervise(s, k, u1, u2, tick_late_s):
+    """The torque (Nm) that may go to the robot this tick, for the command ``u`` and the
+    sensor frame in ``s``; faults latch FAULT here, limit onsets are noted for the log."""
+    s[S.EVENT] = s[S.EV_CHECK] = s[S.EV_LIMIT1] = s[S.EV_LIMIT2] = 0.0
+    # Counted on every tick, faulty or not, so a frozen sensor is never forgiven.
+    if s[S.F_ENC_SEQ] == s[S.ENC_PREV]:
+        s[S.ENC_STILL] += 1.0
+    else:
+        s[S.ENC_PREV], s[S.ENC_STILL] = s[S.F_ENC_SEQ], 0.0
+    if s[S.F_LC_SEQ] == s[S.LC_PREV]:
+        s[S.LC_STILL] += 1.0
+    else:
+        s[S.LC_PREV], s[S.LC_STILL] = s[S.F_LC_SEQ], 0.0
+    code, value, expected = _find_fault(s, k, u1, u2, tick_late_s)
+    frame_ok = code == 0
+    if frame_ok:
+        s[S.SAFETY_T] = s[S.F_T]
+        s[S.FAULT_KEY_PREV] = -1.0
+    else:
+        # The event takes the frame's time, or the last good frame's if that is broken.
+        t = s[S.F_T] if math.isfinite(s[S.F_T]) else s[S.SAFETY_T]
+        key = code // 4
+        frm = s[S.SAFETY]
+        stopping = frm == layout.IDLE or frm == layout.ACTIVE
+        # A fault that persists is noted once, not every tick.
+        if stopping or key != s[S.FAULT_KEY_PREV]:
+            s[S.EVENT] = 1.0
+            s[S.EV_CHECK], s[S.EV_FROM], s[S.EV_T] = code, frm, t
+            s[S.EV_VALUE], s[S.EV_EXPECTED] = value, expected
+        if stopping:
+            transition(s, k, layout.FAULT)
+        s[S.FAULT_KEY_PREV] = key
+    if s[S.SAFETY] == layout.ACTIVE:
+        out1, acted1 = _shape(
+            u1, s[S.OUT1], s[S.F_TH1], s[S.F_OM1], k[K.TMAX1], k[K.AMIN1], k[K.AMAX1],
+            k[K.VMAX1], k[K.STEP1],
+        )  # fmt: skip
+        out2, acted2 = _shape(
+            u2, s[S.OUT2], s[S.F_TH2], s[S.F_OM2], k[K.TMAX2], k[K.AMIN2], k[K.AMAX2],
+            k[K.VMAX2], k[K.STEP2],
+        )  # fmt: skip
+        if acted1 or s[S.LATCHED1] != 0.0:
+            _track_limits(s, k, 0, acted1)
+        if acted2 or s[S.LATCHED2] != 0.0:
+            _track_limits(s, k, 1, acted2)
+    else:
+        out1, out2 = _stopped_output(s, k, frame_ok)
+    # An equal output keeps the one held (a -0.0 stays -0.0), as a held frame would.
+    if out1 != s[S.OUT1] or out2 != s[S.OUT2]:
+        s[S.OUT1], s[S.OUT2] = out1, out2
+    if s[S.POWER_OFF] == 0.0:
+        predict_drives(s, k)
+
+
+@stage
+def predict_drives(s, k):
+    """What healthy drives will report next frame, from what the supervisor let through
+    (also on a tick the loop missed: the drives held the last output)."""
+    gain = k[K.A_DRIVE]
+    s[S.PRED1] += gain * (s[S.OUT1] - s[S.PRED1])
+    s[S.PRED2] += gain * (s[S.OUT2] - s[S.PRED2])
 
 
 _FRAME_FIELDS = (
-    ("t_s", None),
-    ("theta1", "hip"),
-    ("theta2", "knee"),
-    ("omega1", "hip"),
-    ("omega2", "knee"),
-    ("tau_int1", "hip"),
-    ("tau_int2", "knee"),
-    ("grf_n", None),
-    ("encoder_seq", None),
-    ("loadcell_seq", None),
-)
+    *("t_s", "theta1", "theta2", "omega1", "omega2", "tau_int1", "tau_int2", "grf_n"),
+    *("encoder_seq", "loadcell_seq", "tau_motor1", "tau_motor2"),
+)  # the frame slots' order
+_STATES = tuple(SafetyState)  # by their code in the state (layout.IDLE ...)
 
 
 class SafetySupervisor:
-    """State machine and per-tick torque filter between the controller and the robot.
+    """State machine and per-tick torque filter between the controller and the robot: the
+    supervisor's part of a rig's state, seen as an object, with the log.
 
     Parameters
     ----------
@@ -315,54 +535,30 @@ class SafetySupervisor:
     dt_s : float
         Tick period (s); the rate limit per tick is ``torque_rate_max * dt_s`` and the stop
         ramp lasts ``ceil(ramp_time_s / dt_s)`` ticks. Starts IDLE with zero output.
+    state, constants : the rig's arrays to live in; by default its own.
     """
 
-    def __init__(self, limits: SafetyLimits, dt_s: float = 0.001):
+    def __init__(
+        self,
+        limits: SafetyLimits,
+        dt_s: float = 0.001,
+        state: np.ndarray | None = None,
+        constants: np.ndarray | None = None,
+    ):
         _require("dt_s", dt_s, 0.0, 1.0, "s")
         self._limits = limits
         self._dt_s = dt_s
-        self._state = SafetyState.IDLE
+        self._s = np.zeros(SCALARS) if state is None else state
+        self._k = np.zeros(CONSTANTS_SIZE) if constants is None else constants
+        s = self._s
+        self._k[K.DT] = dt_s
+        safety_constants(self._k, limits, dt_s)
+        s[S.SAFETY] = layout.IDLE
+        s[S.ENC_PREV] = s[S.LC_PREV] = math.nan  # no frame seen yet
+        s[S.FAULT_KEY_PREV] = -1.0
         self._cause: str | None = None
         self._stop_faults: set[str] = set()  # kinds of fault recorded in this stop
-        # Cached as plain floats: attribute lookups on one object are the cheapest path.
-        self._tmax1, self._tmax2 = limits.hip_torque_max_nm, limits.knee_torque_max_nm
-        self._step1 = limits.hip_torque_rate_max_nm_s * dt_s
-        self._step2 = limits.knee_torque_rate_max_nm_s * dt_s
-        self._vmax1, self._vmax2 = limits.hip_velocity_max_rad_s, limits.knee_velocity_max_rad_s
-        self._amin1, self._amax1 = limits.hip_angle_min_rad, limits.hip_angle_max_rad
-        self._amin2, self._amax2 = limits.knee_angle_min_rad, limits.knee_angle_max_rad
-        self._pmin1 = limits.hip_angle_plausible_min_rad
-        self._pmax1 = limits.hip_angle_plausible_max_rad
-        self._pmin2 = limits.knee_angle_plausible_min_rad
-        self._pmax2 = limits.knee_angle_plausible_max_rad
-        self._pvel = limits.velocity_plausible_max_rad_s
-        self._ptau = limits.loadcell_torque_plausible_max_nm
-        self._pgrf_min, self._pgrf_max = limits.grf_plausible_min_n, limits.grf_plausible_max_n
-        self._stale = limits.sensor_stale_frames
-        self._overrun_s = limits.tick_overrun_max_s
-        self._damping = limits.damping_nm_s_rad if limits.stop_mode == "damping" else None
-        ticks = limits.ramp_time_s / dt_s
-        # ceil so a ramp is never shorter than ramp_time_s; round first so 0.2/0.001 stays 200.
-        self._ramp_ticks = max(
-            1, round(ticks) if abs(ticks - round(ticks)) < 1e-9 else math.ceil(ticks)
-        )
-        self._ramp_left = 0
-        self._ramp_from1 = self._ramp_from2 = 0.0
-        self._out1 = self._out2 = 0.0
-        self._last_output = ZERO_COMMAND
-        self._enc_prev: int | None = None
-        self._lc_prev: int | None = None
-        self._enc_still = self._lc_still = 0
-        self._t_s = 0.0
-        self._fault_key_prev: str | None = None
-        self._rearm_ticks = max(1, round(LIMIT_REARM_S / dt_s))
-        self._latched = [0, 0]
-        self._quiet = [0, 0]
         self._history: deque[SafetyEvent] = deque(maxlen=EVENT_HISTORY_MAX)
-        self._drive_tol = limits.actuator_tolerance_nm
-        self._drive_gain = 1.0 - math.exp(-2.0 * math.pi * limits.actuator_bandwidth_hz * dt_s)
-        self._drive_pred1 = self._drive_pred2 = 0.0
-        self.power_off_requested = False
         self._pending: deque[SafetyEvent] = deque()
         self._dropped = 0
 
@@ -374,12 +570,12 @@ class SafetySupervisor:
     @property
     def state(self) -> SafetyState:
         """Current state."""
-        return self._state
+        return _STATES[int(self._s[S.SAFETY])]
 
     @property
     def last_output(self) -> CommandFrame:
-        """The command returned by the latest ``filter`` call (Nm)."""
-        return self._last_output
+        """The command the latest tick let through (Nm)."""
+        return CommandFrame(float(self._s[S.OUT1]), float(self._s[S.OUT2]))
 
     @property
     def cause(self) -> str | None:
@@ -389,7 +585,12 @@ class SafetySupervisor:
     @property
     def ramping(self) -> bool:
         """True while a stop ramp is still bringing the output to zero (reset is refused)."""
-        return self._ramp_left > 0
+        return self._s[S.RAMP_LEFT] > 0
+
+    @property
+    def power_off_requested(self) -> bool:
+        """Whether a drive that does not follow its command had the drives powered off."""
+        return bool(self._s[S.POWER_OFF])
 
     @property
     def events(self) -> tuple[SafetyEvent, ...]:
@@ -412,36 +613,37 @@ class SafetySupervisor:
 
         Raises SafetyTransitionError in any other state; FAULT and ESTOP need ``reset`` first.
         """
-        if self._state is not SafetyState.IDLE:
+        state = self.state
+        if state is not SafetyState.IDLE:
             hint = (
                 f" (cause: {self._cause}); reset the e-stop or fault first"
-                if self._state in (SafetyState.FAULT, SafetyState.ESTOP)
+                if state in (SafetyState.FAULT, SafetyState.ESTOP)
                 else ""
             )
-            raise SafetyTransitionError(f"activate refused: state is {self._state.name}{hint}")
+            raise SafetyTransitionError(f"activate refused: state is {state.name}{hint}")
         self._transition(t_s, "transition", SafetyState.ACTIVE, "activate", None)
 
     def deactivate(self, t_s: float) -> None:
         """ACTIVE -> IDLE: the output ramps to zero over ``ramp_time_s``."""
-        if self._state is not SafetyState.ACTIVE:
+        if self.state is not SafetyState.ACTIVE:
             raise SafetyTransitionError(
-                f"deactivate refused: state is {self._state.name}, not ACTIVE"
+                f"deactivate refused: state is {self.state.name}, not ACTIVE"
             )
         self._transition(t_s, "transition", SafetyState.IDLE, "deactivate", None)
 
     def estop(self, t_s: float, cause: str = "operator") -> None:
-        """Any state -> ESTOP (latched); the next ``filter`` call already ignores the command.
+        """Any state -> ESTOP (latched); the next tick already ignores the command.
 
         Pressing it again while in ESTOP changes nothing and keeps the first cause; the
         press is still logged (ESTOP -> ESTOP), since the safety log is the audit of what
         the operator did.
         """
-        if self._state is SafetyState.ESTOP:
+        if self.state is SafetyState.ESTOP:
             state = SafetyState.ESTOP
             self._record(SafetyEvent(t_s, "transition", state, state, None, f"again: {cause}"))
             return
         self._cause = cause
-        if self._state is not SafetyState.FAULT:
+        if self.state is not SafetyState.FAULT:
             self._stop_faults = set()
         self._transition(t_s, "transition", SafetyState.ESTOP, cause, None)
 
@@ -459,130 +661,37 @@ class SafetySupervisor:
 
         Raises SafetyTransitionError in other states, or while the stop ramp is running.
         """
-        if self._state not in (SafetyState.FAULT, SafetyState.ESTOP):
+        state = self.state
+        if state not in (SafetyState.FAULT, SafetyState.ESTOP):
             raise SafetyTransitionError(
-                f"reset refused: state is {self._state.name}; only FAULT or ESTOP are reset"
+                f"reset refused: state is {state.name}; only FAULT or ESTOP are reset"
             )
-        if self._ramp_left > 0:
+        left = int(self._s[S.RAMP_LEFT])
+        if left > 0:
             raise SafetyTransitionError(
-                f"reset refused: output still ramping down, {self._ramp_left} ticks "
-                f"({self._ramp_left * self._dt_s:.3f} s) left"
+                f"reset refused: output still ramping down, {left} ticks "
+                f"({left * self._dt_s:.3f} s) left"
             )
         self._cause = None
-        self.power_off_requested = False
+        self._s[S.POWER_OFF] = 0.0
         self._transition(t_s, "transition", SafetyState.IDLE, "reset", None)
 
     def filter(
         self, frame: SensorFrame, cmd: CommandFrame, *, tick_late_s: float = 0.0
     ) -> CommandFrame:
-        """Return the torque command (Nm) that may go to the robot this tick.
+        """Return the torque command (Nm) that may go to the robot for ``frame`` and the
+        controller's request ``cmd`` (used only in ACTIVE); what the rig's tick does, for
+        a supervisor on its own.
 
-        Parameters
-        ----------
-        frame : SensorFrame
-            This tick's measurements; checked for non-finite and implausible values and
-            frozen sample counters.
-        cmd : CommandFrame
-            The controller's request (Nm); used only in ACTIVE.
-        tick_late_s : float
-            How late this tick started against its deadline (s); above
-            ``tick_overrun_max_s`` it is a FAULT.
+        ``tick_late_s`` is how late this tick started against its deadline (s); above
+        ``tick_overrun_max_s`` it is a FAULT.
         """
-        t = frame.t_s
-        th1, th2, om1, om2 = frame.theta1, frame.theta2, frame.omega1, frame.omega2
-        ti1, ti2, grf = frame.tau_int1, frame.tau_int2, frame.grf_n
-        enc, lc = frame.encoder_seq, frame.loadcell_seq
-        tau1, tau2 = cmd.tau1, cmd.tau2
-        # Counted on every tick, faulty or not, so a frozen sensor is never forgiven.
-        if enc == self._enc_prev:
-            self._enc_still += 1
-        else:
-            self._enc_prev, self._enc_still = enc, 0
-        if lc == self._lc_prev:
-            self._lc_still += 1
-        else:
-            self._lc_prev, self._lc_still = lc, 0
-        # One sum carries any NaN or inf; only then is the slower field-by-field search paid.
-        total = (
-            t
-            + th1
-            + th2
-            + om1
-            + om2
-            + ti1
-            + ti2
-            + grf
-            + (enc - enc)
-            + (lc - lc)
-            + tau1
-            + tau2
-            + tick_late_s
-        )
-        found = self._find_nonfinite(frame, cmd, tick_late_s) if total - total != 0 else None
-        if found is None and not (
-            self._pmin1 <= th1 <= self._pmax1
-            and self._pmin2 <= th2 <= self._pmax2
-            and -self._pvel <= om1 <= self._pvel
-            and -self._pvel <= om2 <= self._pvel
-            and -self._ptau <= ti1 <= self._ptau
-            and -self._ptau <= ti2 <= self._ptau
-            and self._pgrf_min <= grf <= self._pgrf_max
-            and self._enc_still < self._stale
-            and self._lc_still < self._stale
-            and tick_late_s <= self._overrun_s
-        ):
-            found = self._find_check_fault(frame, tick_late_s)
-        if found is None and self._drive_tol is not None:
-            found = self._check_drives(frame)
-        if found is None:
-            frame_ok = True
-            self._t_s = t
-            self._fault_key_prev = None
-        else:
-            frame_ok = False
-            self._detected_fault(t, *found)
-
-        if self._state is SafetyState.ACTIVE:
-            out1, acted1 = _shape_active(
-                tau1,
-                self._out1,
-                th1,
-                om1,
-                self._tmax1,
-                self._amin1,
-                self._amax1,
-                self._vmax1,
-                self._step1,
-            )
-            out2, acted2 = _shape_active(
-                tau2,
-                self._out2,
-                th2,
-                om2,
-                self._tmax2,
-                self._amin2,
-                self._amax2,
-                self._vmax2,
-                self._step2,
-            )
-            latched = self._latched
-            if acted1 or latched[0]:
-                self._track_limits(0, acted1, t, th1, om1)
-            if acted2 or latched[1]:
-                self._track_limits(1, acted2, t, th2, om2)
-        else:
-            out1, out2 = self._stopped_output(om1, om2, frame_ok)
-        # Frames are immutable, so a held output (zero after a stop, a saturated clamp) can
-        # reuse the previous one instead of allocating on every tick.
-        if out1 != self._out1 or out2 != self._out2:
-            self._out1, self._out2 = out1, out2
-            self._last_output = CommandFrame(out1, out2)
-        if not self.power_off_requested:
-            # What healthy drives will report next frame, from what leaves here now.
-            k = self._drive_gain
-            self._drive_pred1 += k * (out1 - self._drive_pred1)
-            self._drive_pred2 += k * (out2 - self._drive_pred2)
-        return self._last_output
+        s = self._s
+        for slot, name in zip(range(S.F_T, S.F_TM2 + 1), _FRAME_FIELDS, strict=True):
+            s[slot] = _as_float(getattr(frame, name))
+        supervise(s, self._k, _as_float(cmd.tau1), _as_float(cmd.tau2), _as_float(tick_late_s))
+        self.take_events()
+        return self.last_output
 
     def coast(self) -> None:
         """A tick the loop missed (see ``Rig.coast``): the drives held the last output, so
@@ -590,134 +699,111 @@ class SafetySupervisor:
         Without this a drive lagging its command would read as one that does not follow
         it after every stall."""
         if not self.power_off_requested:
-            k = self._drive_gain
-            self._drive_pred1 += k * (self._out1 - self._drive_pred1)
-            self._drive_pred2 += k * (self._out2 - self._drive_pred2)
+            predict_drives(self._s, self._k)
 
-    def _check_drives(self, frame: SensorFrame) -> tuple[str, str, str | None] | None:
-        """A drive whose reported torque strays from its command, frame after frame."""
-        err1 = frame.tau_motor1 - self._drive_pred1
-        err2 = frame.tau_motor2 - self._drive_pred2
-        tol = self._drive_tol
-        if abs(err1) <= tol and abs(err2) <= tol:
-            return None
-        j, measured, expected = (
-            (0, frame.tau_motor1, self._drive_pred1)
-            if abs(err1) > tol
-            else (1, frame.tau_motor2, self._drive_pred2)
-        )
-        # A drive that ignores its command cannot ramp down: only cutting its power can.
-        self.power_off_requested = True
-        self._drive_pred1 = self._drive_pred2 = 0.0
-        joint = _JOINTS[j]
+    def take_events(self) -> None:
+        """Log what the latest tick found (the state's event slots), if anything."""
+        s = self._s
+        if not s[S.EVENT]:
+            return
+        s[S.EVENT] = 0.0
+        code = int(s[S.EV_CHECK])
+        if code:
+            cause, joint = self._describe(code, float(s[S.EV_VALUE]), float(s[S.EV_EXPECTED]))
+            self._found(float(s[S.EV_T]), _STATES[int(s[S.EV_FROM])], cause, joint)
+        t = float(s[S.EV_T])
+        for j in range(2):
+            new = int(s[S.EV_LIMIT1 + j])
+            if new:
+                theta, omega = float(s[S.EV_TH1 + j]), float(s[S.EV_OM1 + j])
+                for cause in self._limit_causes(j, new, theta, omega):
+                    state = self.state
+                    self._record(SafetyEvent(t, "limit", state, state, _JOINTS[j], cause))
+
+    def _describe(self, code: int, value: float, expected: float) -> tuple[str, str | None]:
+        """A finding's sentence and joint, from its code and the value that failed."""
+        key, kind = divmod(code, 4)
+        name, joint, unit = _KEYS[key]
+        if kind == _NONFINITE:
+            return f"non-finite {name}{' (command)' if name in ('tau1', 'tau2') else ''}", joint
+        if kind == _IMPLAUSIBLE:
+            lo, hi = self._plausible(name)
+            return (
+                f"implausible {name} = {value:g} {unit} (plausible {lo:g}..{hi:g} {unit})",
+                joint,
+            )
+        if key in (_ENC_KEY, _LC_KEY):
+            return f"frozen {name}: not advanced for {int(value)} frames", None
+        if key == _LATE_KEY:
+            limit = self._limits.tick_overrun_max_s
+            return (
+                f"tick overrun: {value * 1e3:.1f} ms late (limit {limit * 1e3:.1f} ms)",
+                None,
+            )
         return (
-            f"drive_{joint}",
-            f"{joint} drive does not follow its command: reports {measured:.1f} Nm, "
+            f"{joint} drive does not follow its command: reports {value:.1f} Nm, "
             f"expected {expected:.1f} Nm; drives powered off",
             joint,
         )
 
-    def _stopped_output(self, om1: float, om2: float, frame_ok: bool) -> tuple[float, float]:
-        """Output (Nm) outside ACTIVE: the linear stop ramp, then zero or rate-limited damping."""
-        if self._ramp_left > 0:
-            self._ramp_left -= 1
-            # Scaling the start value by an exact tick fraction makes the ramp linear and
-            # land exactly on zero, instead of accumulating rounding from repeated steps.
-            k = self._ramp_left / self._ramp_ticks
-            return self._ramp_from1 * k, self._ramp_from2 * k
-        damping = self._damping
-        if damping is None:
-            return 0.0, 0.0
-        # Damping on a velocity that failed the checks would act on garbage: aim for zero.
-        want1 = -damping * om1 if frame_ok else 0.0
-        want2 = -damping * om2 if frame_ok else 0.0
-        prev1, prev2 = self._out1, self._out2
-        tmax1, tmax2, step1, step2 = self._tmax1, self._tmax2, self._step1, self._step2
-        want1 = min(tmax1, max(-tmax1, want1, prev1 - step1), prev1 + step1)
-        want2 = min(tmax2, max(-tmax2, want2, prev2 - step2), prev2 + step2)
-        return want1, want2
+    def _plausible(self, name: str) -> tuple[float, float]:
+        lim = self._limits
+        if name.startswith("theta"):
+            joint = "hip" if name == "theta1" else "knee"
+            return (
+                getattr(lim, f"{joint}_angle_plausible_min_rad"),
+                getattr(lim, f"{joint}_angle_plausible_max_rad"),
+            )
+        if name.startswith("omega"):
+            return -lim.velocity_plausible_max_rad_s, lim.velocity_plausible_max_rad_s
+        if name.startswith("tau_int"):
+            return -lim.loadcell_torque_plausible_max_nm, lim.loadcell_torque_plausible_max_nm
+        return lim.grf_plausible_min_n, lim.grf_plausible_max_n
 
-    def _find_nonfinite(
-        self, frame: SensorFrame, cmd: CommandFrame, tick_late_s: float
-    ) -> tuple[str, str, str | None] | None:
-        """Name the first non-finite input as (key, cause, joint); None if all are finite."""
-        for name, joint in _FRAME_FIELDS:
-            if _nonfinite(getattr(frame, name)):
-                return name, f"non-finite {name}", joint
-        if _nonfinite(cmd.tau1):
-            return "tau1", "non-finite tau1 (command)", "hip"
-        if _nonfinite(cmd.tau2):
-            return "tau2", "non-finite tau2 (command)", "knee"
-        if _nonfinite(tick_late_s):
-            return "tick_late_s", "non-finite tick_late_s", None
-        # Only finite values whose sum overflowed get here; the range checks judge them.
-        return None
-
-    def _find_check_fault(
-        self, frame: SensorFrame, tick_late_s: float
-    ) -> tuple[str, str, str | None] | None:
-        """Name the first failed plausibility, freshness or timing check as (key, cause, joint)."""
-        bounds = (
-            ("theta1", "hip", self._pmin1, self._pmax1, "rad"),
-            ("theta2", "knee", self._pmin2, self._pmax2, "rad"),
-            ("omega1", "hip", -self._pvel, self._pvel, "rad/s"),
-            ("omega2", "knee", -self._pvel, self._pvel, "rad/s"),
-            ("tau_int1", "hip", -self._ptau, self._ptau, "Nm"),
-            ("tau_int2", "knee", -self._ptau, self._ptau, "Nm"),
-            ("grf_n", None, self._pgrf_min, self._pgrf_max, "N"),
+    def _limit_causes(self, j: int, new: int, theta: float, omega: float) -> list[str]:
+        joint, n, lim = _JOINTS[j], j + 1, self._limits
+        described = (
+            (_TORQUE, f"torque limit {getattr(lim, f'{joint}_torque_max_nm'):g} Nm"),
+            (
+                _ROM,
+                f"range of motion: theta{n} = {theta:.3f} rad outside soft limits "
+                f"{getattr(lim, f'{joint}_angle_min_rad'):g}.."
+                f"{getattr(lim, f'{joint}_angle_max_rad'):g} rad",
+            ),
+            (
+                _VELOCITY,
+                f"velocity limit: omega{n} = {omega:.3f} rad/s beyond "
+                f"{getattr(lim, f'{joint}_velocity_max_rad_s'):g} rad/s",
+            ),
+            (_RATE, f"torque rate limit {getattr(lim, f'{joint}_torque_rate_max_nm_s'):g} Nm/s"),
         )
-        for name, joint, lo, hi, unit in bounds:
-            value = getattr(frame, name)
-            if not lo <= value <= hi:
-                return (
-                    name,
-                    f"implausible {name} = {value:g} {unit} (plausible {lo:g}..{hi:g} {unit})",
-                    joint,
-                )
-        if self._enc_still >= self._stale:
-            return (
-                "encoder_seq",
-                f"frozen encoder_seq: not advanced for {self._enc_still} frames",
-                None,
-            )
-        if self._lc_still >= self._stale:
-            return (
-                "loadcell_seq",
-                f"frozen loadcell_seq: not advanced for {self._lc_still} frames",
-                None,
-            )
-        if tick_late_s > self._overrun_s:
-            return (
-                "tick_late_s",
-                f"tick overrun: {tick_late_s * 1e3:.1f} ms late "
-                f"(limit {self._overrun_s * 1e3:.1f} ms)",
-                None,
-            )
-        return None
+        return [cause for bit, cause in described if new & bit]
 
-    def _detected_fault(self, t_s: float, key: str, cause: str, joint: str | None) -> None:
-        """Handle a fault found in ``filter``; a persisting one is logged once, not per tick.
-
-        The event takes the frame's time (s), or the last good frame's if ``t_s`` is broken.
-        """
-        t = self._t_s if _nonfinite(t_s) else t_s
-        if self._state in (SafetyState.IDLE, SafetyState.ACTIVE) or key != self._fault_key_prev:
-            self._fault(t, cause, joint)
-        self._fault_key_prev = key
+    def _found(self, t_s: float, frm: SafetyState, cause: str, joint: str | None) -> None:
+        """Log a fault the tick found (and, from IDLE or ACTIVE, its move to FAULT)."""
+        kind = cause.split(":", 1)[0]
+        if frm in (SafetyState.IDLE, SafetyState.ACTIVE):
+            self._cause = cause
+            self._stop_faults = {kind}
+            self._record(SafetyEvent(t_s, "fault", frm, SafetyState.FAULT, joint, cause))
+        elif kind not in self._stop_faults:
+            self._stop_faults.add(kind)
+            self._record(SafetyEvent(t_s, "fault", frm, frm, joint, cause))
 
     def _fault(self, t_s: float, cause: str, joint: str | None, *, always: bool = False) -> None:
-        """Enter FAULT from IDLE or ACTIVE. In FAULT or ESTOP a fault the supervisor finds
-        is recorded the first time its kind (the cause up to its first ":") shows in that
-        stop, so a cause that persists (an overrun every tick) does not flood the log;
-        ``always`` records every one (faults reported from outside, the operator's)."""
+        """Enter FAULT from IDLE or ACTIVE. In FAULT or ESTOP a fault is recorded the first
+        time its kind (the cause up to its first ":") shows in that stop, so a cause that
+        persists does not flood the log; ``always`` records every one (faults reported
+        from outside, the operator's)."""
         kind = cause.split(":", 1)[0]
-        if self._state in (SafetyState.IDLE, SafetyState.ACTIVE):
+        state = self.state
+        if state in (SafetyState.IDLE, SafetyState.ACTIVE):
             self._cause = cause
             self._stop_faults = {kind}
             self._transition(t_s, "fault", SafetyState.FAULT, cause, joint)
         elif always or kind not in self._stop_faults:
             self._stop_faults.add(kind)
-            self._record(SafetyEvent(t_s, "fault", self._state, self._state, joint, cause))
+            self._record(SafetyEvent(t_s, "fault", state, state, joint, cause))
 
     def _transition(
         self,
@@ -727,54 +813,10 @@ class SafetySupervisor:
         cause: str,
         joint: str | None,
     ) -> None:
-        """Change state, start the stop ramp when leaving ACTIVE, and record the event."""
-        frm = self._state
-        self._state = to
-        if frm is SafetyState.ACTIVE:
-            # Leaving ACTIVE starts the stop ramp from the last output; between stop states
-            # the ramp simply continues, so a second stop never makes the ramp longer.
-            self._ramp_from1, self._ramp_from2 = self._out1, self._out2
-            nonzero = self._out1 != 0.0 or self._out2 != 0.0
-            self._ramp_left = self._ramp_ticks if nonzero else 0
-            self._latched = [0, 0]
-            self._quiet = [0, 0]
+        """Change state (the stop ramp starts when leaving ACTIVE) and record the event."""
+        frm = self.state
+        transition(self._s, self._k, float(_STATES.index(to)))
         self._record(SafetyEvent(t_s, kind, frm, to, joint, cause))
-
-    def _track_limits(self, j: int, acted: int, t_s: float, theta: float, omega: float) -> None:
-        """Log limits that start acting on joint ``j``; re-arm after LIMIT_REARM_S quiet."""
-        new = acted & ~self._latched[j]
-        if new:
-            joint = _JOINTS[j]
-            n = j + 1
-            lim = self._limits
-            described = (
-                (_TORQUE, f"torque limit {getattr(lim, f'{joint}_torque_max_nm'):g} Nm"),
-                (
-                    _ROM,
-                    f"range of motion: theta{n} = {theta:.3f} rad outside soft limits "
-                    f"{getattr(lim, f'{joint}_angle_min_rad'):g}.."
-                    f"{getattr(lim, f'{joint}_angle_max_rad'):g} rad",
-                ),
-                (
-                    _VELOCITY,
-                    f"velocity limit: omega{n} = {omega:.3f} rad/s beyond "
-                    f"{getattr(lim, f'{joint}_velocity_max_rad_s'):g} rad/s",
-                ),
-                (
-                    _RATE,
-                    f"torque rate limit {getattr(lim, f'{joint}_torque_rate_max_nm_s'):g} Nm/s",
-                ),
-            )
-            for bit, cause in described:
-                if new & bit:
-                    self._record(SafetyEvent(t_s, "limit", self._state, self._state, joint, cause))
-        if acted:
-            self._latched[j] |= acted
-            self._quiet[j] = 0
-        else:
-            self._quiet[j] += 1
-            if self._quiet[j] >= self._rearm_ticks:
-                self._latched[j] = 0
 
     def _record(self, event: SafetyEvent) -> None:
         """Append to the bounded history and to the pending queue ``drain_events`` empties."""
@@ -783,3 +825,11 @@ class SafetySupervisor:
             self._pending.popleft()
             self._dropped += 1
         self._pending.append(event)
+
+
+def _as_float(x) -> float:
+    """A reading as the state holds it; an integer too large for a float is infinite."""
+    try:
+        return float(x)
+    except OverflowError:
+        return math.inf if x > 0 else -math.inf

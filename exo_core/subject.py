@@ -19,21 +19,38 @@ a new world show larger errors, and they shrink as the subject adapts.
 
 The subject owns the gait phase: it is the one walking, and the ankle target shown to
 it (the paper's visual feedback) is the reference at that phase.
+
+The tick is :func:`subject_stage`, compiled, over the rig's state (:mod:`exo_core.layout`);
+:class:`VirtualSubject` is the view of that state the rest of the code reads and sets.
 """
 
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from exo_core import dynamics
 from exo_core.body import LegModel
+from exo_core.compiled import gravity as _gravity
+from exo_core.compiled import stage
 from exo_core.environments import PRESETS, Environment
 from exo_core.errors import ParameterError
 from exo_core.gait import FourierGait
+from exo_core.layout import (
+    FB_COUNT,
+    FB_SUM,
+    HISTORY,
+    LEARNED,
+    MODEL,
+    PHASE_BINS,
+    REFERENCE,
+    TRUE_LEG,
+    K,
+    S,
+)
 
-PHASE_BINS = 100
+__all__ = ["PHASE_BINS", "SubjectParameters", "VirtualSubject"]
+
 LEARNING_LEAD_S = 0.12
 # The learning filter's half-width (ILC's Q-filter, a circular moving average of 11 bins).
 # With 7 bins the learning diverged slowly from 0.8 m/s up (in Earth at 1 m/s the knee
@@ -83,172 +100,249 @@ class SubjectParameters:
             raise ParameterError("adaptation_gain", "must be in [0, 1]")
 
 
+def subject_constants(k: np.ndarray, params: SubjectParameters, gait: FourierGait, dt_s: float):
+    """Fill the subject's constants in ``k``: its gains and the reference at unit stride
+    time (velocities and accelerations rescale by 1/T and 1/T^2, so a new walking speed
+    needs no refit)."""
+    p = params
+    values = {
+        K.HISTORY_CAP: history_cap(p, dt_s),
+        K.STIFF1: p.stiffness_hip,
+        K.STIFF2: p.stiffness_knee,
+        K.DAMP1: p.damping_hip,
+        K.DAMP2: p.damping_knee,
+        K.RKP1: p.reflex_kp_hip,
+        K.RKP2: p.reflex_kp_knee,
+        K.RKD1: p.reflex_kd_hip,
+        K.RKD2: p.reflex_kd_knee,
+        K.STRENGTH1: p.strength_hip_nm,
+        K.STRENGTH2: p.strength_knee_nm,
+        K.ADAPT_GAIN: p.adaptation_gain,
+        K.START_STOP: p.start_stop_time_s,
+        K.LEARN_LEAD: LEARNING_LEAD_S,
+    }
+    for index, value in values.items():
+        k[index] = value
+    k[REFERENCE:] = np.array(_unit_reference(gait)).ravel()
+
+
+def history_cap(params: SubjectParameters, dt_s: float) -> int:
+    """Tracking errors the subject keeps: the feedback acts on the oldest."""
+    return round(params.feedback_delay_s / dt_s) + 1
+
+
+def _unit_reference(gait: FourierGait) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(theta, omega, alpha) at the knots at unit stride time, each (knots, 2)."""
+    return gait.with_stride_time(1.0).evaluate(np.arange(PHASE_BINS + 1) / PHASE_BINS)
+
+
+@stage
+def reference(s, k, phase):
+    """The reference (theta1, theta2, omega1, omega2, alpha1, alpha2) at ``phase`` and the
+    current cadence (velocities scale with it; standing still gives zero)."""
+    x = phase * PHASE_BINS
+    i = min(int(x), PHASE_BINS - 1)
+    f = x - i
+    rate = s[S.CADENCE] / s[S.STRIDE_T]
+    rate2 = rate * rate
+    out = np.empty(6)
+    for j in range(2):
+        base = REFERENCE + 2 * i + j
+        th0, th1 = k[base], k[base + 2]
+        om0, om1 = k[base + 2 * (PHASE_BINS + 1)], k[base + 2 * (PHASE_BINS + 1) + 2]
+        al0, al1 = k[base + 4 * (PHASE_BINS + 1)], k[base + 4 * (PHASE_BINS + 1) + 2]
+        out[j] = th0 + f * (th1 - th0)
+        out[2 + j] = rate * (om0 + f * (om1 - om0))
+        out[4 + j] = rate2 * (al0 + f * (al1 - al0))
+    return out
+
+
+@stage
+def learn(s, k):
+    """End of a stride: fold the mean feedback of each phase bin into the learned torque."""
+    gain = k[K.ADAPT_GAIN]
+    # Feedback answers errors that the torque caused earlier (the reflex delay plus the
+    # leg's response), so its lesson belongs that much earlier in the cycle.
+    shift = round(k[K.LEARN_LEAD] / s[S.STRIDE_T] * PHASE_BINS)
+    ready = True
+    for i in range(PHASE_BINS):
+        if s[FB_COUNT + i] <= 0.0:
+            ready = False
+    if ready:
+        updated = np.empty((PHASE_BINS, 2))
+        for i in range(PHASE_BINS):
+            j = (i - shift) % PHASE_BINS
+            for c in range(2):
+                updated[j, c] = (
+                    s[LEARNED + 2 * j + c] + gain * s[FB_SUM + 2 * i + c] / s[FB_COUNT + i]
+                )
+        # The learning filter (ILC's Q-filter): a circular moving average over the whole
+        # learned torque, so what changes faster than a few bins never builds up from
+        # stride to stride.
+        width = 2 * SMOOTHING_BINS + 1
+        for i in range(PHASE_BINS):
+            for c in range(2):
+                total = 0.0
+                for w in range(i - SMOOTHING_BINS, i + SMOOTHING_BINS + 1):
+                    total += updated[w % PHASE_BINS, c]
+                s[LEARNED + 2 * i + c] = total / width
+        s[LEARNED + 2 * PHASE_BINS] = s[LEARNED]  # the cycle closes
+        s[LEARNED + 2 * PHASE_BINS + 1] = s[LEARNED + 1]
+        s[S.STRIDES] += 1.0
+    for i in range(2 * PHASE_BINS):
+        s[FB_SUM + i] = 0.0
+    for i in range(PHASE_BINS):
+        s[FB_COUNT + i] = 0.0
+
+
+@stage
+def subject_stage(s, k, legs):
+    """Advance the gait phase by one tick; return the muscle torque (Nm) on the leg as it
+    is in ``s``."""
+    dt = k[K.DT]
+    step = dt / k[K.START_STOP]
+    if s[S.WALKING] != 0.0:
+        s[S.CADENCE] = min(1.0, s[S.CADENCE] + step)
+    else:
+        s[S.CADENCE] = max(0.0, s[S.CADENCE] - step)
+    s[S.PHASE] += s[S.CADENCE] * dt / s[S.STRIDE_T]
+    if s[S.PHASE] >= 1.0:
+        s[S.PHASE] -= 1.0
+        learn(s, k)
+    # What the subject senses now, it acts on after the delay.
+    ref = reference(s, k, s[S.PHASE])
+    for j in range(6):
+        s[S.TGT0 + j] = ref[j]
+    cap = int(k[K.HISTORY_CAP])
+    head = int(s[S.HIST_HEAD])
+    row = HISTORY + 4 * head
+    s[row] = ref[0] - s[S.TH1]
+    s[row + 1] = ref[1] - s[S.TH2]
+    s[row + 2] = ref[2] - s[S.OM1]
+    s[row + 3] = ref[3] - s[S.OM2]
+    head = (head + 1) % cap
+    s[S.HIST_HEAD] = head
+    count = min(int(s[S.HIST_COUNT]) + 1, cap)
+    s[S.HIST_COUNT] = count
+    oldest = HISTORY + 4 * (head if count == cap else 0)
+    fb1 = (
+        k[K.STIFF1] * s[row]
+        + k[K.DAMP1] * s[row + 2]
+        + k[K.RKP1] * s[oldest]
+        + k[K.RKD1] * s[oldest + 2]
+    )
+    fb2 = (
+        k[K.STIFF2] * s[row + 1]
+        + k[K.DAMP2] * s[row + 3]
+        + k[K.RKP2] * s[oldest + 1]
+        + k[K.RKD2] * s[oldest + 3]
+    )
+    x = s[S.PHASE] * PHASE_BINS
+    i = min(int(x), PHASE_BINS - 1)
+    f = x - i
+    m, lr = MODEL + 2 * i, LEARNED + 2 * i
+    ff1 = s[m] + f * (s[m + 2] - s[m]) + s[lr] + f * (s[lr + 2] - s[lr])
+    ff2 = s[m + 1] + f * (s[m + 3] - s[m + 1]) + s[lr + 1] + f * (s[lr + 3] - s[lr + 1])
+    cadence = s[S.CADENCE]
+    if cadence < 1.0:
+        # Standing, only the static part of the model (gravity) is needed; the dynamic
+        # part fades with cadence like the motion itself.
+        g1, g2 = _gravity(legs[TRUE_LEG], ref[0], ref[1], s[S.EXPECT_G])
+        ratio = 1.0 - s[S.EXPECT_RATIO]
+        c = cadence * cadence
+        ff1 = ratio * g1 + c * (ff1 - ratio * g1)
+        ff2 = ratio * g2 + c * (ff2 - ratio * g2)
+    if cadence >= 1.0:
+        s[FB_SUM + 2 * i] += fb1
+        s[FB_SUM + 2 * i + 1] += fb2
+        s[FB_COUNT + i] += 1.0
+    s1, s2 = k[K.STRENGTH1], k[K.STRENGTH2]
+    return max(-s1, min(s1, ff1 + fb1)), max(-s2, min(s2, ff2 + fb2))
+
+
 class VirtualSubject:
-    """Muscle torque of a walking subject, computed once per control tick (``dt_s``)."""
+    """The subject's part of a rig's state ``s`` (constants ``k``), seen as an object.
+
+    Constructing it fills the subject's constants and starts it standing at phase 0
+    with nothing learned; the compiled tick moves it on.
+    """
 
     def __init__(
         self,
+        s: np.ndarray,
+        k: np.ndarray,
         leg: LegModel,
         gait: FourierGait,
         params: SubjectParameters = SubjectParameters(),
         dt_s: float = 0.001,
         expected_world: Environment = PRESETS["earth"],
     ):
+        self._s, self._k = s, k
         self.leg = leg
         self.params = params
         self.dt_s = dt_s
-        self._delay_ticks = round(params.feedback_delay_s / dt_s)
-        # Reference over phase at unit stride time; velocities and accelerations are
-        # rescaled by 1/T and 1/T^2, so a new walking speed needs no refit.
-        phase = np.arange(PHASE_BINS + 1) / PHASE_BINS
-        unit = gait.with_stride_time(1.0)
-        theta, omega, alpha = unit.evaluate(phase)
-        self._ref_theta = theta.tolist()
-        self._ref_omega_unit = omega.tolist()
-        self._ref_alpha_unit = alpha.tolist()
-        self._theta_np, self._omega_np, self._alpha_np = theta, omega, alpha
-        self._learned = [[0.0, 0.0] for _ in range(PHASE_BINS + 1)]
-        self._fb_sum = [[0.0, 0.0] for _ in range(PHASE_BINS)]
-        self._fb_count = [0] * PHASE_BINS
-        # Tracking errors as sensed, oldest first: the feedback acts on the oldest.
-        self._history: deque[tuple[float, float, float, float]] = deque(
-            maxlen=self._delay_ticks + 1
-        )
-        self.phase = 0.0
-        self.target = (0.0,) * 6  # the reference at the current phase, as last used
-        self.cadence = 0.0  # 0 standing .. 1 walking at the reference stride time
-        self.walking = False
-        self.strides_completed = 0
-        self.expected_world = expected_world
-        self.set_stride_time(gait.stride_time_s)
-        self.target = self.reference(0.0)
+        k[K.DT] = dt_s
+        subject_constants(k, params, gait, dt_s)
+        self._unit = _unit_reference(gait)
+        s[S.STRIDE_T] = gait.stride_time_s
+        self.expect_world(expected_world)
+        s[S.TGT0 : S.TGT5 + 1] = self.reference(0.0)
 
     # -- configuration --------------------------------------------------------------
 
+    @property
+    def walking(self) -> bool:
+        return bool(self._s[S.WALKING])
+
+    @walking.setter
+    def walking(self, walking: bool) -> None:
+        self._s[S.WALKING] = float(walking)
+
+    @property
+    def stride_time_s(self) -> float:
+        return float(self._s[S.STRIDE_T])
+
     def set_stride_time(self, stride_time_s: float) -> None:
         """Walk at a new stride time (s); the internal model is rebuilt for it."""
-        self.stride_time_s = stride_time_s
+        self._s[S.STRIDE_T] = stride_time_s
         self._rebuild_feedforward()
 
     def expect_world(self, env: Environment) -> None:
         """Tell the subject which world it is in (unblinded familiarisation)."""
         self.expected_world = env
+        self._s[S.EXPECT_G] = env.g_m_s2
+        self._s[S.EXPECT_RATIO] = env.buoyancy_ratio
         self._rebuild_feedforward()
 
     def _rebuild_feedforward(self) -> None:
         t = self.stride_time_s
+        theta, omega, alpha = self._unit
         tau = dynamics.inverse_dynamics(
-            self.leg,
-            self._theta_np,
-            self._omega_np / t,
-            self._alpha_np / (t * t),
-            self.expected_world,
+            self.leg, theta, omega / t, alpha / (t * t), self.expected_world
         )
-        self._model = tau.tolist()
+        self._s[MODEL:HISTORY] = np.ravel(tau)
 
-    # -- reference --------------------------------------------------------------------
+    # -- what the tick moved on ------------------------------------------------------
+
+    @property
+    def phase(self) -> float:
+        return float(self._s[S.PHASE])
+
+    @property
+    def cadence(self) -> float:
+        """0 standing .. 1 walking at the reference stride time."""
+        return float(self._s[S.CADENCE])
+
+    @property
+    def strides_completed(self) -> int:
+        return int(self._s[S.STRIDES])
+
+    @property
+    def target(self) -> tuple[float, ...]:
+        """The reference at the current phase, as last used (see :meth:`reference`)."""
+        return tuple(self._s[S.TGT0 : S.TGT5 + 1].tolist())
 
     def reference(self, phase: float) -> tuple[float, float, float, float, float, float]:
         """(theta1, theta2, omega1, omega2, alpha1, alpha2) of the reference at ``phase``,
-        at the current cadence (velocities scale with it; standing still gives zero)."""
-        x = phase * PHASE_BINS
-        i = min(int(x), PHASE_BINS - 1)
-        f = x - i
-        th0, th1 = self._ref_theta[i], self._ref_theta[i + 1]
-        om0, om1 = self._ref_omega_unit[i], self._ref_omega_unit[i + 1]
-        al0, al1 = self._ref_alpha_unit[i], self._ref_alpha_unit[i + 1]
-        rate = self.cadence / self.stride_time_s
-        rate2 = rate * rate
-        return (
-            th0[0] + f * (th1[0] - th0[0]),
-            th0[1] + f * (th1[1] - th0[1]),
-            rate * (om0[0] + f * (om1[0] - om0[0])),
-            rate * (om0[1] + f * (om1[1] - om0[1])),
-            rate2 * (al0[0] + f * (al1[0] - al0[0])),
-            rate2 * (al0[1] + f * (al1[1] - al0[1])),
-        )
-
-    # -- the tick ---------------------------------------------------------------------
-
-    def update(
-        self, theta1: float, theta2: float, omega1: float, omega2: float
-    ) -> tuple[float, float]:
-        """Advance the gait phase by one tick and return the muscle torque (Nm)."""
-        p = self.params
-        step = self.dt_s / p.start_stop_time_s
-        self.cadence = (
-            min(1.0, self.cadence + step) if self.walking else max(0.0, self.cadence - step)
-        )
-        self.phase += self.cadence * self.dt_s / self.stride_time_s
-        if self.phase >= 1.0:
-            self.phase -= 1.0
-            self._learn()
-
-        # What the subject senses now, it acts on after the delay.
-        ref = self.reference(self.phase)
-        self.target = ref
-        e1, e2 = ref[0] - theta1, ref[1] - theta2
-        de1, de2 = ref[2] - omega1, ref[3] - omega2
-        self._history.append((e1, e2, de1, de2))
-        r1, r2, dr1, dr2 = self._history[0]
-        fb1 = (
-            p.stiffness_hip * e1
-            + p.damping_hip * de1
-            + p.reflex_kp_hip * r1
-            + p.reflex_kd_hip * dr1
-        )
-        fb2 = (
-            p.stiffness_knee * e2
-            + p.damping_knee * de2
-            + p.reflex_kp_knee * r2
-            + p.reflex_kd_knee * dr2
-        )
-
-        x = self.phase * PHASE_BINS
-        i = min(int(x), PHASE_BINS - 1)
-        f = x - i
-        m0, m1 = self._model[i], self._model[i + 1]
-        l0, l1 = self._learned[i], self._learned[i + 1]
-        # Standing, only the static part of the model (gravity) is needed; the dynamic
-        # part fades with cadence like the motion itself.
-        ff1 = m0[0] + f * (m1[0] - m0[0]) + l0[0] + f * (l1[0] - l0[0])
-        ff2 = m0[1] + f * (m1[1] - m0[1]) + l0[1] + f * (l1[1] - l0[1])
-        if self.cadence < 1.0:
-            g1, g2 = dynamics.gravity_scalar(self.leg, ref[0], ref[1], self.expected_world.g_m_s2)
-            ratio = 1.0 - self.expected_world.buoyancy_ratio
-            c = self.cadence * self.cadence
-            ff1 = ratio * g1 + c * (ff1 - ratio * g1)
-            ff2 = ratio * g2 + c * (ff2 - ratio * g2)
-
-        if self.cadence >= 1.0:
-            self._fb_sum[i][0] += fb1
-            self._fb_sum[i][1] += fb2
-            self._fb_count[i] += 1
-        s1, s2 = p.strength_hip_nm, p.strength_knee_nm
-        return max(-s1, min(s1, ff1 + fb1)), max(-s2, min(s2, ff2 + fb2))
-
-    def _learn(self) -> None:
-        """End of a stride: fold the mean feedback of each phase bin into the model."""
-        gain = self.params.adaptation_gain
-        counts = self._fb_count
-        # Feedback answers errors that the torque caused earlier (the reflex delay plus
-        # the leg's response), so its lesson belongs that much earlier in the cycle.
-        shift = round(LEARNING_LEAD_S / self.stride_time_s * PHASE_BINS)
-        if min(counts) > 0:
-            updated = [[0.0, 0.0] for _ in range(PHASE_BINS)]
-            for i in range(PHASE_BINS):
-                j = (i - shift) % PHASE_BINS
-                updated[j][0] = self._learned[j][0] + gain * self._fb_sum[i][0] / counts[i]
-                updated[j][1] = self._learned[j][1] + gain * self._fb_sum[i][1] / counts[i]
-            # The learning filter (ILC's Q-filter): a circular moving average over the
-            # whole learned torque, so what changes faster than a few bins never builds
-            # up from stride to stride.
-            width = 2 * SMOOTHING_BINS + 1
-            for i in range(PHASE_BINS):
-                window = range(i - SMOOTHING_BINS, i + SMOOTHING_BINS + 1)
-                self._learned[i][0] = sum(updated[k % PHASE_BINS][0] for k in window) / width
-                self._learned[i][1] = sum(updated[k % PHASE_BINS][1] for k in window) / width
-            self._learned[PHASE_BINS] = list(self._learned[0])  # the cycle closes
-            self.strides_completed += 1
-        self._fb_sum = [[0.0, 0.0] for _ in range(PHASE_BINS)]
-        self._fb_count = [0] * PHASE_BINS
+        at the current cadence."""
+        return tuple(reference(self._s, self._k, phase).tolist())

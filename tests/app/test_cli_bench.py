@@ -22,8 +22,6 @@ def test_bench_tick_reports_the_tick_beside_mujoco():
     assert all(math.isfinite(v) and v > 0 for v in result.values())
     assert result["ratio"] == result["tick_median_us"] / result["mujoco_step_median_us"]
     assert result["tick_p99_us"] >= result["tick_median_us"]
-    assert result["compiled_share"] == 1.0  # walking in water, nothing makes Python tick
-    assert result["python_tick_median_us"] > result["tick_median_us"]
     assert {"paced_tick_median_us", "paced_mujoco_step_median_us"} <= set(result)
 
 

@@ -125,5 +125,5 @@ def test_the_controller_and_the_supervisor_import_nothing_of_the_simulator():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     loaded = set(out.stdout.strip().split(","))
-    simulator = {"plant", "subject", "rig", "tick_kernel", "batch", "headless", "compiled"}
+    simulator = {"plant", "subject", "rig", "tick", "batch", "headless"}
     assert not loaded & {f"exo_core.{name}" for name in simulator}, loaded

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from exo_core import layout
 from exo_core.batch import BatchRig
 from exo_core.body import PAPER_SUBJECT, LegModel
 from exo_core.environments import PRESETS
@@ -85,17 +86,16 @@ def test_threads_split_the_rows_without_changing_a_number(monkeypatch):
     assert np.array_equal(split.tau_muscle, whole.tau_muscle)
 
 
-def test_a_non_finite_reading_ramps_only_that_elements_drives_down():
+def test_a_non_finite_reading_stops_only_that_element_as_the_rigs_supervisor_does():
     rig = BatchRig([PAPER_SUBJECT] * 2, [PRESETS["honey"]] * 2, QUIET)
-    limits = QUIET.limits
-    step = np.array([limits.hip_torque_rate_max_nm_s, limits.knee_torque_rate_max_nm_s]) * 1e-3
     for _ in range(1500):
         rig.step()
-    while not np.all(np.abs(rig.out) > 2.0 * step):  # a moment when a ramp shows
+    while not np.all(np.abs(rig.out) > 1.0):  # a moment when a ramp shows
         rig.step()
     before = rig.out.copy()
     rig.tau_int[0, 1] = np.nan
     rig.step()
-    expected = before[0] - np.sign(before[0]) * np.minimum(step, np.abs(before[0]))
-    assert np.allclose(rig.out[0], expected, atol=1e-12)
+    ramp_ticks = round(QUIET.limits.ramp_time_s / QUIET.dt_s)
+    assert rig.safety[0] == layout.FAULT and rig.safety[1] == layout.ACTIVE
+    assert np.array_equal(rig.out[0], before[0] * ((ramp_ticks - 1) / ramp_ticks))
     assert np.all(np.isfinite(rig.out[1])) and np.all(rig.out[1] != 0.0)

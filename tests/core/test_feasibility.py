@@ -46,22 +46,28 @@ def test_an_intensity_outside_0_to_1_is_refused(bad):
         PRESETS["water"].at(bad)
 
 
-def test_the_compiled_tick_renders_a_world_at_an_intensity_as_python_does():
-    rigs = [Rig(RigConfig(seed=3), compiled=c) for c in (True, False)]
-    for rig in rigs:
-        rig.set_world(PRESETS["honey"].at(0.6))
-        rig.start_walking()
+def test_the_tick_renders_a_world_at_an_intensity_as_the_model_does():
+    rig = Rig(RigConfig(seed=3))
+    rig.set_world(PRESETS["honey"].at(0.6))
+    rig.start_walking()
     for t in range(3000):
         if t == 1500:
-            for rig in rigs:
-                rig.set_world(PRESETS["honey"].at(0.2))  # a change of intensity blends
-        for rig in rigs:
-            rig.tick()
-    compiled, python = (rig.snapshot for rig in rigs)
-    assert rigs[0].ran_compiled
-    assert compiled.intensity == python.intensity == 0.2
-    assert np.allclose(compiled.tau_ref, python.tau_ref, atol=1e-9)
-    assert np.allclose(compiled.drag, python.drag, atol=1e-9)
+            rig.set_world(PRESETS["honey"].at(0.2))  # a change of intensity blends
+        rig.tick()
+    frame, c, world = rig.robot.read(), rig.config.controller, rig.world
+    theta1 = frame.theta1 - frame.tau_int1 / c.cuff_stiffness_hip_nm_rad
+    theta2 = frame.theta2 - frame.tau_int2 / c.cuff_stiffness_knee_nm_rad
+    rig.tick()
+    snap = rig.snapshot
+    assert snap.intensity == world.intensity == 0.2
+    leg = rig.estimated_leg
+    unit = dynamics.gravity_scalar(leg, theta1, theta2, 1.0)
+    assert np.allclose(snap.gravity, np.multiply(world.g_m_s2, unit), rtol=1e-12)
+    assert np.allclose(
+        snap.buoyancy, np.multiply(-world.buoyancy_ratio * world.g_m_s2, unit), rtol=1e-12
+    )
+    drag = dynamics.drag_scalar(leg, theta2, frame.omega1, frame.omega2, world.drag_factor)
+    assert np.allclose(snap.drag, drag, rtol=1e-12)
 
 
 def test_a_change_of_intensity_never_steps_the_torque():

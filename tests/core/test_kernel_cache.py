@@ -8,21 +8,23 @@ from pathlib import Path
 
 import exo_core
 
-# The same walk on the compiled tick and on the Python objects: a kernel compiled from
-# an older source would part from the objects, which always run the current one.
+# The world's gravity as the compiled tick rendered it, beside the model's Python
+# function on the same reading: a tick compiled from an older source would part from it.
 PROBE = """
 import json
-from exo_core.environments import PRESETS
-from exo_core.rig import Rig
-out = {}
-for compiled in (True, False):
-    rig = Rig(compiled=compiled)
-    rig.set_world(PRESETS["jupiter"])
-    rig.start_walking()
-    for _ in range(300):
-        rig.tick()
-    out[str(compiled)] = {"ran_compiled": rig.ran_compiled, "gravity": rig.snapshot.gravity}
-print(json.dumps(out))
+from exo_core import dynamics
+from exo_core.rig import Rig, RigConfig
+rig = Rig(RigConfig(world="jupiter"))
+rig.start_walking()
+for _ in range(300):
+    rig.tick()
+frame, c = rig.robot.read(), rig.config.controller
+theta1 = frame.theta1 - frame.tau_int1 / c.cuff_stiffness_hip_nm_rad
+theta2 = frame.theta2 - frame.tau_int2 / c.cuff_stiffness_knee_nm_rad
+rig.tick()
+unit = dynamics.gravity_scalar(rig.estimated_leg, theta1, theta2, 1.0)
+g = rig.world.g_m_s2
+print(json.dumps({"tick": rig.snapshot.gravity, "python": [g * unit[0], g * unit[1]]}))
 """
 
 
@@ -39,14 +41,13 @@ def _probe(root: Path) -> dict:
     return json.loads(out.stdout)
 
 
-def test_editing_a_leaf_in_another_file_recompiles_the_tick_kernel(tmp_path):
+def test_editing_a_leaf_in_another_file_recompiles_the_tick(tmp_path):
     package = Path(exo_core.__file__).parent
     shutil.copytree(package, tmp_path / "exo_core", ignore=shutil.ignore_patterns("__pycache__"))
     before = _probe(tmp_path)
-    assert before["True"]["ran_compiled"]
-    assert before["True"]["gravity"] == before["False"]["gravity"]
-    assert list((tmp_path / "exo_core" / "__pycache__").glob("tick_kernel*.nbi"))
-    # The kernel (tick_kernel.py) inlines gravity from dynamics.py: double it there.
+    assert before["tick"] == before["python"]
+    assert list((tmp_path / "exo_core" / "__pycache__").glob("tick*.nbi"))
+    # The tick inlines gravity from dynamics.py (through the controller): double it there.
     dynamics = tmp_path / "exo_core" / "dynamics.py"
     source = dynamics.read_text()
     marker = "def gravity_scalar("
@@ -58,6 +59,5 @@ def test_editing_a_leaf_in_another_file_recompiles_the_tick_kernel(tmp_path):
     edited = f"\n    _g = ({returned})\n    return (2.0 * _g[0], 2.0 * _g[1])"
     dynamics.write_text(head + marker + tail[:body_end] + edited + tail[line_end:])
     after = _probe(tmp_path)
-    assert after["True"]["ran_compiled"]
-    assert after["False"]["gravity"] != before["False"]["gravity"]  # the edit changed it
-    assert after["True"]["gravity"] == after["False"]["gravity"]  # and the kernel has it
+    assert after["python"] != before["python"]  # the edit changed the model
+    assert after["tick"] == after["python"]  # and the compiled tick has it
