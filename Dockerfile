@@ -25,7 +25,7 @@ RUN pip install . \
     && useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin exoworlds \
     && mkdir /data \
     && chown exoworlds /data \
-    && python -c "from exo_core.rig import Rig; Rig(); from app.rig_process.heartbeat import compile_loop; compile_loop()" \
+    && python -c "from exo_core.rig.rig import Rig; Rig(); from app.server.rig_process.heartbeat import compile_loop; compile_loop()" \
     && chown -R exoworlds /tmp/numba-cache
 
 USER exoworlds

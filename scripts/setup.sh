@@ -12,4 +12,4 @@ spec="$root"
 "$root/.venv/bin/python" -m pip install --quiet --disable-pip-version-check -e "$spec"
 # Compile the rig's tick kernel and the heartbeat into numba's cache now (15 s on a fresh machine),
 # so the first server start does not spend it.
-"$root/.venv/bin/python" -c "from exo_core.rig import Rig; Rig(); from app.rig_process.heartbeat import compile_loop; compile_loop()"
+"$root/.venv/bin/python" -c "from exo_core.rig.rig import Rig; Rig(); from app.server.rig_process.heartbeat import compile_loop; compile_loop()"

@@ -5,9 +5,9 @@ import re
 
 from playwright.sync_api import Page, expect
 
-from app.viewer_looks import NEUTRAL
-from exo_core.blind import DEFAULT_WORLDS, make_schedule
-from exo_core.environments import PRESETS
+from app.viewer.looks import NEUTRAL
+from exo_core.model.environments import PRESETS
+from exo_core.study.blind import DEFAULT_WORLDS, make_schedule
 from tests.browser.support import (
     TOKEN,
     open_console,

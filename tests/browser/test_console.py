@@ -7,10 +7,10 @@ import signal
 
 from playwright.sync_api import expect
 
-from app.viewer_looks import look_for
-from exo_core.environments import PRESETS
-from exo_core.feasibility import predict
-from exo_core.rig import RigConfig
+from app.viewer.looks import look_for
+from exo_core.model.environments import PRESETS
+from exo_core.rig.feasibility import predict
+from exo_core.rig.rig import RigConfig
 from tests.browser.support import (
     TOKEN,
     dismiss_software_webgl_notice,

@@ -11,7 +11,7 @@ import pytest
 from playwright.sync_api import expect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
-from app.viewer_scene import NODE_NAMES
+from app.viewer.scene import NODE_NAMES
 from tests.browser.support import (
     SCREENSHOTS,
     TOKEN,

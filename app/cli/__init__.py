@@ -1,0 +1,131 @@
+"""The ``exoworlds`` command line: one sub-command per job, each in its own module."""
+
+import argparse
+import sys
+
+from exo_core.model.body import BODY_PRESETS
+from exo_core.model.dynamics import DRAG_MODELS
+from exo_core.study.paper import WALKING_SPEED_M_S
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="exoworlds", description="Virtual worlds on a lower-limb exoskeleton."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    tables = sub.add_parser("tables", help="print the paper's Tables I and II, computed")
+    tables.add_argument("--body", choices=sorted(BODY_PRESETS), default="paper_subject")
+    tables.add_argument("--gait", metavar="FILE", help="OpenSim .mot/.sto motion to use")
+    tables.add_argument(
+        "--speed",
+        type=float,
+        default=WALKING_SPEED_M_S,
+        metavar="M_S",
+        help="walking speed of the built-in gait (0.3-1.5 m/s; default 2 km/h)",
+    )
+    tables.add_argument("--drag", choices=DRAG_MODELS, default="paper")
+    tables.add_argument("--json", action="store_true", help="machine-readable output")
+
+    figure = sub.add_parser("figure", help="draw one of the paper's figures")
+    figure.add_argument("name", choices=["gait-torques"])
+    figure.add_argument("--out", required=True, metavar="FILE.png")
+    figure.add_argument("--body", choices=sorted(BODY_PRESETS), default="paper_subject")
+    figure.add_argument("--drag", choices=DRAG_MODELS, default="paper")
+
+    bench = sub.add_parser("bench", help="run a benchmark (figures beside a same-run reference)")
+    bench.add_argument("which", choices=["core", "tick", "campaign", "server"])
+    bench.add_argument("--json", action="store_true")
+    bench.add_argument(
+        "--duration", type=float, default=30.0, metavar="S", help="server: load time (s)"
+    )
+    bench.add_argument(
+        "--browsers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="server: headless Chromium tabs on the console with its 3D view open",
+    )
+    bench.add_argument(
+        "--rt-cpus", metavar="LIST", help="server: CPUs for the rig process (serve --rt-cpus)"
+    )
+    bench.add_argument(
+        "--browser-cpus", metavar="LIST", help="server: CPUs the browsers may run on"
+    )
+
+    simulate = sub.add_parser("simulate", help="closed-loop runs of the virtual subject")
+    simulate.add_argument("--env", default="all", metavar="NAME|all", help="world slug or all")
+    simulate.add_argument("--strides", type=int, default=20, metavar="N")
+    simulate.add_argument(
+        "--speed",
+        type=float,
+        default=WALKING_SPEED_M_S,
+        metavar="M_S",
+        help="walking speed (0.3-1.5 m/s; default 2 km/h)",
+    )
+    simulate.add_argument(
+        "--intensity",
+        default="auto",
+        metavar="auto|A",
+        help="the worlds' intensity, 0-1 (default auto: all of a world, or as much as the "
+        "actuators render with 10 %% to spare)",
+    )
+    simulate.add_argument(
+        "--familiar",
+        action="store_true",
+        help="the subject knows each world from the start (as after familiarisation) "
+        "instead of adapting to it from Earth's",
+    )
+    simulate.add_argument("--seed", type=int, default=0, metavar="S")
+    simulate.add_argument("--json", action="store_true")
+    simulate.add_argument("--plot", metavar="FILE.png", help="muscle vs Eq. 2 torque per world")
+
+    camp = sub.add_parser("campaign", help="simulated blind test and EMG over virtual subjects")
+    camp.add_argument("--subjects", type=int, default=8)
+    camp.add_argument("--repeats", type=int, default=1)
+    camp.add_argument("--seed", type=int, default=0)
+    camp.add_argument("--json", action="store_true")
+    camp.add_argument("--plot", metavar="FILE.png", help="confusion heat map and profiles")
+
+    serve = sub.add_parser("serve", help="run the console's server with the rig at 1 kHz")
+    serve.add_argument("--host", help="bind address (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, help="HTTP port (default 8000)")
+    serve.add_argument("--data-dir", help="database, token and recordings (default ./data)")
+    serve.add_argument("--token", help="API token (default: EXOWORLDS_TOKEN, else generated)")
+    serve.add_argument("--no-viewer", action="store_true", help="do not start the 3D viewer")
+    serve.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="SCHED_FIFO priority of the rig process, 1-99 (default 80)",
+    )
+    serve.add_argument(
+        "--rt-cpus",
+        metavar="LIST",
+        help="CPUs the rig process may run on, e.g. 1 or 0,1 (default: any)",
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    # Imports stay inside so `exoworlds tables` does not pay for the server's packages.
+    if args.command == "tables":
+        from app.cli import tables as command
+    elif args.command == "figure":
+        from app.cli import figures as command
+    elif args.command == "campaign":
+        from app.cli import campaign as command
+    elif args.command == "simulate":
+        from app.cli import simulate as command
+    elif args.command == "serve":
+        from app.cli import serve as command
+    elif args.which == "server":
+        from app.cli import bench_server as command
+    else:
+        from app.cli import bench as command
+    try:
+        return command.run(args)
+    except ValueError as error:  # ParameterError, GaitFileError: the user's input was wrong
+        print(f"exoworlds {args.command}: error: {error}", file=sys.stderr)
+        return 2

@@ -1,0 +1,93 @@
+"""``exoworlds serve``: the console's backend under uvicorn, with the rig at 1 kHz."""
+
+import os
+import signal
+import sys
+from pathlib import Path
+
+import uvicorn
+
+from app.server.auth import TOKEN_FILE
+from app.server.main import create_app
+from app.server.settings import Settings
+
+# Python hands the GIL to a waiting thread only every switch interval (5 ms by
+# default). The rig runs in its own process, but the heartbeat it watches is written by
+# a thread here: a short interval keeps a busy request thread from delaying it.
+GIL_SWITCH_INTERVAL_S = 0.0005
+
+
+def _cpus(text: str | None) -> list[int] | None:
+    """``"0,1"`` as [0, 1]; Settings checks what a number cannot be."""
+    if text is None:
+        return None
+    try:
+        return [int(part) for part in text.split(",")]
+    except ValueError:
+        raise ValueError(
+            f"--rt-cpus: a comma-separated list of CPU numbers, got {text!r}"
+        ) from None
+
+
+def settings_from_args(args) -> Settings:
+    """Settings from the flags given; unset flags fall back to EXOWORLDS_* or defaults."""
+    given = {
+        "host": args.host,
+        "port": args.port,
+        "data_dir": args.data_dir,
+        "token": args.token,
+        "rt_priority": args.rt_priority,
+        "rt_cpus": _cpus(args.rt_cpus),
+    }
+    overrides = {key: value for key, value in given.items() if value is not None}
+    if args.no_viewer:
+        overrides["viewer"] = False
+    return Settings(**overrides)
+
+
+def unusable(data_dir: Path) -> str | None:
+    """Why the server could not keep its data in ``data_dir`` (None if it can)."""
+    probe = data_dir / ".write-test"
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        return f"data directory {data_dir.resolve()} is unusable ({error.strerror})"
+    return None
+
+
+def run(args) -> int:
+    # Whatever the server creates (database, recordings, token) is the service user's.
+    os.umask(0o077)
+    # A file grown past a size limit is a write error the server reports (EFBIG, then
+    # 503 and queued data), not a reason for the kernel to kill it.
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    try:
+        settings = settings_from_args(args)
+        problem = unusable(settings.data_dir)
+        if problem is None:
+            app = create_app(settings)
+    except ValueError as error:  # a TokenError, a ValidationError, a bad --rt-cpus
+        problem = str(error)
+    if problem is not None:
+        print(f"exoworlds serve: error: {problem}; fix it or pass --data-dir", file=sys.stderr)
+        return 2
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+    # The token goes to a terminal only: a service's output is kept in logs
+    # (journald, docker logs), and the token opens the robot.
+    token = app.state.token if sys.stdout.isatty() else "<the token>"
+    print(
+        f"exoworlds console: http://{shown}:{settings.port}/?token={token}\n"
+        f"token: {_token_source(settings)}   API docs: http://{shown}:{settings.port}/docs",
+        flush=True,
+    )
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    return 0
+
+
+def _token_source(settings: Settings) -> str:
+    if settings.token is not None:
+        return "as given (--token or EXOWORLDS_TOKEN)"
+    return f"in {(settings.data_dir / TOKEN_FILE).resolve()} (mode 0600)"

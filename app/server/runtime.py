@@ -1,0 +1,800 @@
+"""The server's runtime: the rig process, and everything around it.
+
+The rig and its 1 kHz loop run in their own process (:mod:`app.server.rig_process`), so nothing
+in this process (requests, JSON, telemetry, the viewer, the database, the garbage
+collector) can make a tick late. Here:
+
+- request threads call the operator actions below; each crosses the command channel
+  and is applied between two ticks, and its reply carries the rig's own errors; the
+  e-stop needs no channel (a shared request the rig reads every tick);
+- what the console shows is read from the shared ring: :attr:`snapshot` is the newest
+  tick, built on demand; nothing waits on the rig;
+- one housekeeping thread, every ``housekeeping_period_s``: reads the ticks published
+  since its last pass (for the recorder and the virtual guesser), stores the safety
+  events the rig sent, and ends blinded trials whose time is up;
+- if the rig process dies, motion commands answer 503 (:class:`RigUnavailable`) until a
+  reset starts a fresh rig; the last snapshot stays readable, marked not fresh.
+
+Blind trials. ``next`` stores the trial as running (committed) and only then blends the
+world in, with the blinded scope raised before the world changes, so no snapshot of the
+new world leaves unredacted. After ``trial_duration_s`` the trial awaits its guess. One
+blind session owns the rig at a time; the next session's ``next`` waits until it is
+complete or aborted. The scope is re-derived from the database at startup, so a restart
+mid-session stays blinded.
+"""
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from app.server.persistence import (
+    STORAGE_ERRORS,
+    BlindSessionRecord,
+    ConflictError,
+    NotFoundError,
+    SafetyEventRecord,
+    Store,
+    TrialRecord,
+)
+from app.server.persistence.records import (
+    SESSION_FINISHED,
+    SESSION_RUNNING,
+    TRIAL_ACTIVE,
+    TRIAL_AWAITING_GUESS,
+    TRIAL_PENDING,
+)
+from app.server.persistence.validation import SLUG_PATTERN, safety_event_values
+from app.server.recorder import (
+    NOT_SEALED,
+    OPERATOR_SEALED,
+    WORLD_SEALED,
+    Recorder,
+    finish_orphans,
+)
+from app.server.redaction import BlindScope, Redactor
+from app.server.rig_process.host import LoopStats, RigHost, RigUnavailable, exit_text, snapshot_from
+from app.server.rig_process.realtime import Obtained, RealtimeOptions
+from app.server.rig_process.shared import SLOT
+from app.server.virtual_guesser import VirtualGuesser
+from exo_core.errors import ParameterError
+from exo_core.model.environments import PRESETS, Environment, World
+from exo_core.rig.feasibility import AUTO, Feasibility, Predictor, choose_intensity
+from exo_core.rig.plant import ExoParameters
+from exo_core.rig.rig import FAULT_KINDS, RigConfig, Snapshot, check_support, check_walking_speed
+from exo_core.rig.safety import SafetyEvent, SafetyLimits
+
+log = logging.getLogger("exoworlds")
+# How long a soft-limit hit keeps render_limited on in the session view: longer than a
+# stride, so that a world beyond the actuators reads as such and does not flicker.
+RENDER_LIMITED_HOLD_S = 2.0
+
+
+def _shown(text: str, limit: int = 40) -> str:
+    """``text`` quoted for an error message, cut short: a request's junk is not echoed."""
+    return repr(text) if len(text) <= limit else f"{text[:limit]!r}... ({len(text)} characters)"
+
+
+__all__ = ["EstopResult", "LoopStats", "RigUnavailable", "Runtime"]
+
+LOOP_STALL = "loop_stall"
+SETTINGS_TOLERANCE = 0.005  # m/s and support fraction: half the console's last digit
+STALL_RANGE_MS = (1.0, 2000.0)
+
+
+@dataclass(frozen=True, slots=True)
+class EstopResult:
+    """An e-stop as the operator's reply tells it: whether the rig has applied it yet,
+    and if so after how many ticks and how long from the request (ms)."""
+
+    applied: bool
+    ticks: int | None
+    latency_ms: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class _TrialClock:
+    session_id: int
+    n: int
+    ends_at: float  # time.monotonic() when the presentation is over
+
+
+class Runtime:
+    """Owns the rig, its loop, the recorder and the blinded scope; see the module docstring."""
+
+    def __init__(
+        self,
+        store: Store,
+        redactor: Redactor,
+        *,
+        seed: int = 0,
+        tick_overrun_s: float = 0.005,
+        housekeeping_period_s: float = 0.02,
+        realtime: RealtimeOptions = RealtimeOptions(),
+        host_timeout_s: float = 0.1,
+        drive_timeout_s: float = 0.020,
+    ):
+        self.store = store
+        self.redactor = redactor
+        self.recorder = Recorder(
+            store,
+            pull=self._read_ring,
+            head=lambda: self._host.head,
+            blinded=lambda: (
+                OPERATOR_SEALED
+                if redactor.operator_blind
+                else WORLD_SEALED
+                if redactor.blinded
+                else NOT_SEALED
+            ),
+        )
+        limits = SafetyLimits(tick_overrun_max_s=tick_overrun_s)
+        exo = dataclasses.replace(ExoParameters(), command_timeout_s=drive_timeout_s)
+        self._config = RigConfig(seed=seed, limits=limits, exo=exo)
+        self._realtime = realtime
+        self._host_timeout_s = host_timeout_s
+        self._host: RigHost | None = None
+        self._host_lock = threading.Lock()  # held while a fresh rig replaces a dead one
+        self.rig_restarts = 0
+        # The rig knows worlds by number: the server numbers each world it sends.
+        self._worlds: list[World] = []
+        self._world_ids: dict[World, int] = {}
+        self._world: World = PRESETS[self._config.world]
+        # The intensity the operator asked for: "auto" follows a_max as settings change.
+        self._intensity_request: float | str = AUTO
+        self._predictors: dict[tuple[float, float], Predictor] = {}
+        self._feasible: dict[tuple[Environment, float, float], Feasibility] = {}
+        self._snapshot: Snapshot | None = None
+        self._snapshot_key: tuple[int, int] | None = None  # (tick, status generation)
+        self._limited_at_s = -math.inf  # simulated time the rendering last hit the soft limit
+        self._cursor = 0  # the next tick the housekeeper reads from the ring
+        self._ring_lock = threading.Lock()
+        self._period = housekeeping_period_s
+        self._stop = threading.Event()
+        self._housekeeper: threading.Thread | None = None
+        # Serialises blind-flow decisions (check, store, rig) against each other and
+        # against the housekeeper ending a trial, so two requests cannot interleave.
+        self._blind_lock = threading.RLock()
+        self._active_session: int | None = None
+        self._trial_clock: _TrialClock | None = None
+        self._last_event: SafetyEvent | None = None
+        self._events_lock = threading.Lock()
+        self._unstored: list[SafetyEvent] = []
+        self._walking_speed = self._config.walking_speed_m_s
+        self.recovered_trials = 0
+        self._virtual = VirtualGuesser(RigConfig(seed=seed), seed)
+        self._virtual_trial: tuple[int, int] | None = None
+
+    # -- lifecycle ------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Recover from an unclean stop, restore the blinded scope, start the threads."""
+        self.recovered_trials = self.store.interrupt_running_trials()
+        if self.recovered_trials:
+            log.warning(
+                "marked %d running trial(s) interrupted after an unclean stop",
+                self.recovered_trials,
+            )
+        for recording_id in finish_orphans(self.store):
+            log.warning("finished recording %d that an unclean stop left open", recording_id)
+        self._restore_blind_scope()
+        self._virtual.start()
+        self._stop.clear()
+        self._start_rig()
+        self._housekeeper = threading.Thread(
+            target=self._housekeep, name="exoworlds-housekeeping", daemon=True
+        )
+        self._housekeeper.start()
+
+    def stop(self) -> None:
+        """Stop recording, ticking and housekeeping; store the last safety events."""
+        if self.recorder.current is not None:
+            self.recorder.stop()
+        self._stop.set()
+        if self._housekeeper is not None:
+            self._housekeeper.join(5.0)
+            self._housekeeper = None
+        if self._host is not None:
+            self._host.stop()
+        self._store_events()
+        self._virtual.stop()
+
+    def _start_rig(self) -> None:
+        """A fresh rig process (Earth, standing, IDLE) in place of the current one."""
+        host = RigHost(
+            self._config,
+            self._realtime,
+            host_timeout_s=self._host_timeout_s,
+            on_events=self._receive_events,
+            on_exit=self._rig_exited,
+        )
+        host.start()
+        # Swapped together once the new rig runs: a reader never pairs the new rig's
+        # world numbers with the old one's slots.
+        earth = PRESETS[self._config.world]
+        self._host, self._worlds, self._world_ids = host, [earth], {earth: 0}
+        self._world, self._cursor, self._snapshot_key = earth, 0, None
+        self._intensity_request = AUTO
+        self._walking_speed = self._config.walking_speed_m_s
+
+    def _number(self, env: World) -> int:
+        if env not in self._world_ids:
+            self._world_ids[env] = len(self._worlds)
+            self._worlds.append(env)
+        return self._world_ids[env]
+
+    def _rig_exited(self, code: int) -> None:
+        if self._host.stopping:
+            return
+        log.error(
+            "the rig process has stopped (%s): no torque reaches the leg; "
+            "a reset (POST /api/estop/reset) starts a fresh rig",
+            exit_text(code),
+        )
+        self._interrupt_trial()
+
+    def _interrupt_trial(self) -> None:
+        """A trial running when the rig stopped lost its presentation (a fresh rig starts
+        on Earth): interrupted, left out of scoring, as after an unclean stop."""
+        with self._blind_lock:
+            clock = self._trial_clock
+            if clock is None:
+                return
+            try:
+                self.store.interrupt_running_trials()
+            except STORAGE_ERRORS as error:
+                log.error("trial %d could not be marked interrupted: %s", clock.n, error)
+                return
+            self._trial_clock = None
+            log.warning(
+                "session %d trial %d interrupted: the rig stopped", clock.session_id, clock.n
+            )
+            self._refresh_scope(clock.session_id)
+
+    # -- what consumers read ----------------------------------------------------------
+
+    @property
+    def snapshot(self) -> Snapshot:
+        """The newest tick's snapshot (immutable; raw, not redacted)."""
+        host = self._host
+        row = host.latest()
+        key = (int(row[SLOT["tick"]]), int(row[SLOT["status_gen"]]))
+        if key != self._snapshot_key:
+            gen, cause = host.cause()
+            world = self._worlds[int(row[SLOT["world_id"]])]
+            snapshot = snapshot_from(row, self._config, world, cause if gen == key[1] else None)
+            self._limited_at_s = row[SLOT["limited_at_s"]]
+            self._snapshot, self._snapshot_key = snapshot, key
+        return self._snapshot
+
+    def frame_status(self) -> dict[str, bool]:
+        """Whether the rig process is alive and the newest tick is fresh (within 5 ms)."""
+        host = self._host
+        return {"rig_alive": host.alive, "fresh": host.fresh(host.latest())}
+
+    def view(self) -> dict[str, Any]:
+        """The newest tick as every operator channel sends it: redacted, with its status."""
+        return {**self.redactor.snapshot(self.snapshot), **self.frame_status()}
+
+    def subject_view(self) -> dict[str, Any]:
+        """The newest tick as the subject's display needs it (see Redactor.subject_view)."""
+        return {**self.redactor.subject_view(self.snapshot), **self.frame_status()}
+
+    def loop_stats(self) -> LoopStats:
+        return self._host.stats()
+
+    def rig_status(self) -> dict[str, Any]:
+        """The rig process: alive or how it ended, and the scheduling it obtained."""
+        host = self._host
+        obtained: Obtained | None = host.obtained
+        return {
+            "alive": host.alive,
+            "pid": host.pid,
+            "phase": host.phase,
+            "exit": None if host.alive else exit_text(host.exit_code),
+            "restarts": self.rig_restarts,
+            "scheduler": None if obtained is None else obtained.scheduler,
+            "priority": None if obtained is None else obtained.priority,
+            "memory_locked": None if obtained is None else obtained.memory_locked,
+            "cpus": None if obtained is None else list(obtained.cpus),
+            "host_timeout_ms": self._host_timeout_s * 1e3,
+        }
+
+    @property
+    def world(self) -> World:
+        """The world rendered, at its intensity (the target of a blend in progress)."""
+        return self._world
+
+    @property
+    def intensity_request(self) -> float | str:
+        """What the operator asked for the world rendered: "auto" or a number."""
+        return self._intensity_request
+
+    def feasibility(
+        self,
+        env: Environment,
+        walking_speed_m_s: float | None = None,
+        body_weight_support: float | None = None,
+    ) -> Feasibility:
+        """How much of ``env`` this rig renders at a speed and support (default: now's)."""
+        settings = self.settings()
+        speed = settings["walking_speed_m_s"] if walking_speed_m_s is None else walking_speed_m_s
+        support = (
+            settings["body_weight_support"] if body_weight_support is None else body_weight_support
+        )
+        key = (float(speed), float(support))
+        known = self._feasible.get((env, *key))
+        if known is not None:  # every session view asks for the world on
+            return known
+        predictor = self._predictors.get(key)
+        if predictor is None:
+            if len(self._predictors) > 64:  # settings are few; a scripted sweep is not
+                self._predictors.clear()
+                self._feasible.clear()
+            predictor = self._predictors[key] = Predictor(self._config, *key)
+        if len(self._feasible) > 1024:
+            self._feasible.clear()
+        result = self._feasible[(env, *key)] = predictor.of(env)
+        return result
+
+    def safety_state(self) -> tuple[str, str | None]:
+        """The supervisor's state name ("idle", "active", "fault", "estop") and cause, now.
+
+        A dead rig reads as a fault whose cause says so: no torque reaches the leg.
+        """
+        if not self._host.alive:
+            return "fault", str(self._host.unavailable())
+        snap = self.snapshot
+        return snap.safety_state.lower(), snap.safety_cause
+
+    @property
+    def render_limited(self) -> bool:
+        """Whether the world's torque reached the soft limit within the last stride or
+        so (it does a few times a stride in a world beyond the actuators)."""
+        return self.snapshot.t_s - self._limited_at_s <= RENDER_LIMITED_HOLD_S
+
+    @property
+    def walking(self) -> bool:
+        """Whether the subject walks (as of the newest tick; False once the rig is gone)."""
+        return self._host.alive and self.snapshot.walking
+
+    @property
+    def last_safety_event(self) -> SafetyEvent | None:
+        return self._last_event
+
+    @property
+    def active_session_id(self) -> int | None:
+        return self._active_session
+
+    @property
+    def trial_ends_in_s(self) -> float | None:
+        """Seconds left in the running trial's presentation, or None."""
+        clock = self._trial_clock
+        return None if clock is None else max(0.0, clock.ends_at - time.monotonic())
+
+    def settings(self) -> dict[str, float]:
+        return {
+            "walking_speed_m_s": self._walking_speed,
+            "body_weight_support": float(self._host.latest()[SLOT["body_weight_support"]]),
+        }
+
+    # -- operator actions ----------------------------------------------------------------
+
+    def resolve_world(self, slug: str) -> Environment:
+        """A preset or a stored custom world; NotFoundError naming the known slugs."""
+        if slug in PRESETS:
+            return PRESETS[slug]
+        # Only a well-formed slug reaches the database; anything else is simply unknown.
+        record = self.store.get_world(slug) if SLUG_PATTERN.fullmatch(slug) else None
+        if record is None:
+            raise NotFoundError(
+                f"no world has slug {_shown(slug)}; presets are {list(PRESETS)}, "
+                "custom worlds are listed by GET /api/environments"
+            )
+        return record.to_environment()
+
+    def set_environment(self, env: Environment, intensity: float | str = AUTO) -> None:
+        """Blend to ``env`` at ``intensity`` ("auto": all of it, or as much as fits);
+        refused (ConflictError) while a blind session owns the rig, and (ParameterError
+        naming a_max) for an intensity beyond what the actuators render."""
+        with self._blind_lock:
+            scope = self.redactor.scope
+            if scope is not None:
+                raise ConflictError(
+                    f"blind session {scope.session_id} is running and hides the world; "
+                    "the world cannot be changed until it is complete or aborted"
+                )
+            value = choose_intensity(intensity, self.feasibility(env))
+            self._render(env.at(value))
+            self._intensity_request = intensity
+        log.info("rendering world %s at %.1f %%", env.slug, 100.0 * value)
+
+    def _render(self, env: World) -> None:
+        self._host.call("set_world", env, self._number(env))
+        self._world = env
+
+    def start_walking(self) -> None:
+        """Start walking; a repeated start while walking changes nothing."""
+        self._host.call("start_walking")
+
+    def stop_walking(self) -> None:
+        self._host.call("stop_walking")
+
+    def estop(self, cause: str) -> int:
+        """Request the e-stop; the rig applies it at its next tick, whatever the command
+        channel holds. Returns the request's number for :meth:`estop_result`."""
+        number = self._host.request_estop(cause)
+        log.warning("e-stop: %s", cause)
+        return number
+
+    def estop_result(self, number: int) -> EstopResult:
+        applied = self._host.estop_applied(number)
+        if applied is None:
+            return EstopResult(False, None, None)
+        return EstopResult(True, applied.ticks, applied.latency_ms)
+
+    def reset(self) -> None:
+        """Leave FAULT or ESTOP; with the rig process gone, start a fresh one instead."""
+        with self._host_lock:
+            if self._host.alive:
+                self._host.call("reset")
+                return
+            self._host.stop()
+            self._start_rig()
+            self.rig_restarts += 1
+        log.warning("a fresh rig process started (%d since the server started)", self.rig_restarts)
+
+    def update_settings(
+        self, walking_speed_m_s: float | None, body_weight_support: float | None
+    ) -> str | None:
+        """Apply the given settings (both checked before either is applied), keeping the
+        world within the actuators: "auto" follows the new a_max; a fixed intensity the
+        new settings would put beyond it is lowered to it first (the blend done before
+        the settings change), and the notice saying so is returned.
+
+        Refused (ConflictError) while a blind session runs: its intensities were fixed
+        at its speed and support.
+        """
+        with self._blind_lock:
+            running = self.store.running_blind_session()
+            if running is not None:
+                raise ConflictError(
+                    f"blind session {running} is running; its worlds' intensities were fixed "
+                    "at its speed and support, which stay as they are until it is complete "
+                    "or aborted"
+                )
+            settings = self.settings()
+            speed = (
+                settings["walking_speed_m_s"] if walking_speed_m_s is None else walking_speed_m_s
+            )
+            support = (
+                settings["body_weight_support"]
+                if body_weight_support is None
+                else body_weight_support
+            )
+            # The rig's own checks, before a prediction is made for the values.
+            check_support(support)
+            check_walking_speed(speed)
+            world, request = self._world, self._intensity_request
+            feasibility = self.feasibility(world.declared, speed, support)
+            notice = None
+            if request == AUTO:
+                target = feasibility.auto_intensity
+                if abs(target - world.intensity) > 5e-4:
+                    notice = (
+                        f"{world.name}: intensity auto, now {100 * target:.1f} % (was "
+                        f"{100 * world.intensity:.1f} %) at {speed:.2f} m/s and "
+                        f"{100 * support:.0f} % support"
+                    )
+            else:
+                target = min(float(request), feasibility.a_max)
+                if target < request:
+                    notice = (
+                        f"{world.name}: intensity lowered from {100 * request:.1f} % to "
+                        f"{100 * target:.1f} %, the most the actuators render at "
+                        f"{speed:.2f} m/s and {100 * support:.0f} % support"
+                    )
+                    self._intensity_request = target
+            if target < world.intensity:
+                # Down first, and wait for the blend: the new settings at the old
+                # intensity could take the torque past the limits.
+                self._render(world.declared.at(target))
+                time.sleep(self._config.controller.blend_time_s + 0.05)
+            self._host.call("update_settings", walking_speed_m_s, body_weight_support)
+            if walking_speed_m_s is not None:
+                self._walking_speed = float(walking_speed_m_s)
+            if target > world.intensity:
+                self._render(world.declared.at(target))
+        if notice is not None:
+            log.warning("%s", notice)
+        return notice
+
+    def inject_fault(self, kind: str, joint: str, value: float | None) -> float:
+        """Break a part of the simulated robot; return the sim time it happened at (s).
+
+        ``loop_stall`` is not the robot's: the loop itself sleeps ``value`` ms once, so
+        the tick after it starts late, as a real stall would make it.
+        """
+        if kind == LOOP_STALL:
+            if joint not in ("hip", "knee"):
+                raise ParameterError("joint", f"must be 'hip' or 'knee', got {joint!r}")
+            low, high = STALL_RANGE_MS
+            if value is None or not low <= value <= high:
+                raise ParameterError(
+                    "value",
+                    f"a loop stall needs its length in [{low:g}, {high:g}] ms, got {value!r}",
+                )
+        elif kind not in FAULT_KINDS:
+            raise ParameterError("type", f"must be one of {list(FAULT_KINDS)}, got {kind!r}")
+
+        # The rig logs the injection itself, after the events before it, so every break
+        # has an audit entry in the order things happened.
+        t_s = self._host.call("inject_fault", kind, joint, value)
+        log.warning("fault injected: %s on the %s at t = %.3f s", kind, joint, t_s)
+        return t_s
+
+    def clear_faults(self) -> None:
+        self._host.call("clear_faults")
+
+    def safety_events(self, limit: int) -> list[SafetyEventRecord]:
+        """The latest stored events (after storing the pending ones, so none is missed:
+        the rig sends what it logged before it answers the flush)."""
+        if self._host.alive:
+            self._host.call("flush_events")
+        try:
+            self._store_events()
+        except STORAGE_ERRORS as error:  # they stay queued; housekeeping retries
+            log.warning("safety events not stored yet (%s); listed from memory", error)
+        with self._events_lock:
+            pending = list(self._unstored)
+        stored = self.store.list_safety_events(limit)
+        now = datetime.now(UTC)
+        unstored = [
+            SafetyEventRecord(id=0, **safety_event_values(event, n, now))
+            for n, event in enumerate(reversed(pending))
+        ]
+        return (unstored + stored)[:limit]
+
+    # -- blind trials ---------------------------------------------------------------------
+
+    def next_trial(self, session_id: int) -> tuple[BlindSessionRecord, TrialRecord]:
+        """Start the session's next trial: stored first, then the world blends in."""
+        with self._blind_lock:
+            session = self._session(session_id)
+            owner = self._active_session
+            if owner is not None and owner != session_id:
+                other = self.store.get_blind_session(owner)
+                if other is not None and other.status not in SESSION_FINISHED:
+                    raise ConflictError(
+                        f"blind session {owner} owns the rig until it is complete or aborted; "
+                        f"finish or abort it before running session {session_id}"
+                    )
+            settings = self.settings()
+            fixed_for = (session.walking_speed_m_s, session.body_weight_support)
+            now = (settings["walking_speed_m_s"], settings["body_weight_support"])
+            # Within what the console shows (two decimals): a speed typed back as 0.56
+            # is the session's 0.5556.
+            if fixed_for[0] is not None and any(
+                abs(a - b) > SETTINGS_TOLERANCE for a, b in zip(fixed_for, now, strict=True)
+            ):
+                raise ConflictError(
+                    f"session {session_id}'s intensities were fixed at {fixed_for[0]!r} m/s "
+                    f"and {fixed_for[1]!r} support; the rig is at {now[0]!r} m/s and "
+                    f"{now[1]!r}: set those back (PUT /api/session/settings) to run it"
+                )
+            state = self.safety_state()[0]
+            if state != "active":
+                raise ConflictError(
+                    f"the rig is {state}, not walking; a trial can only be presented to a "
+                    "walking subject (POST /api/session/start, after an e-stop reset)"
+                )
+            worlds = tuple(self.resolve_world(slug) for slug in session.worlds)
+            if session.guesser == "virtual":
+                # The virtual subject's unblinded familiarization, before its first trial.
+                self._virtual.familiarize(
+                    session_id, tuple(w.at(session.intensity(w.slug)) for w in worlds)
+                )
+            previous = self.redactor.scope
+            upcoming = next((t for t in session.trials if t.status == TRIAL_PENDING), None)
+            # Blind before anything can change: a snapshot published between the store's
+            # commit and the blend must already be redacted. The ticks before that are
+            # read first, so the recorder seals only what came after.
+            self._read_ring()
+            self.redactor.set_scope(
+                BlindScope(
+                    session_id,
+                    None if upcoming is None else upcoming.n,
+                    worlds,
+                    operator_blind=session.operator_blind,
+                )
+            )
+            try:
+                trial = self.store.start_trial(session_id)
+            except (ConflictError, NotFoundError):
+                self.redactor.set_scope(previous)
+                self._refresh_scope(session_id)
+                raise
+            env = worlds[session.worlds.index(trial.world)].at(trial.intensity)
+            if session.guesser == "virtual":
+                self._virtual_trial = (session_id, trial.n)
+                self._virtual.start_trial()
+            self._render(env)
+            self._intensity_request = env.intensity
+            self._active_session = session_id
+            self._trial_clock = _TrialClock(
+                session_id, trial.n, time.monotonic() + session.trial_duration_s
+            )
+            log.info(
+                "session %d trial %d started: rendering %s for %.1f s",
+                session_id,
+                trial.n,
+                env.slug,
+                session.trial_duration_s,
+            )
+            return self._session(session_id), trial
+
+    def guess(self, session_id: int, n: int, slug: str) -> tuple[BlindSessionRecord, TrialRecord]:
+        """Record the guess (durable when this returns) and apply the reveal policy."""
+        with self._blind_lock:
+            try:
+                trial = self.store.record_guess(session_id, n, slug)
+            except ParameterError as error:
+                # The store names its own field; the request's field is "environment".
+                raise ParameterError("environment", error.reason) from None
+            clock = self._trial_clock
+            if clock is not None and (clock.session_id, clock.n) == (session_id, n):
+                self._trial_clock = None
+            self._refresh_scope(session_id)
+            log.info("session %d trial %d guessed", session_id, n)
+            return self._session(session_id), trial
+
+    def abort(self, session_id: int) -> BlindSessionRecord:
+        with self._blind_lock:
+            session = self.store.abort_session(session_id)
+            clock = self._trial_clock
+            if clock is not None and clock.session_id == session_id:
+                self._trial_clock = None
+            self._refresh_scope(session_id)
+            log.info("session %d aborted", session_id)
+            return session
+
+    def _session(self, session_id: int) -> BlindSessionRecord:
+        session = self.store.get_blind_session(session_id)
+        if session is None:
+            raise NotFoundError(f"no blind session has id {session_id!r}")
+        return session
+
+    def _refresh_scope(self, session_id: int) -> None:
+        """Re-derive the blinded scope from the stored session, if it owns the rig."""
+        if self._active_session not in (None, session_id):
+            return
+        session = self.store.get_blind_session(session_id)
+        scope = self._scope_for(session) if session is not None else None
+        self._read_ring()  # the recorder's samples so far, under the scope they had
+        self.redactor.set_scope(scope)
+        self._active_session = session_id if scope is not None else None
+
+    def _scope_for(self, session: BlindSessionRecord) -> BlindScope | None:
+        """The blinded scope a stored session implies now (see :mod:`app.server.redaction`)."""
+        if session.status != SESSION_RUNNING:
+            return None
+        active = next((t for t in session.trials if t.status in TRIAL_ACTIVE), None)
+        presented = any(t.status != TRIAL_PENDING for t in session.trials)
+        held = session.operator_blind or (session.reveal == "at_end" and presented)
+        if active is None and not held:
+            return None
+        worlds = tuple(self._world_or_placeholder(slug) for slug in session.worlds)
+        trial = None if active is None else active.n
+        return BlindScope(session.id, trial, worlds, operator_blind=session.operator_blind)
+
+    def _world_or_placeholder(self, slug: str) -> Environment:
+        try:
+            return self.resolve_world(slug)
+        except NotFoundError:
+            # A running session's custom worlds cannot be deleted; this only guards a
+            # database edited by hand, where blinding the slug alone is still right.
+            return Environment(slug, slug, 0.0, 0.0, 1.0)
+
+    def _restore_blind_scope(self) -> None:
+        running = [s for s in self.store.list_blind_sessions() if s.status == SESSION_RUNNING]
+        for session in running:  # newest first: the newest open session owns the rig
+            scope = self._scope_for(session)
+            if scope is not None:
+                self.redactor.set_scope(scope)
+                self._active_session = session.id
+                awaiting = [t.n for t in session.trials if t.status == TRIAL_AWAITING_GUESS]
+                log.info(
+                    "blind session %d resumed blinded; trials awaiting a guess: %s",
+                    session.id,
+                    awaiting,
+                )
+                return
+
+    # -- threads ----------------------------------------------------------------------
+
+    def _read_ring(self) -> None:
+        """Read the ticks published since the last read; offer the recorder its samples
+        and the virtual guesser the running trial's muscle torque."""
+        with self._ring_lock:
+            host = self._host
+            read = host.read_from(self._cursor)
+            self._cursor = read.next_tick
+            rows, recorder = read.rows, self.recorder
+            if recorder.current is not None:
+                recorder.lose(read.lost)
+                for row in rows[rows[:, SLOT["tick"]] % recorder.every == 0]:
+                    world = self._worlds[int(row[SLOT["world_id"]])]
+                    snapshot = snapshot_from(row, self._config, world, None)
+                    recorder.offer(snapshot, int(row[SLOT["tick"]]))
+            if self._virtual.collecting and len(rows):
+                muscle = rows[:, [SLOT["tau_muscle_hip"], SLOT["tau_muscle_knee"]]]
+                self._virtual.offer(rows[:, SLOT["gait_phase"]], muscle)
+
+    def _receive_events(self, events: list[SafetyEvent]) -> None:
+        """The rig's reader thread: the supervisor's events, to be stored."""
+        with self._events_lock:
+            self._unstored += events
+
+    def _housekeep(self) -> None:
+        tasks: tuple[Callable[[], Any], ...] = (
+            self._read_ring,
+            self._store_events,
+            self.recorder.flush,
+            self._end_due_trial,
+        )
+        while not self._stop.wait(self._period):
+            for task in tasks:
+                try:
+                    task()
+                except Exception:  # one failed write must not stop the others for good
+                    log.exception(
+                        "housekeeping task %s failed; retrying next period", task.__name__
+                    )
+
+    def _store_events(self) -> None:
+        # Drained events stay in _unstored until a commit succeeds: a failed write is
+        # retried next period, so the log never loses a fault.
+        with self._events_lock:
+            if not self._unstored:
+                return
+            self.store.add_safety_events(self._unstored)
+            events, self._unstored = self._unstored, []
+        self._last_event = events[-1]
+        for event in events:
+            if event.kind != "limit":
+                log.warning(
+                    "safety %s: %s -> %s (%s)%s",
+                    event.kind,
+                    event.from_state.value,
+                    event.to_state.value,
+                    event.cause,
+                    f" [{event.joint}]" if event.joint else "",
+                )
+
+    def _end_due_trial(self) -> None:
+        clock = self._trial_clock
+        if clock is None or time.monotonic() < clock.ends_at:
+            return
+        with self._blind_lock:
+            if self._trial_clock is not clock:
+                return  # guessed or aborted meanwhile
+            try:
+                self.store.end_trial(clock.session_id, clock.n)
+            except ConflictError:
+                self._trial_clock = None
+                return  # answered early or the session closed: nothing left to end
+            # Forgotten only once stored: a failed write raises, and the housekeeping
+            # thread tries again next period until the end is kept.
+            self._trial_clock = None
+            log.info("session %d trial %d presented; awaiting the guess", clock.session_id, clock.n)
+            self._refresh_scope(clock.session_id)
+            if self._virtual_trial == (clock.session_id, clock.n):
+                self._virtual_trial = None
+                named = self._virtual.judge()
+                if named is not None:
+                    self.guess(clock.session_id, clock.n, named)

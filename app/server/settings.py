@@ -1,0 +1,71 @@
+"""Server settings: ``EXOWORLDS_*`` environment variables, overridden by CLI flags.
+
+``exoworlds serve`` passes its flags as keyword arguments, which pydantic-settings ranks
+above the environment, so a flag always wins over a variable and a variable over the
+default.
+"""
+
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+TELEMETRY_RATE_RANGE_HZ = (1.0, 100.0)
+
+
+class Settings(BaseSettings):
+    """Everything :func:`app.server.main.create_app` needs to build a server."""
+
+    model_config = SettingsConfigDict(env_prefix="EXOWORLDS_", extra="ignore")
+
+    host: str = Field("127.0.0.1", description="address uvicorn binds; 0.0.0.0 only in a container")
+    port: int = Field(8000, ge=0, le=65535, description="HTTP port of the API and console")
+    viewer: bool = Field(True, description="start the 3D viewer (served at /viewer/)")
+    data_dir: Path = Field(Path("data"), description="database, token and recordings live here")
+    database_url: str | None = Field(
+        None, description="any SQLAlchemy URL; default: SQLite file in data_dir"
+    )
+    token: SecretStr | None = Field(
+        None, description="API token; default: generated once and kept in data_dir/token"
+    )
+    rig_seed: int = Field(0, ge=0, description="seed of the simulated robot and subject")
+    telemetry_rate_hz: float = Field(
+        50.0,
+        ge=TELEMETRY_RATE_RANGE_HZ[0],
+        le=TELEMETRY_RATE_RANGE_HZ[1],
+        description="default rate of the telemetry WebSocket",
+    )
+    tick_overrun_limit_ms: float = Field(
+        5.0,
+        gt=1.0,
+        le=1000.0,
+        description="a control tick this late is a safety FAULT (the watchdog); above 20 ms "
+        "only to simulate on a machine that stalls",
+    )
+    drive_timeout_ms: float = Field(
+        20.0,
+        ge=5.0,
+        le=1000.0,
+        description="the simulated drives cut their torque after this long without a command",
+    )
+    rt_priority: int = Field(
+        80, ge=1, le=99, description="SCHED_FIFO priority of the rig process, where permitted"
+    )
+    rt_lock_memory: bool = Field(True, description="mlockall the rig process, where permitted")
+    rt_cpus: list[Annotated[int, Field(ge=0)]] | None = Field(
+        None, min_length=1, description="CPUs the rig process may run on (e.g. [1]); default: any"
+    )
+    host_timeout_ms: float = Field(
+        100.0,
+        ge=20.0,
+        le=10_000.0,
+        description="the rig stops itself (torque ramped to zero) when the server's "
+        "heartbeat is this old",
+    )
+    housekeeping_period_s: float = Field(
+        0.02,
+        gt=0.0,
+        le=1.0,
+        description="how often safety events are stored, recordings flushed, trials timed",
+    )

@@ -1,0 +1,99 @@
+"""The virtual subject as a blind-test guesser, for automation and demonstrations.
+
+A session created with ``"guesser": "virtual"`` is answered by the simulated subject
+itself: before its first trial the subject is familiarised with each of the session's
+worlds (one unblinded walk in each, on the batch rig, as in ``exoworlds campaign``);
+during a trial the live rig's muscle torque is averaged over the gait cycle; when the
+presentation ends, :class:`exo_core.study.perception.Perceiver` names the world it felt.
+"""
+
+import multiprocessing
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from exo_core.model.environments import PRESETS, Environment
+from exo_core.rig.batch import BatchRig
+from exo_core.rig.rig import RigConfig
+from exo_core.rig.subject import PHASE_BINS
+from exo_core.study.campaign import walk
+from exo_core.study.perception import Perceiver
+
+
+class VirtualGuesser:
+    """Familiarise once per session, accumulate during each trial, then judge."""
+
+    def __init__(self, config: RigConfig, seed: int):
+        self.config = config
+        self.seed = seed
+        self._session: int | None = None
+        self._perceiver: Perceiver | None = None
+        self._sum = np.zeros((PHASE_BINS, 2))
+        self._count = np.zeros(PHASE_BINS)
+        self.collecting = False
+        self._pool: ProcessPoolExecutor | None = None
+
+    def start(self) -> None:
+        """Start the worker process, with the server.
+
+        Familiarization is seconds of numpy: in this process it would hold the GIL away
+        from the requests and the heartbeat the rig watches, and starting a process later
+        (forking a large server) would stall them too. So one worker is started up front.
+        """
+        context = multiprocessing.get_context("spawn")
+        # At the lowest priority, so it never takes a core from the control loop.
+        self._pool = ProcessPoolExecutor(
+            max_workers=1, mp_context=context, initializer=os.nice, initargs=(19,)
+        )
+        self._pool.submit(int).result()  # the worker is up and importable
+        # Compiling (or loading) the batch rig's kernel takes seconds: done now, not
+        # in the first session's "next trial" request. Not waited for.
+        self._pool.submit(_warm_up, self.config)
+
+    def stop(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+    def familiarize(self, session_id: int, worlds: Sequence[Environment]) -> None:
+        """One unblinded walk in each world; remembered, noisily, as templates."""
+        if self._session == session_id:
+            return
+        if self._pool is None:
+            raise RuntimeError("the virtual guesser was not started")
+        profile = self._pool.submit(_familiar_profiles, self.config, list(worlds), self.seed)
+        profile = profile.result()
+        templates = {env.slug: profile[k] for k, env in enumerate(worlds)}
+        self._perceiver = Perceiver.familiarize(templates, rng=self.seed + session_id)
+        self._session = session_id
+
+    def start_trial(self) -> None:
+        self._sum[:] = 0.0
+        self._count[:] = 0.0
+        self.collecting = True
+
+    def offer(self, gait_phase: np.ndarray, tau_muscle: np.ndarray) -> None:
+        """Ticks of the running trial (phase in [0, 1), muscle torque (n, 2) Nm): bin the
+        muscle torque by gait phase."""
+        bins = np.minimum((gait_phase * PHASE_BINS).astype(int), PHASE_BINS - 1)
+        np.add.at(self._sum, bins, tau_muscle)
+        np.add.at(self._count, bins, 1.0)
+
+    def judge(self) -> str | None:
+        """The world the subject names; None if it did not walk a whole stride."""
+        self.collecting = False
+        if self._perceiver is None or np.any(self._count == 0):
+            return None
+        profile = self._sum / self._count[:, None]
+        return self._perceiver.judge_labels(profile[None])[0]
+
+
+def _warm_up(config: RigConfig) -> None:
+    BatchRig([config.leg], [PRESETS["earth"]], config).step()
+
+
+def _familiar_profiles(config: RigConfig, worlds: list[Environment], seed: int) -> np.ndarray:
+    """Muscle-torque profiles of one walk per world, (worlds, bins, 2) Nm."""
+    return walk([config.leg] * len(worlds), worlds, config, seed).tau_muscle

@@ -1,0 +1,63 @@
+"""numba's cache of the compiled kernels never runs physics older than the source."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import exo_core
+
+# The world's gravity as the compiled tick rendered it, beside the model's Python
+# function on the same reading: a tick compiled from an older source would part from it.
+PROBE = """
+import json
+from exo_core.model import dynamics
+from exo_core.rig.rig import Rig, RigConfig
+rig = Rig(RigConfig(world="jupiter"))
+rig.start_walking()
+for _ in range(300):
+    rig.tick()
+frame, c = rig.robot.read(), rig.config.controller
+theta1 = frame.theta1 - frame.tau_int1 / c.cuff_stiffness_hip_nm_rad
+theta2 = frame.theta2 - frame.tau_int2 / c.cuff_stiffness_knee_nm_rad
+rig.tick()
+unit = dynamics.gravity_scalar(rig.estimated_leg, theta1, theta2, 1.0)
+g = rig.world.g_m_s2
+print(json.dumps({"tick": rig.snapshot.gravity, "python": [g * unit[0], g * unit[1]]}))
+"""
+
+
+def _probe(root: Path) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=root,
+        env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"},
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout)
+
+
+def test_editing_a_leaf_in_another_file_recompiles_the_tick(tmp_path):
+    package = Path(exo_core.__file__).parent
+    shutil.copytree(package, tmp_path / "exo_core", ignore=shutil.ignore_patterns("__pycache__"))
+    before = _probe(tmp_path)
+    assert before["tick"] == before["python"]
+    assert list((tmp_path / "exo_core" / "rig" / "__pycache__").glob("tick*.nbi"))
+    # The tick inlines gravity from dynamics.py (through the controller): double it there.
+    dynamics = tmp_path / "exo_core" / "model" / "dynamics.py"
+    source = dynamics.read_text()
+    marker = "def gravity_scalar("
+    assert source.count(marker) == 1
+    head, tail = source.split(marker)
+    body_end = tail.index("\n    return ")
+    line_end = tail.index("\n", body_end + 1)
+    returned = tail[body_end + len("\n    return ") : line_end]
+    edited = f"\n    _g = ({returned})\n    return (2.0 * _g[0], 2.0 * _g[1])"
+    dynamics.write_text(head + marker + tail[:body_end] + edited + tail[line_end:])
+    after = _probe(tmp_path)
+    assert after["python"] != before["python"]  # the edit changed the model
+    assert after["tick"] == after["python"]  # and the compiled tick has it

@@ -1,0 +1,126 @@
+"""Fixtures for the server's tests: a real app (lifespan on) in a temporary data dir."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from app.server.main import create_app
+from app.server.settings import Settings
+from tests.support import (
+    DRIVE_HOLD_MS,
+    STALL_TOLERANCE_MS,
+    STALL_TOLERANT_ENV,
+    free_port,
+    gone,
+    rig_pid,
+    server_up,
+    stop_process,
+    wait_for,
+)
+
+TOKEN = "test-token-0123456789abcdef"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture
+def settings(tmp_path) -> Settings:
+    # The rig's timeouts sit above this machine's stalls (tests/support.py).
+    return Settings(
+        data_dir=tmp_path / "data",
+        token=TOKEN,
+        viewer=False,
+        tick_overrun_limit_ms=STALL_TOLERANCE_MS,
+        drive_timeout_ms=DRIVE_HOLD_MS,
+        host_timeout_ms=STALL_TOLERANCE_MS,
+    )
+
+
+@pytest.fixture
+def client(settings):
+    with TestClient(create_app(settings), headers=AUTH) as test_client:
+        yield test_client
+
+
+def make_subject(client: TestClient, code: str = "S01") -> int:
+    response = client.post(
+        "/api/subjects", json={"code": code, "body_mass_kg": 70.2, "height_m": 1.746}
+    )
+    assert response.status_code == 201, response.text
+    return response.json()["id"]
+
+
+def start_walking(client: TestClient) -> None:
+    assert client.post("/api/session/start").status_code == 200
+    wait_for(lambda: client.get("/api/state").json()["walking"], what="walking")
+
+
+class Server:
+    """A real ``exoworlds serve`` subprocess on 127.0.0.1 and a free port."""
+
+    def __init__(self, data_dir: Path, *extra: str, token: str | None = TOKEN):
+        self.data_dir = data_dir
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.log = data_dir.parent / f"server-{self.port}.log"
+        command = [
+            sys.executable,
+            "-m",
+            "app.cli",
+            "serve",
+            "--port",
+            str(self.port),
+            "--data-dir",
+            str(data_dir),
+            "--no-viewer",
+            *extra,
+        ]
+        if token is not None:
+            command += ["--token", token]
+        data_dir.parent.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, **STALL_TOLERANT_ENV}
+        with self.log.open("wb") as out:
+            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
+        wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
+        self.client = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
+        self.token = token or (data_dir / "token").read_text().strip()
+        self.rig_pid = rig_pid(self.base, self.token)
+
+    def _up(self) -> bool:
+        return server_up(self.process, self.base, self.log)
+
+    def output(self) -> str:
+        return self.log.read_text()
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown code runs, as in a crash or power cut."""
+        self.client.close()
+        self.process.kill()
+        self.process.wait(10.0)
+
+    def stop(self) -> int:
+        """SIGTERM, the clean stop; returns the exit code."""
+        self.client.close()
+        return stop_process(self.process)
+
+
+@pytest.fixture
+def serve(tmp_path):
+    """Start servers on ``tmp_path/data`` (or another dir); all are stopped at the end."""
+    started: list[Server] = []
+
+    def start(data_dir: Path | None = None, *extra: str, token: str | None = TOKEN) -> Server:
+        server = Server(data_dir or tmp_path / "data", *extra, token=token)
+        started.append(server)
+        return server
+
+    yield start
+    for server in started:
+        if server.process.poll() is None:
+            server.stop()
+        # No process outlives its server, whichever way the server ended.
+        wait_for(lambda s=server: gone(s.rig_pid), timeout_s=5.0, what="the rig to exit")

@@ -1,0 +1,206 @@
+"""The rig in its own process: what happens when either side dies, the e-stop under a
+flood of commands, and what the rig reports of its scheduling."""
+
+import os
+import re
+import resource
+import signal
+import threading
+import time
+from pathlib import Path
+
+from app.server.runtime import Runtime
+from tests.server.conftest import make_subject, start_walking
+from tests.support import STALL_TOLERANCE_MS, wait_for
+from tests.support import gone as _gone
+
+CAP_IPC_LOCK, CAP_SYS_NICE = 14, 23  # bits of the capability sets (linux/capability.h)
+
+
+def _permitted(capability: int, limit: int, needed: int | None) -> bool:
+    """Whether this process may do what ``capability`` allows: it holds the capability,
+    or its resource ``limit`` reaches ``needed`` (None: only no limit will do); the rig
+    inherits both."""
+    status = Path("/proc/self/status").read_text()
+    effective = int(re.search(r"^CapEff:\s*([0-9a-f]+)", status, re.M).group(1), 16)
+    soft = resource.getrlimit(limit)[0]
+    unlimited = soft == resource.RLIM_INFINITY
+    return bool(effective >> capability & 1) or unlimited or (needed is not None and soft >= needed)
+
+
+def test_health_reports_the_rig_process_and_its_scheduling(client):
+    health = client.get("/api/health").json()
+    rig = health["rig"]
+    assert health["status"] == "ok"
+    assert rig["alive"] and rig["phase"] == "running" and rig["pid"] != os.getpid()
+    assert rig["scheduler"] in ("SCHED_FIFO", "SCHED_OTHER")
+    if _permitted(CAP_SYS_NICE, resource.RLIMIT_RTPRIO, 80):
+        assert rig["scheduler"] == "SCHED_FIFO" and rig["priority"] == 80
+    else:  # e.g. a container without --cap-add SYS_NICE: normal priority, and it says so
+        assert rig["scheduler"] == "SCHED_OTHER"
+    if _permitted(CAP_IPC_LOCK, resource.RLIMIT_MEMLOCK, None):  # the rig locks ~500 MB
+        assert rig["memory_locked"] is True
+    assert rig["host_timeout_ms"] == STALL_TOLERANCE_MS  # as the fixture set it
+    for key in ("p99_tick_late_ms", "p999_tick_late_ms"):
+        assert health["loop"][key] >= 0.0
+
+
+def test_a_killed_rig_is_reported_at_once_refuses_motion_and_a_reset_starts_a_fresh_one(client):
+    start_walking(client)
+    client.put("/api/session/environment", json={"environment": "honey"})
+    pid = client.get("/api/health").json()["rig"]["pid"]
+    os.kill(pid, signal.SIGKILL)
+    killed = time.monotonic()
+    wait_for(lambda: not client.get("/api/health").json()["rig"]["alive"], timeout_s=0.5)
+    reported_s = time.monotonic() - killed
+    assert reported_s <= 0.5
+
+    health = client.get("/api/health").json()
+    assert health["status"] == "rig_stopped"
+    assert health["rig"]["exit"] == "killed by SIGKILL"
+    assert health["safety"]["state"] == "fault" and "rig process" in health["safety"]["cause"]
+    state = client.get("/api/state").json()
+    assert state["rig_alive"] is False and state["fresh"] is False
+    for method, path, body in [
+        ("POST", "/api/session/start", None),
+        ("POST", "/api/session/stop", None),
+        ("PUT", "/api/session/environment", {"environment": "water"}),
+        ("PUT", "/api/session/settings", {"walking_speed_m_s": 0.8}),
+        ("POST", "/api/sim/faults", {"type": "loadcell_nan", "joint": "hip"}),
+        ("POST", "/api/estop", None),
+    ]:
+        response = client.request(method, path, json=body)
+        assert response.status_code == 503, (path, response.text)
+        assert "POST /api/estop/reset starts a fresh rig" in response.json()["detail"]
+    assert client.get("/api/session").json()["walking"] is False
+
+    reset = client.post("/api/estop/reset")
+    assert reset.status_code == 200, reset.text
+    health = client.get("/api/health").json()
+    assert health["rig"]["alive"] and health["rig"]["pid"] != pid
+    assert health["rig"]["restarts"] == 1 and health["safety"]["state"] == "idle"
+    assert client.get("/api/session").json()["environment"]["slug"] == "earth"
+    start_walking(client)
+    assert client.get("/api/state").json()["fresh"] is True
+
+
+def test_a_rig_that_dies_during_a_trial_interrupts_it(client):
+    """The fresh rig a reset starts renders Earth: the trial's presentation is lost, so
+    it is interrupted (left out of scoring), not left to end as if presented in full."""
+    subject = make_subject(client)
+    start_walking(client)
+    body = {"subject_id": subject, "trial_duration_s": 2.0, "reveal": "after_each"}
+    sid = client.post("/api/blind-sessions", json=body).json()["id"]
+    assert client.post(f"/api/blind-sessions/{sid}/next").status_code == 200
+    os.kill(client.get("/api/health").json()["rig"]["pid"], signal.SIGKILL)
+    trials = wait_for(
+        lambda: (
+            (t := client.get(f"/api/blind-sessions/{sid}").json()["trials"])[0]["status"]
+            == "interrupted"
+            and t
+        ),
+        what="trial 0 interrupted",
+    )
+    assert trials[1]["status"] == "pending"
+    time.sleep(2.2)  # past the trial's time: nothing ends it as presented
+    assert client.get(f"/api/blind-sessions/{sid}").json()["trials"][0]["status"] == "interrupted"
+    assert client.get("/api/session").json()["blind"] is None  # after_each: not blinded now
+    assert client.post("/api/estop/reset").status_code == 200
+    start_walking(client)
+    assert client.post(f"/api/blind-sessions/{sid}/next").json()["n"] == 1
+
+
+def test_an_estop_acts_within_two_ticks_while_a_thousand_commands_flood_the_channel(client):
+    start_walking(client)
+    runtime: Runtime = client.app.state.runtime
+    done = [0]
+    lock = threading.Lock()
+
+    def flood() -> None:
+        for _ in range(1000 // 16):
+            runtime.start_walking()  # each crosses the channel and waits for its reply
+            with lock:
+                done[0] += 1
+
+    threads = [threading.Thread(target=flood) for _ in range(16)]
+    for thread in threads:
+        thread.start()
+    wait_for(lambda: done[0] > 50, what="the flood to be under way")
+    estop = client.post("/api/estop", json={"cause": "during a flood"}).json()
+    in_flight = 16 * (1000 // 16) - done[0]
+    for thread in threads:
+        thread.join(30.0)
+    assert in_flight > 100  # the e-stop was pressed with the channel still full
+    assert estop["applied"] is True
+    assert 1 <= estop["applied_after_ticks"] <= 2
+    assert estop["state"] == "estop"
+
+
+def test_a_killed_server_leaves_a_rig_that_ramps_to_zero_and_exits(serve):
+    server = serve()
+    assert server.client.post("/api/session/start").status_code == 200
+    server.client.put("/api/session/environment", json={"environment": "jupiter"})
+    wait_for(lambda: max(map(abs, server.client.get("/api/state").json()["tau_motor"])) > 2.0)
+    pid = server.client.get("/api/health").json()["rig"]["pid"]
+    server.kill()
+    wait_for(lambda: _gone(pid), timeout_s=3.0, what=f"rig process {pid} to exit")
+    # The rig's own last word (its stderr is the server's log): the torque it reached.
+    line = wait_for(
+        lambda: re.search(r"exoworlds rig: host lost: .*", server.output()), what="its report"
+    ).group(0)
+    torques = [float(t) for t in re.search(r"torque (\S+) / (\S+) Nm", line).groups()]
+    ramp_ms = float(re.search(r"after (\d+) ms", line).group(1))
+    assert all(abs(t) < 1e-3 for t in torques), line
+    # The supervisor's 0.2 s ramp, the actuators' lag, and a busy machine's scheduling.
+    assert ramp_ms <= 300.0, line
+    assert "drives off" in line
+
+
+def test_sigterm_stops_the_server_and_its_rig(serve):
+    server = serve()
+    pid = server.client.get("/api/health").json()["rig"]["pid"]
+    # uvicorn shuts down cleanly, then re-raises the signal: the exit status is -15.
+    assert server.stop() in (0, -signal.SIGTERM)
+    assert "Application shutdown complete" in server.output()
+    wait_for(lambda: _gone(pid), timeout_s=3.0, what=f"rig process {pid} to exit")
+    assert "exoworlds rig: the server is stopping" in server.output()
+
+
+def test_the_rig_stops_itself_when_the_heartbeat_stops(serve):
+    """A server that hangs (SIGSTOP) is as lost as a dead one: after its host timeout
+    without a heartbeat the rig ramps down and exits; the server, resumed, says so."""
+    server = serve()
+    assert server.client.post("/api/session/start").status_code == 200
+    pid = server.client.get("/api/health").json()["rig"]["pid"]
+    server.process.send_signal(signal.SIGSTOP)
+    time.sleep(0.5)
+    wait_for(lambda: _gone(pid), timeout_s=3.0, what=f"rig process {pid} to exit")
+    server.process.send_signal(signal.SIGCONT)
+    health = wait_for(
+        lambda: (h := server.client.get("/api/health").json())["status"] == "rig_stopped" and h
+    )
+    assert health["rig"]["exit"] == "stopped: host lost"
+    assert re.search(r"host lost: no heartbeat from the server for \d+ ms", server.output())
+
+
+def test_a_rig_stopped_for_seconds_drops_the_ticks_and_does_not_replay_them(client):
+    """The catch-up logic of the docs: once the loop wakes 1.5 s late, the missed ticks
+    are dropped and counted, the robot coasts through the first second of them (beyond
+    that the clock is rebased), the watchdog faults, and the loop is on time again."""
+    start_walking(client)
+    pid = client.get("/api/health").json()["rig"]["pid"]
+    before = client.get("/api/health").json()["loop"]
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(1.5)
+    os.kill(pid, signal.SIGCONT)
+    wait_for(lambda: client.get("/api/state").json()["safety_state"] == "fault")
+    time.sleep(0.2)
+    health = client.get("/api/health").json()
+    loop = health["loop"]
+    assert health["rig"]["alive"]  # 1.5 s without ticks is no reason to exit
+    assert loop["dropped_ticks"] - before["dropped_ticks"] >= 1400
+    assert loop["worst_tick_late_ms"] >= 1400
+    assert loop["sim_lag_ms"] < 5.0 and loop["running"]
+    assert loop["rate_hz"] > 0
+    faults = [e for e in client.get("/api/safety-events").json() if e["to_state"] == "fault"]
+    assert faults[0]["cause"].startswith("tick overrun")
