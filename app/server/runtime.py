@@ -15,12 +15,8 @@ collector) can make a tick late. Here:
 - if the rig process dies, motion commands answer 503 (:class:`RigUnavailable`) until a
   reset starts a fresh rig; the last snapshot stays readable, marked not fresh.
 
-Blind trials. ``next`` stores the trial as running (committed) and only then blends the
-world in, with the blinded scope raised before the world changes, so no snapshot of the
-new world leaves unredacted. After ``trial_duration_s`` the trial awaits its guess. One
-blind session owns the rig at a time; the next session's ``next`` waits until it is
-complete or aborted. The scope is re-derived from the database at startup, so a restart
-mid-session stays blinded.
+Blind trials are their own service over this runtime (:attr:`Runtime.blind`,
+:mod:`app.server.blind_trials`).
 """
 
 import dataclasses
@@ -33,21 +29,13 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
+from app.server.blind_trials import BlindTrials
 from app.server.persistence import (
     STORAGE_ERRORS,
-    BlindSessionRecord,
     ConflictError,
     NotFoundError,
     SafetyEventRecord,
     Store,
-    TrialRecord,
-)
-from app.server.persistence.records import (
-    SESSION_FINISHED,
-    SESSION_RUNNING,
-    TRIAL_ACTIVE,
-    TRIAL_AWAITING_GUESS,
-    TRIAL_PENDING,
 )
 from app.server.persistence.validation import SLUG_PATTERN, safety_event_values
 from app.server.recorder import (
@@ -57,7 +45,7 @@ from app.server.recorder import (
     Recorder,
     finish_orphans,
 )
-from app.server.redaction import BlindScope, Redactor
+from app.server.redaction import Redactor
 from app.server.rig_process.host import LoopStats, RigHost, RigUnavailable, exit_text, snapshot_from
 from app.server.rig_process.realtime import Obtained, RealtimeOptions
 from app.server.rig_process.shared import SLOT
@@ -83,7 +71,6 @@ def _shown(text: str, limit: int = 40) -> str:
 __all__ = ["EstopResult", "LoopStats", "RigUnavailable", "Runtime"]
 
 LOOP_STALL = "loop_stall"
-SETTINGS_TOLERANCE = 0.005  # m/s and support fraction: half the console's last digit
 STALL_RANGE_MS = (1.0, 2000.0)
 
 
@@ -95,13 +82,6 @@ class EstopResult:
     applied: bool
     ticks: int | None
     latency_ms: float | None
-
-
-@dataclass(frozen=True, slots=True)
-class _TrialClock:
-    session_id: int
-    n: int
-    ends_at: float  # time.monotonic() when the presentation is over
 
 
 class Runtime:
@@ -123,7 +103,7 @@ class Runtime:
         self.redactor = redactor
         self.recorder = Recorder(
             store,
-            pull=self._read_ring,
+            pull=self.read_ring,
             head=lambda: self._host.head,
             blinded=lambda: (
                 OPERATOR_SEALED
@@ -157,18 +137,13 @@ class Runtime:
         self._period = housekeeping_period_s
         self._stop = threading.Event()
         self._housekeeper: threading.Thread | None = None
-        # Serialises blind-flow decisions (check, store, rig) against each other and
-        # against the housekeeper ending a trial, so two requests cannot interleave.
-        self._blind_lock = threading.RLock()
-        self._active_session: int | None = None
-        self._trial_clock: _TrialClock | None = None
         self._last_event: SafetyEvent | None = None
         self._events_lock = threading.Lock()
         self._unstored: list[SafetyEvent] = []
         self._walking_speed = self._config.walking_speed_m_s
         self.recovered_trials = 0
         self._virtual = VirtualGuesser(RigConfig(seed=seed), seed)
-        self._virtual_trial: tuple[int, int] | None = None
+        self.blind = BlindTrials(store, redactor, self, self._virtual)
 
     # -- lifecycle ------------------------------------------------------------------
 
@@ -182,7 +157,7 @@ class Runtime:
             )
         for recording_id in finish_orphans(self.store):
             log.warning("finished recording %d that an unclean stop left open", recording_id)
-        self._restore_blind_scope()
+        self.blind.restore_scope()
         self._virtual.start()
         self._stop.clear()
         self._start_rig()
@@ -236,25 +211,7 @@ class Runtime:
             "a reset (POST /api/estop/reset) starts a fresh rig",
             exit_text(code),
         )
-        self._interrupt_trial()
-
-    def _interrupt_trial(self) -> None:
-        """A trial running when the rig stopped lost its presentation (a fresh rig starts
-        on Earth): interrupted, left out of scoring, as after an unclean stop."""
-        with self._blind_lock:
-            clock = self._trial_clock
-            if clock is None:
-                return
-            try:
-                self.store.interrupt_running_trials()
-            except STORAGE_ERRORS as error:
-                log.error("trial %d could not be marked interrupted: %s", clock.n, error)
-                return
-            self._trial_clock = None
-            log.warning(
-                "session %d trial %d interrupted: the rig stopped", clock.session_id, clock.n
-            )
-            self._refresh_scope(clock.session_id)
+        self.blind.interrupt()
 
     # -- what consumers read ----------------------------------------------------------
 
@@ -367,16 +324,6 @@ class Runtime:
     def last_safety_event(self) -> SafetyEvent | None:
         return self._last_event
 
-    @property
-    def active_session_id(self) -> int | None:
-        return self._active_session
-
-    @property
-    def trial_ends_in_s(self) -> float | None:
-        """Seconds left in the running trial's presentation, or None."""
-        clock = self._trial_clock
-        return None if clock is None else max(0.0, clock.ends_at - time.monotonic())
-
     def settings(self) -> dict[str, float]:
         return {
             "walking_speed_m_s": self._walking_speed,
@@ -402,7 +349,7 @@ class Runtime:
         """Blend to ``env`` at ``intensity`` ("auto": all of it, or as much as fits);
         refused (ConflictError) while a blind session owns the rig, and (ParameterError
         naming a_max) for an intensity beyond what the actuators render."""
-        with self._blind_lock:
+        with self.blind.lock:
             scope = self.redactor.scope
             if scope is not None:
                 raise ConflictError(
@@ -417,6 +364,11 @@ class Runtime:
     def _render(self, env: World) -> None:
         self._host.call("set_world", env, self._number(env))
         self._world = env
+
+    def present(self, env: World) -> None:
+        """Blend to ``env`` as a blind trial asks: its intensity is what was requested."""
+        self._render(env)
+        self._intensity_request = env.intensity
 
     def start_walking(self) -> None:
         """Start walking; a repeated start while walking changes nothing."""
@@ -460,7 +412,7 @@ class Runtime:
         Refused (ConflictError) while a blind session runs: its intensities were fixed
         at its speed and support.
         """
-        with self._blind_lock:
+        with self.blind.lock:
             running = self.store.running_blind_session()
             if running is not None:
                 raise ConflictError(
@@ -560,164 +512,9 @@ class Runtime:
         ]
         return (unstored + stored)[:limit]
 
-    # -- blind trials ---------------------------------------------------------------------
-
-    def next_trial(self, session_id: int) -> tuple[BlindSessionRecord, TrialRecord]:
-        """Start the session's next trial: stored first, then the world blends in."""
-        with self._blind_lock:
-            session = self._session(session_id)
-            owner = self._active_session
-            if owner is not None and owner != session_id:
-                other = self.store.get_blind_session(owner)
-                if other is not None and other.status not in SESSION_FINISHED:
-                    raise ConflictError(
-                        f"blind session {owner} owns the rig until it is complete or aborted; "
-                        f"finish or abort it before running session {session_id}"
-                    )
-            settings = self.settings()
-            fixed_for = (session.walking_speed_m_s, session.body_weight_support)
-            now = (settings["walking_speed_m_s"], settings["body_weight_support"])
-            # Within what the console shows (two decimals): a speed typed back as 0.56
-            # is the session's 0.5556.
-            if fixed_for[0] is not None and any(
-                abs(a - b) > SETTINGS_TOLERANCE for a, b in zip(fixed_for, now, strict=True)
-            ):
-                raise ConflictError(
-                    f"session {session_id}'s intensities were fixed at {fixed_for[0]!r} m/s "
-                    f"and {fixed_for[1]!r} support; the rig is at {now[0]!r} m/s and "
-                    f"{now[1]!r}: set those back (PUT /api/session/settings) to run it"
-                )
-            state = self.safety_state()[0]
-            if state != "active":
-                raise ConflictError(
-                    f"the rig is {state}, not walking; a trial can only be presented to a "
-                    "walking subject (POST /api/session/start, after an e-stop reset)"
-                )
-            worlds = tuple(self.resolve_world(slug) for slug in session.worlds)
-            if session.guesser == "virtual":
-                # The virtual subject's unblinded familiarization, before its first trial.
-                self._virtual.familiarize(
-                    session_id, tuple(w.at(session.intensity(w.slug)) for w in worlds)
-                )
-            previous = self.redactor.scope
-            upcoming = next((t for t in session.trials if t.status == TRIAL_PENDING), None)
-            # Blind before anything can change: a snapshot published between the store's
-            # commit and the blend must already be redacted. The ticks before that are
-            # read first, so the recorder seals only what came after.
-            self._read_ring()
-            self.redactor.set_scope(
-                BlindScope(
-                    session_id,
-                    None if upcoming is None else upcoming.n,
-                    worlds,
-                    operator_blind=session.operator_blind,
-                )
-            )
-            try:
-                trial = self.store.start_trial(session_id)
-            except (ConflictError, NotFoundError):
-                self.redactor.set_scope(previous)
-                self._refresh_scope(session_id)
-                raise
-            env = worlds[session.worlds.index(trial.world)].at(trial.intensity)
-            if session.guesser == "virtual":
-                self._virtual_trial = (session_id, trial.n)
-                self._virtual.start_trial()
-            self._render(env)
-            self._intensity_request = env.intensity
-            self._active_session = session_id
-            self._trial_clock = _TrialClock(
-                session_id, trial.n, time.monotonic() + session.trial_duration_s
-            )
-            log.info(
-                "session %d trial %d started: rendering %s for %.1f s",
-                session_id,
-                trial.n,
-                env.slug,
-                session.trial_duration_s,
-            )
-            return self._session(session_id), trial
-
-    def guess(self, session_id: int, n: int, slug: str) -> tuple[BlindSessionRecord, TrialRecord]:
-        """Record the guess (durable when this returns) and apply the reveal policy."""
-        with self._blind_lock:
-            try:
-                trial = self.store.record_guess(session_id, n, slug)
-            except ParameterError as error:
-                # The store names its own field; the request's field is "environment".
-                raise ParameterError("environment", error.reason) from None
-            clock = self._trial_clock
-            if clock is not None and (clock.session_id, clock.n) == (session_id, n):
-                self._trial_clock = None
-            self._refresh_scope(session_id)
-            log.info("session %d trial %d guessed", session_id, n)
-            return self._session(session_id), trial
-
-    def abort(self, session_id: int) -> BlindSessionRecord:
-        with self._blind_lock:
-            session = self.store.abort_session(session_id)
-            clock = self._trial_clock
-            if clock is not None and clock.session_id == session_id:
-                self._trial_clock = None
-            self._refresh_scope(session_id)
-            log.info("session %d aborted", session_id)
-            return session
-
-    def _session(self, session_id: int) -> BlindSessionRecord:
-        session = self.store.get_blind_session(session_id)
-        if session is None:
-            raise NotFoundError(f"no blind session has id {session_id!r}")
-        return session
-
-    def _refresh_scope(self, session_id: int) -> None:
-        """Re-derive the blinded scope from the stored session, if it owns the rig."""
-        if self._active_session not in (None, session_id):
-            return
-        session = self.store.get_blind_session(session_id)
-        scope = self._scope_for(session) if session is not None else None
-        self._read_ring()  # the recorder's samples so far, under the scope they had
-        self.redactor.set_scope(scope)
-        self._active_session = session_id if scope is not None else None
-
-    def _scope_for(self, session: BlindSessionRecord) -> BlindScope | None:
-        """The blinded scope a stored session implies now (see :mod:`app.server.redaction`)."""
-        if session.status != SESSION_RUNNING:
-            return None
-        active = next((t for t in session.trials if t.status in TRIAL_ACTIVE), None)
-        presented = any(t.status != TRIAL_PENDING for t in session.trials)
-        held = session.operator_blind or (session.reveal == "at_end" and presented)
-        if active is None and not held:
-            return None
-        worlds = tuple(self._world_or_placeholder(slug) for slug in session.worlds)
-        trial = None if active is None else active.n
-        return BlindScope(session.id, trial, worlds, operator_blind=session.operator_blind)
-
-    def _world_or_placeholder(self, slug: str) -> Environment:
-        try:
-            return self.resolve_world(slug)
-        except NotFoundError:
-            # A running session's custom worlds cannot be deleted; this only guards a
-            # database edited by hand, where blinding the slug alone is still right.
-            return Environment(slug, slug, 0.0, 0.0, 1.0)
-
-    def _restore_blind_scope(self) -> None:
-        running = [s for s in self.store.list_blind_sessions() if s.status == SESSION_RUNNING]
-        for session in running:  # newest first: the newest open session owns the rig
-            scope = self._scope_for(session)
-            if scope is not None:
-                self.redactor.set_scope(scope)
-                self._active_session = session.id
-                awaiting = [t.n for t in session.trials if t.status == TRIAL_AWAITING_GUESS]
-                log.info(
-                    "blind session %d resumed blinded; trials awaiting a guess: %s",
-                    session.id,
-                    awaiting,
-                )
-                return
-
     # -- threads ----------------------------------------------------------------------
 
-    def _read_ring(self) -> None:
+    def read_ring(self) -> None:
         """Read the ticks published since the last read; offer the recorder its samples
         and the virtual guesser the running trial's muscle torque."""
         with self._ring_lock:
@@ -742,10 +539,10 @@ class Runtime:
 
     def _housekeep(self) -> None:
         tasks: tuple[Callable[[], Any], ...] = (
-            self._read_ring,
+            self.read_ring,
             self._store_events,
             self.recorder.flush,
-            self._end_due_trial,
+            self.blind.end_due_trial,
         )
         while not self._stop.wait(self._period):
             for task in tasks:
@@ -775,26 +572,3 @@ class Runtime:
                     event.cause,
                     f" [{event.joint}]" if event.joint else "",
                 )
-
-    def _end_due_trial(self) -> None:
-        clock = self._trial_clock
-        if clock is None or time.monotonic() < clock.ends_at:
-            return
-        with self._blind_lock:
-            if self._trial_clock is not clock:
-                return  # guessed or aborted meanwhile
-            try:
-                self.store.end_trial(clock.session_id, clock.n)
-            except ConflictError:
-                self._trial_clock = None
-                return  # answered early or the session closed: nothing left to end
-            # Forgotten only once stored: a failed write raises, and the housekeeping
-            # thread tries again next period until the end is kept.
-            self._trial_clock = None
-            log.info("session %d trial %d presented; awaiting the guess", clock.session_id, clock.n)
-            self._refresh_scope(clock.session_id)
-            if self._virtual_trial == (clock.session_id, clock.n):
-                self._virtual_trial = None
-                named = self._virtual.judge()
-                if named is not None:
-                    self.guess(clock.session_id, clock.n, named)

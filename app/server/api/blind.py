@@ -317,7 +317,7 @@ def get_session(session_id: RecordId, store: StoreDep, redactor: RedactorDep):
 )
 def next_trial(session_id: RecordId, runtime: RuntimeDep) -> TrialOut:
     """Start the next trial: its world blends in, hidden; it runs ``trial_duration_s``."""
-    session, trial = runtime.next_trial(session_id)
+    session, trial = runtime.blind.next_trial(session_id)
     return trial_out(session, trial.n, runtime.redactor)
 
 
@@ -328,7 +328,7 @@ def next_trial(session_id: RecordId, runtime: RuntimeDep) -> TrialOut:
 )
 def guess(session_id: RecordId, n: TrialN, body: GuessIn, runtime: RuntimeDep) -> TrialOut:
     """Record the subject's answer; it is committed when this returns 200."""
-    session, trial = runtime.guess(session_id, n, body.environment)
+    session, trial = runtime.blind.guess(session_id, n, body.environment)
     return trial_out(session, trial.n, runtime.redactor)
 
 
@@ -338,7 +338,7 @@ def guess(session_id: RecordId, n: TrialN, body: GuessIn, runtime: RuntimeDep) -
     responses=errors(404, 409),
 )
 def abort(session_id: RecordId, runtime: RuntimeDep) -> BlindSessionOut:
-    return session_out(runtime.abort(session_id), runtime.redactor)
+    return session_out(runtime.blind.abort(session_id), runtime.redactor)
 
 
 @router.get(

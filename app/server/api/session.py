@@ -101,7 +101,7 @@ def session_view(runtime: Runtime, notice: str | None = None) -> SessionOut:
         blind = BlindStatusOut(
             session_id=scope.session_id,
             trial_n=scope.trial_n,
-            trial_ends_in_s=runtime.trial_ends_in_s,
+            trial_ends_in_s=runtime.blind.trial_ends_in_s,
         )
     recording = runtime.recorder.current
     return SessionOut(
