@@ -1,4 +1,11 @@
-"""Errors raised by the core. They subclass built-ins so callers can catch broadly."""
+"""Errors raised by the core, and the one range check every parameter goes through.
+
+The errors subclass built-ins so callers can catch broadly.
+"""
+
+import math
+from numbers import Integral
+from typing import Any
 
 
 class ParameterError(ValueError):
@@ -11,6 +18,49 @@ class ParameterError(ValueError):
         super().__init__(f"{field}: {message}")
         self.field = field
         self.reason = message
+
+
+def check_number(
+    field: str,
+    value: Any,
+    low: float = -math.inf,
+    high: float = math.inf,
+    unit: str = "",
+    *,
+    open_low: bool = False,
+    open_high: bool = False,
+    why: str = "",
+) -> float:
+    """``value`` as a float if it is a finite real number in the interval (``[low, high]``,
+    open at an end with ``open_low`` / ``open_high``), else ParameterError saying what is
+    allowed (and ``why``, appended). A bool is refused: True as a mass is a caller's
+    mistake, not 1 kg."""
+    interval = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
+    allowed = f"a finite number in {interval} {unit}".rstrip()
+    number = math.nan
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond any float: out of every range
+            number = math.nan
+    inside = (low < number if open_low else low <= number) and (
+        number < high if open_high else number <= high
+    )
+    if not (math.isfinite(number) and inside):
+        raise ParameterError(field, f"must be {allowed}, got {value!r}{why}")
+    return number
+
+
+def check_int(field: str, value: Any, low: int, high: int | None = None) -> int:
+    """``value`` as an int in ``[low, high]`` (``high=None``: no upper bound), bools
+    refused, else ParameterError saying what is allowed."""
+    allowed = f"an integer >= {low}" if high is None else f"an integer from {low} to {high}"
+    if isinstance(value, bool) or not isinstance(value, Integral):
+        raise ParameterError(field, f"must be {allowed}, got {value!r}")
+    number = int(value)
+    if number < low or (high is not None and number > high):
+        raise ParameterError(field, f"must be {allowed}, got {number}")
+    return number
 
 
 class GaitFileError(ValueError):

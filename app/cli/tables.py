@@ -2,26 +2,8 @@
 
 import json
 
-from exo_core.model.body import BODY_PRESETS
-from exo_core.model.gait import normal_gait
-from exo_core.model.opensim import load_motion, to_gait
 from exo_core.study import analysis
-
-
-def build_tables(body: str, gait_file: str | None, speed_m_s: float, drag_model: str) -> dict:
-    """Both tables as JSON-ready rows (keys as in the paper's reference data)."""
-    leg = BODY_PRESETS[body]
-    gait = to_gait(load_motion(gait_file)) if gait_file else normal_gait(speed_m_s)
-    return {
-        "conditions": {
-            "body": body,
-            "gait": gait.source,
-            "stride_time_s": gait.stride_time_s,
-            "drag_model": drag_model,
-        },
-        "table1": analysis.table1(),
-        "table2": analysis.table2(leg, gait, drag_model),
-    }
+from exo_core.study.analysis import build_tables
 
 
 def _cell(value: float | None, digits: int = 2, kind: str = "f") -> str:

@@ -20,7 +20,7 @@ sagittal radii of gyration, each as a fraction of segment length.
 import math
 from dataclasses import dataclass
 
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_number
 from exo_core.model.environments import HUMAN_DENSITY_KG_M3
 
 # de Leva (1996), males: mass fraction of body mass, length as a fraction of stature
@@ -36,13 +36,11 @@ HEIGHT_RANGE_M = (1.0, 2.3)
 
 
 def _positive(name: str, value: float, high: float) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value)) or not 0 < value <= high:
-        raise ParameterError(name, f"must be finite and in (0, {high:g}], got {value!r}")
+    check_number(name, value, 0.0, high, open_low=True)
 
 
 def _finite(name: str, value: float, bound: float) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value)) or abs(value) > bound:
-        raise ParameterError(name, f"must be finite and in [-{bound:g}, {bound:g}], got {value!r}")
+    check_number(name, value, -bound, bound)
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,16 +88,8 @@ class LegModel:
     @classmethod
     def from_anthropometry(cls, mass_kg: float, height_m: float, name: str = "") -> "LegModel":
         """A leg scaled from body mass (kg) and height (m) with de Leva's (1996) table."""
-        low, high = BODY_MASS_RANGE_KG
-        if not (isinstance(mass_kg, int | float) and math.isfinite(mass_kg)) or not (
-            low <= mass_kg <= high
-        ):
-            raise ParameterError("mass_kg", f"must be in [{low:g}, {high:g}] kg, got {mass_kg!r}")
-        low, high = HEIGHT_RANGE_M
-        if not (isinstance(height_m, int | float) and math.isfinite(height_m)) or not (
-            low <= height_m <= high
-        ):
-            raise ParameterError("height_m", f"must be in [{low:g}, {high:g}] m, got {height_m!r}")
+        check_number("mass_kg", mass_kg, *BODY_MASS_RANGE_KG, "kg")
+        check_number("height_m", height_m, *HEIGHT_RANGE_M, "m")
 
         scale = height_m * 1000.0 / _DE_LEVA_STATURE_MM
         l1 = _THIGH["length_mm"] * scale / 1000.0
@@ -141,6 +131,13 @@ class LegModel:
     @property
     def leg_length_m(self) -> float:
         return self.thigh_length_m + self.shank_length_m
+
+    @property
+    def stature_m(self) -> float:
+        """The height (m) these segment lengths imply by de Leva's proportions: the one
+        a leg from :meth:`from_anthropometry` was scaled from (to 0.1 mm)."""
+        leg_mm = _THIGH["length_mm"] + _SHANK["length_mm"]
+        return round(self.leg_length_m * _DE_LEVA_STATURE_MM / leg_mm, 4)
 
 
 def volume_radius(mass_kg: float, length_m: float) -> float:

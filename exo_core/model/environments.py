@@ -7,10 +7,9 @@ coefficient of a smooth cylinder (Eq. 13) is evaluated once, at those conditions
 paper does, and kept constant while the leg moves.
 """
 
-import math
 from dataclasses import dataclass, field
 
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_number
 
 REFERENCE_FLOW_SPEED_M_S = 0.55
 REFERENCE_LENGTH_M = 0.2
@@ -41,15 +40,6 @@ def cylinder_drag_coefficient(re: float) -> float:
     return 1.18 + 6.8 / re**0.89 + 1.96 / re**0.5 - 0.0004 * re / (1.0 + 3.64e-7 * re * re)
 
 
-def _check_range(name: str, value: float, low: float, high: float) -> None:
-    if not isinstance(value, int | float) or isinstance(value, bool):
-        raise ParameterError(name, f"must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ParameterError(name, f"must be finite, got {value!r}")
-    if value < low or value > high:
-        raise ParameterError(name, f"must be in [{low:g}, {high:g}], got {value:g}")
-
-
 @dataclass(frozen=True, slots=True)
 class Environment:
     """A world the exoskeleton renders.
@@ -76,9 +66,9 @@ class Environment:
             raise ParameterError("slug", "must be a non-empty string")
         if not isinstance(self.name, str) or not self.name.strip():
             raise ParameterError("name", "must be a non-empty string")
-        _check_range("g", self.g_m_s2, *G_RANGE_M_S2)
-        _check_range("rho", self.rho_kg_m3, *RHO_RANGE_KG_M3)
-        _check_range("mu", self.mu_pa_s, *MU_RANGE_PA_S)
+        check_number("g", self.g_m_s2, *G_RANGE_M_S2, "m/s^2")
+        check_number("rho", self.rho_kg_m3, *RHO_RANGE_KG_M3, "kg/m^3")
+        check_number("mu", self.mu_pa_s, *MU_RANGE_PA_S, "Pa s")
         re = reynolds_number(self.rho_kg_m3, self.mu_pa_s)
         object.__setattr__(self, "re", re)
         # Eq. 13 diverges as Re -> 0; a fluid that thin has no drag to speak of, and an
@@ -127,7 +117,7 @@ class RenderedWorld:
 
     def __post_init__(self) -> None:
         a = self.intensity
-        _check_range("intensity", a, *INTENSITY_RANGE)
+        check_number("intensity", a, *INTENSITY_RANGE)
         world, earth = self.declared, PRESETS["earth"]
         g = earth.g_m_s2 + a * (world.g_m_s2 - earth.g_m_s2)
         buoyant = earth.buoyancy_ratio * earth.g_m_s2 + a * (

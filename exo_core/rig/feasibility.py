@@ -193,7 +193,7 @@ class Predictor:
         self.speed, self.support = float(walking_speed_m_s), float(body_weight_support)
         leg, links = controller_estimates(config)
         self._leg = leg
-        gait = normal_gait(walking_speed_m_s, 1.746)
+        gait = normal_gait(walking_speed_m_s, config.leg.stature_m)
         t, theta, omega, alpha = gait.cycle(samples)
         self._dt = dt = float(t[1] - t[0])
         self._theta, self._omega = theta, omega

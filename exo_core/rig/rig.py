@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_number
 from exo_core.model import kinematics
 from exo_core.model.body import PAPER_SUBJECT, LegModel, LinkInertia
 from exo_core.model.environments import PRESETS, World
@@ -124,22 +124,18 @@ class RigConfig:
 
 def check_walking_speed(speed_m_s: float) -> None:
     """ParameterError unless ``speed_m_s`` is a walking speed the rig takes."""
-    if not (isinstance(speed_m_s, int | float) and SPEED_MIN_M_S <= speed_m_s <= SPEED_MAX_M_S):
-        raise ParameterError(
-            "walking_speed_m_s",
-            f"must be in [{SPEED_MIN_M_S}, {SPEED_MAX_M_S}] m/s, got {speed_m_s!r}",
-        )
+    check_number("walking_speed_m_s", speed_m_s, SPEED_MIN_M_S, SPEED_MAX_M_S, "m/s")
 
 
 def check_support(fraction: float) -> None:
     """ParameterError unless ``fraction`` is a body-weight support the rig takes."""
-    low, high = BODY_WEIGHT_SUPPORT_RANGE
-    if not (isinstance(fraction, int | float) and low <= fraction <= high):
-        raise ParameterError(
-            "body_weight_support",
-            f"must be in [{low:g}, {high:g}], got {fraction!r}: with less support the "
-            "ground reaction's torques exceed what the actuators can cancel",
-        )
+    check_number(
+        "body_weight_support",
+        fraction,
+        *BODY_WEIGHT_SUPPORT_RANGE,
+        why=": with less support the ground reaction's torques exceed what the actuators "
+        "can cancel",
+    )
 
 
 class Snapshot(NamedTuple):
@@ -258,7 +254,7 @@ class Rig:
             raise ValueError(f"a rig's state has {size} numbers, got {state.shape}")
         self._s = s = state
         self._k = k = np.zeros(CONSTANTS_SIZE)
-        gait = normal_gait(config.walking_speed_m_s, 1.746)
+        gait = normal_gait(config.walking_speed_m_s, config.leg.stature_m)
         self._robot = SimulatedRobot(
             s,
             k,
@@ -400,7 +396,8 @@ class Rig:
 
     def set_walking_speed(self, speed_m_s: float) -> None:
         check_walking_speed(speed_m_s)
-        self._robot.subject.set_stride_time(normal_gait(speed_m_s, 1.746).stride_time_s)
+        stride_time_s = normal_gait(speed_m_s, self.config.leg.stature_m).stride_time_s
+        self._robot.subject.set_stride_time(stride_time_s)
 
     def set_body_weight_support(self, fraction: float) -> None:
         check_support(fraction)

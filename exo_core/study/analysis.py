@@ -9,9 +9,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from exo_core.model import dynamics
-from exo_core.model.body import LegModel
+from exo_core.model.body import BODY_PRESETS, LegModel
 from exo_core.model.dynamics import DragModel
 from exo_core.model.environments import PRESET_ORDER, PRESETS, Environment
+from exo_core.model.gait import normal_gait
+from exo_core.model.opensim import load_motion, to_gait
 from exo_core.study import paper
 
 if TYPE_CHECKING:
@@ -150,3 +152,21 @@ def positive_work_fraction(
     # A relative tolerance keeps round-off in near-zero states from counting as work.
     tolerance = 1e-12 * np.sum(np.abs(d) * np.abs(omega), axis=-1)
     return float(np.mean(power_into_fluid < -tolerance))
+
+
+def build_tables(body: str, gait_file: str | None, speed_m_s: float, drag_model: str) -> dict:
+    """Both tables as JSON-ready rows (keys as in the paper's reference data), for the
+    body preset ``body`` walking the motion file ``gait_file`` (or the built-in gait at
+    ``speed_m_s``): what ``exoworlds tables --json`` prints and the API returns."""
+    leg = BODY_PRESETS[body]
+    gait = to_gait(load_motion(gait_file)) if gait_file else normal_gait(speed_m_s)
+    return {
+        "conditions": {
+            "body": body,
+            "gait": gait.source,
+            "stride_time_s": gait.stride_time_s,
+            "drag_model": drag_model,
+        },
+        "table1": table1(),
+        "table2": table2(leg, gait, drag_model),
+    }

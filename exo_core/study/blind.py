@@ -17,13 +17,12 @@ custom worlds bring other slugs, so every function takes the list of labels expl
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from numbers import Integral
 from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_int
 
 DEFAULT_WORLDS: tuple[str, ...] = (
     "water",
@@ -73,18 +72,6 @@ def _check_labels(values: Iterable[str], field: str) -> tuple[str, ...]:
     return labels
 
 
-def _check_int(value: Any, field: str, low: int, high: int | None) -> int:
-    """Return ``value`` as an int in ``[low, high]`` (``high=None``: no upper bound)."""
-    allowed = f"an integer >= {low}" if high is None else f"an integer from {low} to {high}"
-    # bool is an Integral, but True as a repeat count or seed is a caller's mistake.
-    if isinstance(value, bool) or not isinstance(value, Integral):
-        raise ParameterError(field, f"must be {allowed}, got {value!r}")
-    number = int(value)
-    if number < low or (high is not None and number > high):
-        raise ParameterError(field, f"must be {allowed}, got {number}")
-    return number
-
-
 def make_schedule(worlds: Sequence[str], repeats: int, seed: int) -> list[str]:
     """Draw a blinded presentation order of permuted blocks.
 
@@ -126,8 +113,8 @@ def make_schedule(worlds: Sequence[str], repeats: int, seed: int) -> list[str]:
     is clear, it takes bounded time; with two worlds it yields strict alternation.
     """
     labels = _check_labels(worlds, "worlds")
-    repeats = _check_int(repeats, "repeats", 1, MAX_REPEATS)
-    seed = _check_int(seed, "seed", 0, None)
+    repeats = check_int("repeats", repeats, 1, MAX_REPEATS)
+    seed = check_int("seed", seed, 0)
 
     rng = np.random.default_rng(seed)
     n = len(labels)

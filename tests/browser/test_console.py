@@ -252,7 +252,7 @@ def test_subjects_and_recordings(server, pages):
     page.fill("#s-mass", "400")
     page.fill("#s-height", "1.75")
     page.click("#subject-form button[type=submit]")
-    expect(page.locator("#s-mass-err")).to_contain_text("must be a number in [20, 250] kg")
+    expect(page.locator("#s-mass-err")).to_contain_text("must be a finite number in [20, 250] kg")
     page.fill("#s-mass", "71.5")
     page.click("#subject-form button[type=submit]")
     expect(page.locator("#subjects-table tbody")).to_contain_text("S01")

@@ -60,7 +60,7 @@ def test_anthropometry_rejects_out_of_range(mass, height, field):
     with pytest.raises(ParameterError) as info:
         LegModel.from_anthropometry(mass, height)
     assert info.value.field == field
-    assert "must be in" in str(info.value)
+    assert "must be a finite number in" in str(info.value)
 
 
 def test_explicit_values_are_validated():

@@ -34,9 +34,18 @@ def test_custom_world_lifecycle(client):
 
 def test_custom_world_errors_name_the_field_and_range(client):
     cases = [
-        ({"name": "Heavy", "g": 80, "rho": 1000, "mu": 1}, "g: must be in [0, 50]"),
-        ({"name": "Dense", "g": 9.81, "rho": -1, "mu": 1}, "rho: must be in [0, 3000]"),
-        ({"name": "Thin", "g": 9.81, "rho": 1, "mu": 0}, "mu: must be in [1e-06, 100000]"),
+        (
+            {"name": "Heavy", "g": 80, "rho": 1000, "mu": 1},
+            "g: must be a finite number in [0, 50] m/s^2",
+        ),
+        (
+            {"name": "Dense", "g": 9.81, "rho": -1, "mu": 1},
+            "rho: must be a finite number in [0, 3000] kg/m^3",
+        ),
+        (
+            {"name": "Thin", "g": 9.81, "rho": 1, "mu": 0},
+            "mu: must be a finite number in [1e-06, 100000] Pa s",
+        ),
         ({"name": "", "g": 9.81, "rho": 1, "mu": 1}, "name: must be 1 to 60 characters"),
         ({"name": "X", "g": "heavy", "rho": 1, "mu": 1}, "g: Input should be a valid number"),
         ({"g": 1, "rho": 1, "mu": 1}, "name: is required"),

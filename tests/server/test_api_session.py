@@ -73,7 +73,10 @@ def test_settings_are_checked_by_the_core(client):
     assert changed.json()["settings"] == {"walking_speed_m_s": 1.0, "body_weight_support": 0.85}
     fast = client.put("/api/session/settings", json={"walking_speed_m_s": 3})
     assert fast.status_code == 422
-    assert fast.json()["detail"] == "walking_speed_m_s: must be in [0.3, 1.5] m/s, got 3.0"
+    assert (
+        fast.json()["detail"]
+        == "walking_speed_m_s: must be a finite number in [0.3, 1.5] m/s, got 3.0"
+    )
     heavy = client.put(
         "/api/session/settings", json={"body_weight_support": 2, "walking_speed_m_s": 0.8}
     )
@@ -82,7 +85,9 @@ def test_settings_are_checked_by_the_core(client):
     assert after == {"walking_speed_m_s": 1.0, "body_weight_support": 0.85}  # nothing applied
     little = client.put("/api/session/settings", json={"body_weight_support": 0.5})
     assert little.status_code == 422
-    assert little.json()["detail"].startswith("body_weight_support: must be in [0.85, 1]")
+    assert little.json()["detail"].startswith(
+        "body_weight_support: must be a finite number in [0.85, 1]"
+    )
 
 
 def test_estop_latches_until_reset(client):

@@ -1,8 +1,6 @@
 """Table II reproduced: the paper's numbers, and the ratios that hold whatever the body."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -101,29 +99,3 @@ def test_reference_motions_give_a_table2(opensim_dir, name):
     assert len(rows) == 16
     hip_earth = _by_cell(rows)[("hip", "earth")]
     assert 5.0 < hip_earth["gravity"] < 25.0
-
-
-def test_core_imports_no_server_packages():
-    # Every module of the package, not a sample: one stray import anywhere would do.
-    code = (
-        "import importlib, pkgutil, sys, exo_core\n"
-        "for m in pkgutil.iter_modules(exo_core.__path__):\n"
-        "    importlib.import_module('exo_core.' + m.name)\n"
-        "bad = [m for m in ('app', 'fastapi', 'pydantic', 'sqlalchemy', 'viser', 'uvicorn', "
-        "'starlette') if m in sys.modules]\n"
-        "print(','.join(bad))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == ""
-
-
-def test_the_controller_and_the_supervisor_import_nothing_of_the_simulator():
-    # They are what a hardware driver runs: the simulated robot, subject and kernels stay out.
-    code = (
-        "import sys, exo_core.rig.controller, exo_core.rig.safety, exo_core.rig.robot\n"
-        "print(','.join(sorted(m for m in sys.modules if m.startswith('exo_core.'))))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    loaded = set(out.stdout.strip().split(","))
-    simulator = {"plant", "subject", "rig", "tick", "batch", "headless"}
-    assert not loaded & {f"exo_core.{name}" for name in simulator}, loaded

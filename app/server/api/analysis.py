@@ -5,10 +5,10 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Query
 from pydantic import BaseModel
 
-from app.cli.tables import build_tables
 from app.server.api.schemas import errors
 from app.server.deps import RedactorDep
 from app.server.persistence import ConflictError
+from exo_core.study.analysis import build_tables
 from exo_core.study.paper import WALKING_SPEED_M_S
 
 router = APIRouter(tags=["analysis"])

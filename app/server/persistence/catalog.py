@@ -14,6 +14,7 @@ from app.server.persistence.records import (
     SubjectRecord,
     WorldRecord,
 )
+from exo_core.errors import check_number
 from exo_core.model.environments import PRESETS, Environment
 
 BODY_MASS_RANGE_KG = (20.0, 250.0)
@@ -34,10 +35,8 @@ class CatalogMixin(StoreBase):
         """
         row = Subject(
             code=check.check_subject_code(code),
-            body_mass_kg=check.check_number(
-                "body_mass_kg", body_mass_kg, *BODY_MASS_RANGE_KG, "kg"
-            ),
-            height_m=check.check_number("height_m", height_m, *HEIGHT_RANGE_M, "m"),
+            body_mass_kg=check_number("body_mass_kg", body_mass_kg, *BODY_MASS_RANGE_KG, "kg"),
+            height_m=check_number("height_m", height_m, *HEIGHT_RANGE_M, "m"),
             notes=check.check_text("notes", notes, NOTES_MAX_LEN),
             created_at=utc_now(),
         )

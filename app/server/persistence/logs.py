@@ -15,6 +15,7 @@ from app.server.persistence.records import (
     RecordingRecord,
     SafetyEventRecord,
 )
+from exo_core.errors import check_int, check_number
 
 # Nothing is sampled faster than the 1 kHz control loop that produces the samples.
 SAMPLE_RATE_MAX_HZ = 1000.0
@@ -28,7 +29,7 @@ class LogsMixin(StoreBase):
         """Register a recording that starts now; write its samples to :meth:`recording_path`."""
         row = Recording(
             label=check.check_text("label", label, RECORDING_LABEL_MAX_LEN, min_len=1),
-            sample_rate_hz=check.check_number(
+            sample_rate_hz=check_number(
                 "sample_rate_hz", sample_rate_hz, 0.0, SAMPLE_RATE_MAX_HZ, "Hz", open_low=True
             ),
             started_at=utc_now(),
@@ -46,8 +47,8 @@ class LogsMixin(StoreBase):
 
         NotFoundError for an unknown id; ConflictError if it was already finished.
         """
-        n_samples = check.check_int("n_samples", n_samples, 0, 2**63 - 1)
-        lost_samples = check.check_int("lost_samples", lost_samples, 0, 2**63 - 1)
+        n_samples = check_int("n_samples", n_samples, 0, 2**63 - 1)
+        lost_samples = check_int("lost_samples", lost_samples, 0, 2**63 - 1)
         with self._writing() as db:
             row = db.scalar(select(Recording).where(Recording.id == recording_id).with_for_update())
             if row is None:
@@ -97,7 +98,7 @@ class LogsMixin(StoreBase):
 
     def list_safety_events(self, limit: int = 200) -> list[SafetyEventRecord]:
         """The latest ``limit`` events (1 to 10000), newest first."""
-        limit = check.check_int("limit", limit, 1, SAFETY_EVENTS_LIMIT_MAX)
+        limit = check_int("limit", limit, 1, SAFETY_EVENTS_LIMIT_MAX)
         query = select(SafetyEventRow).order_by(SafetyEventRow.id.desc()).limit(limit)
         with self._reading() as db:
             return [_safety_record(row) for row in db.scalars(query)]

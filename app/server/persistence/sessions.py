@@ -29,7 +29,7 @@ from app.server.persistence.records import (
     NotFoundError,
     TrialRecord,
 )
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_number
 from exo_core.model.environments import PRESETS
 from exo_core.study.blind import make_schedule
 
@@ -69,9 +69,7 @@ class BlindSessionsMixin(StoreBase):
         """
         reveal = check.check_choice("reveal", reveal, REVEAL_MODES)
         guesser = check.check_choice("guesser", guesser, GUESSERS)
-        duration = check.check_number(
-            "trial_duration_s", trial_duration_s, *TRIAL_DURATION_RANGE_S, "s"
-        )
+        duration = check_number("trial_duration_s", trial_duration_s, *TRIAL_DURATION_RANGE_S, "s")
         if isinstance(seed, int) and not isinstance(seed, bool) and seed > SEED_MAX:
             raise ParameterError("seed", f"must be an integer from 0 to {SEED_MAX}, got {seed}")
         if isinstance(subject_id, bool) or not isinstance(subject_id, int):
@@ -106,7 +104,7 @@ class BlindSessionsMixin(StoreBase):
                 if set(intensities) != set(offered):
                     raise ParameterError("intensities", "must give one intensity per offered world")
                 for slug, value in intensities.items():
-                    check.check_number(f"intensities.{slug}", value, 0.0, 1.0, "")
+                    check_number(f"intensities.{slug}", value, 0.0, 1.0, "")
             row = BlindSession(
                 subject_id=subject_id,
                 worlds_json=json.dumps(list(offered)),

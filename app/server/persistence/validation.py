@@ -11,7 +11,6 @@ import unicodedata
 from collections.abc import Collection
 from datetime import UTC, datetime
 from enum import Enum
-from numbers import Integral
 from typing import Any
 
 from app.server.persistence.models import SLUG_MAX_LEN
@@ -30,29 +29,6 @@ SAFETY_EVENT_FIELDS: tuple[str, ...] = (
     "cause",
 )
 """Field order of a safety event given as a tuple."""
-
-
-def check_number(
-    field: str, value: Any, low: float, high: float, unit: str, *, open_low: bool = False
-) -> float:
-    """Return ``value`` as a float in ``[low, high]`` (``(low, high]`` with ``open_low``)."""
-    bracket = "(" if open_low else "["
-    allowed = f"a number in {bracket}{low:g}, {high:g}] {unit}".rstrip()
-    # bool is an int, but True as a body mass is a caller's mistake, not 1 kg.
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ParameterError(field, f"must be {allowed}, got {value!r}")
-    number = float(value)
-    below = number <= low if open_low else number < low
-    if not math.isfinite(number) or below or number > high:
-        raise ParameterError(field, f"must be {allowed}, got {value!r}")
-    return number
-
-
-def check_int(field: str, value: Any, low: int, high: int) -> int:
-    """Return ``value`` as an int in ``[low, high]``; bools are refused."""
-    if isinstance(value, bool) or not isinstance(value, Integral) or not low <= value <= high:
-        raise ParameterError(field, f"must be an integer from {low} to {high}, got {value!r}")
-    return int(value)
 
 
 def check_text(field: str, value: Any, max_len: int, *, min_len: int = 0) -> str:

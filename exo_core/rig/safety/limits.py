@@ -4,7 +4,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_number
 
 HIP_ACTUATOR_SATURATION_NM = 80.0
 """Hip actuator peak torque (Nm); the hip limit must stay at or below it so a clamp is real."""
@@ -22,17 +22,8 @@ def _require(
     lo_closed: bool = False,
     hi_closed: bool = False,
 ) -> None:
-    """Raise ParameterError unless ``value`` is a finite real number inside the interval."""
-    ok = (
-        isinstance(value, int | float)
-        and not isinstance(value, bool)
-        and math.isfinite(value)
-        and (lo <= value if lo_closed else lo < value)
-        and (value <= hi if hi_closed else value < hi)
-    )
-    if not ok:
-        interval = f"{'[' if lo_closed else '('}{lo:g}, {hi:g}{']' if hi_closed else ')'}"
-        raise ParameterError(field, f"must be a finite number in {interval} {unit}, got {value!r}")
+    """The core's range check, with the supervisor's open intervals by default."""
+    check_number(field, value, lo, hi, unit, open_low=not lo_closed, open_high=not hi_closed)
 
 
 @dataclass(frozen=True, slots=True)
