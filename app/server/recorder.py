@@ -27,7 +27,7 @@ from typing import Any
 
 from app.server.persistence import STORAGE_ERRORS, ConflictError, RecordingRecord, Store
 from app.server.redaction import OPERATOR_WITHHELD, SNAPSHOT_WITHHELD
-from exo_core.errors import ParameterError
+from exo_core.errors import check_number
 
 log = logging.getLogger("exoworlds")
 
@@ -168,16 +168,8 @@ def _row(snap: Any) -> list[Any]:
 
 def decimation(sample_rate_hz: Any) -> int:
     """Ticks per sample for a requested rate; ParameterError outside 200-1000 Hz."""
-    low, high = SAMPLE_RATE_RANGE_HZ
-    if (
-        isinstance(sample_rate_hz, bool)
-        or not isinstance(sample_rate_hz, int | float)
-        or not low <= sample_rate_hz <= high
-    ):
-        raise ParameterError(
-            "sample_rate_hz", f"must be a number in [{low:g}, {high:g}] Hz, got {sample_rate_hz!r}"
-        )
-    return max(1, round(TICK_RATE_HZ / sample_rate_hz))
+    rate = check_number("sample_rate_hz", sample_rate_hz, *SAMPLE_RATE_RANGE_HZ, "Hz")
+    return max(1, round(TICK_RATE_HZ / rate))
 
 
 class Recorder:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_number
 from exo_core.model.body import LegModel, LinkInertia
 from exo_core.model.dynamics import gravity_scalar
 from exo_core.model.environments import EARTH_G_M_S2, PRESETS
@@ -444,9 +444,7 @@ class SimulatedRobot:
         return float(self._s[S.SUPPORT])
 
     def set_body_weight_support(self, fraction: float) -> None:
-        if not (isinstance(fraction, int | float) and 0.0 <= fraction <= 1.0):
-            raise ParameterError("body_weight_support", f"must be in [0, 1], got {fraction!r}")
-        self._s[S.SUPPORT] = float(fraction)
+        self._s[S.SUPPORT] = check_number("body_weight_support", fraction, 0.0, 1.0)
 
     def inject_fault(self, kind: str, joint: str, value: float | None = None) -> None:
         """Break a sensor or an actuator (``loop_stall`` belongs to the runtime, not here)."""
@@ -457,14 +455,10 @@ class SimulatedRobot:
             raise ParameterError("joint", f"must be 'hip' or 'knee', got {joint!r}")
         j = JOINTS.index(joint)
         if kind == "loadcell_bias":
-            value = 5.0 if value is None else value
-            if not (isinstance(value, int | float) and math.isfinite(value) and abs(value) <= 100):
-                raise ParameterError("value", "load-cell bias must be finite, within +-100 Nm")
+            value = 5.0 if value is None else check_number("value", value, -100.0, 100.0, "Nm")
         elif kind == "actuator_stuck":
-            if value is not None and not (isinstance(value, int | float) and math.isfinite(value)):
-                raise ParameterError(
-                    "value", "a stuck actuator's value is its sign: a finite number"
-                )
+            if value is not None:  # its sign: which way the drive is stuck
+                check_number("value", value)
             sign = -1.0 if value is not None and value < 0 else 1.0
             value = sign * (self.exo.saturation_hip_nm, self.exo.saturation_knee_nm)[j]
         elif kind == "encoder_frozen":

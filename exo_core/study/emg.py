@@ -37,7 +37,7 @@ from numbers import Real
 import numpy as np
 from scipy import signal
 
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_number
 from exo_core.model.textsource import read_text_source
 
 FS_HZ = 2000.0
@@ -194,8 +194,7 @@ def synthesize_emg(
     if not isinstance(rng, np.random.Generator):
         raise ParameterError("rng", "must be a numpy.random.Generator (seeded for replay)")
     for name, value in (("full_scale_rms_v", full_scale_rms_v), ("noise_rms_v", noise_rms_v)):
-        if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
-            raise ParameterError(name, f"must be a finite amplitude >= 0 V, got {value!r}")
+        check_number(name, value, 0.0, unit="V")
     fs = _check_fs(fs_hz)
     shaping = signal.butter(1, EMG_BAND_HZ, btype="bandpass", output="sos", fs=fs)
     carrier = signal.sosfilt(shaping, rng.standard_normal(a.shape), axis=0)
@@ -217,10 +216,7 @@ def repeat_cycle(
     times (n,) or (n, channels), and the ``n_strides + 1`` heel-strike times (s).
     """
     v = _signals(values, "values")
-    if not (isinstance(stride_time_s, int | float) and math.isfinite(stride_time_s)):
-        raise ParameterError("stride_time_s", f"must be a finite time in s, got {stride_time_s!r}")
-    if stride_time_s <= 0.0:
-        raise ParameterError("stride_time_s", f"must be > 0 s, got {stride_time_s!r}")
+    check_number("stride_time_s", stride_time_s, 0.0, unit="s", open_low=True)
     if isinstance(n_strides, bool) or not isinstance(n_strides, int) or n_strides < 1:
         raise ParameterError("n_strides", f"must be an integer >= 1, got {n_strides!r}")
     fs = _check_fs(fs_hz)

@@ -33,12 +33,11 @@ comes from the seeded generator the perceiver holds.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 
 import numpy as np
 
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_number
 
 DEFAULT_WEBER_FRACTION = 0.07
 DEFAULT_FLOOR_NM = 0.8
@@ -53,11 +52,10 @@ def _generator(rng: np.random.Generator | int) -> np.random.Generator:
 
 
 def _check_noise(weber_fraction: float, floor_nm: float) -> tuple[float, float]:
-    if not (isinstance(weber_fraction, int | float) and 0.0 <= weber_fraction <= 1.0):
-        raise ParameterError("weber_fraction", f"must be in [0, 1], got {weber_fraction!r}")
-    if not (isinstance(floor_nm, int | float) and math.isfinite(floor_nm) and floor_nm > 0.0):
-        raise ParameterError("floor_nm", f"must be finite and > 0 Nm, got {floor_nm!r}")
-    return float(weber_fraction), float(floor_nm)
+    return (
+        check_number("weber_fraction", weber_fraction, 0.0, 1.0),
+        check_number("floor_nm", floor_nm, 0.0, unit="Nm", open_low=True),
+    )
 
 
 def noise_sd(profile, weber_fraction: float, floor_nm: float) -> np.ndarray:
