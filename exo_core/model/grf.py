@@ -19,9 +19,14 @@ def vertical_grf_fraction(phase: float) -> float:
     if not 0.0 <= phase < STANCE_FRACTION:
         return 0.0
     s = math.pi * phase / STANCE_FRACTION
+    # sin((k + 1) s) by the recurrence sin((k + 1) s) = 2 cos(s) sin(k s) - sin((k - 1) s):
+    # one sine and one cosine for the series (the compiled tick runs this every tick).
+    two_cos = 2.0 * math.cos(s)
+    previous, current = 0.0, math.sin(s)
     total = 0.0
-    for k in range(len(_STANCE_SINE_SERIES)):  # indexed: the compiled tick runs this too
-        total += _STANCE_SINE_SERIES[k] * math.sin((k + 1) * s)
+    for k in range(len(_STANCE_SINE_SERIES)):  # indexed: compiled as well
+        total += _STANCE_SINE_SERIES[k] * current
+        previous, current = current, two_cos * current - previous
     return max(total, 0.0)
 
 

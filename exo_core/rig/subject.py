@@ -145,16 +145,21 @@ def reference(s, k, phase):
     f = x - i
     rate = s[S.CADENCE] / s[S.STRIDE_T]
     rate2 = rate * rate
-    out = np.empty(6)
-    for j in range(2):
-        base = REFERENCE + 2 * i + j
-        th0, th1 = k[base], k[base + 2]
-        om0, om1 = k[base + 2 * (PHASE_BINS + 1)], k[base + 2 * (PHASE_BINS + 1) + 2]
-        al0, al1 = k[base + 4 * (PHASE_BINS + 1)], k[base + 4 * (PHASE_BINS + 1) + 2]
-        out[j] = th0 + f * (th1 - th0)
-        out[2 + j] = rate * (om0 + f * (om1 - om0))
-        out[4 + j] = rate2 * (al0 + f * (al1 - al0))
-    return out
+    knots = PHASE_BINS + 1
+    theta, omega, alpha = (
+        REFERENCE + 2 * i,
+        REFERENCE + 2 * (knots + i),
+        REFERENCE + 2 * (2 * knots + i),
+    )
+    # Two joints side by side: a tuple, so the 1 kHz tick allocates nothing.
+    return (
+        k[theta] + f * (k[theta + 2] - k[theta]),
+        k[theta + 1] + f * (k[theta + 3] - k[theta + 1]),
+        rate * (k[omega] + f * (k[omega + 2] - k[omega])),
+        rate * (k[omega + 1] + f * (k[omega + 3] - k[omega + 1])),
+        rate2 * (k[alpha] + f * (k[alpha + 2] - k[alpha])),
+        rate2 * (k[alpha + 1] + f * (k[alpha + 3] - k[alpha + 1])),
+    )
 
 
 @stage
@@ -211,8 +216,7 @@ def subject_stage(s, k, legs):
         learn(s, k)
     # What the subject senses now, it acts on after the delay.
     ref = reference(s, k, s[S.PHASE])
-    for j in range(6):
-        s[S.TGT0 + j] = ref[j]
+    s[S.TGT0], s[S.TGT1], s[S.TGT2], s[S.TGT3], s[S.TGT4], s[S.TGT5] = ref
     cap = int(k[K.HISTORY_CAP])
     head = int(s[S.HIST_HEAD])
     row = HISTORY + 4 * head
@@ -345,4 +349,4 @@ class VirtualSubject:
     def reference(self, phase: float) -> tuple[float, float, float, float, float, float]:
         """(theta1, theta2, omega1, omega2, alpha1, alpha2) of the reference at ``phase``,
         at the current cadence."""
-        return tuple(reference(self._s, self._k, phase).tolist())
+        return tuple(float(x) for x in reference(self._s, self._k, phase))
