@@ -39,6 +39,21 @@ def _workers() -> ThreadPoolExecutor:
     return ThreadPoolExecutor(max(1, (os.cpu_count() or 1) - 1), thread_name_prefix="batch-rig")
 
 
+class _Columns:
+    """Columns ``first`` to ``first + width - 1`` of a batch's state, as a view (one
+    column: a 1-D view)."""
+
+    def __init__(self, first: int, width: int, doc: str):
+        self.first, self.width, self.__doc__ = int(first), width, doc
+
+    def __get__(self, batch, owner=None):
+        if batch is None:
+            return self
+        if self.width == 1:
+            return batch.state[:, self.first]
+        return batch.state[:, self.first : self.first + self.width]
+
+
 class BatchRig:
     """``len(legs)`` subjects, each in its own world, walking from heel strike at rest.
 
@@ -94,46 +109,16 @@ class BatchRig:
 
     # -- columns of the state (views: writing one writes the rows) -------------------
 
+    h = _Columns(S.TH1, 4, "The legs: theta1, theta2, omega1, omega2 (rad, rad/s), (n, 4).")
+    alpha_h = _Columns(S.ALPHA1, 2, "The legs' angular accelerations (rad/s^2).")
+    tau_muscle = _Columns(S.MUSCLE1, 2, "The subjects' muscle torques (Nm).")
+    tau_int = _Columns(S.F_TI1, 2, "The load cells' readings the next tick takes (Nm).")
+    out = _Columns(S.OUT1, 2, "What the supervisors let through to the drives (Nm).")
+    safety = _Columns(S.SAFETY, 1, "Each row's supervisor state, coded as in exo_core.rig.layout.")
+    phase = _Columns(S.PHASE, 1, "Each subject's gait phase.")
+    strides = _Columns(S.STRIDES, 1, "Strides each subject completed.")
+    stride_time_s = _Columns(S.STRIDE_T, 1, "Each subject's stride time (s).")
+
     @property
     def t_s(self) -> float:
         return float(self.state[0, S.T]) if self.n else 0.0
-
-    @property
-    def h(self) -> np.ndarray:
-        """The legs: theta1, theta2, omega1, omega2 (rad, rad/s), (n, 4)."""
-        return self.state[:, S.TH1 : S.OM2 + 1]
-
-    @property
-    def alpha_h(self) -> np.ndarray:
-        return self.state[:, S.ALPHA1 : S.ALPHA2 + 1]
-
-    @property
-    def tau_muscle(self) -> np.ndarray:
-        return self.state[:, S.MUSCLE1 : S.MUSCLE2 + 1]
-
-    @property
-    def tau_int(self) -> np.ndarray:
-        """The load cells' readings the next tick takes (Nm)."""
-        return self.state[:, S.F_TI1 : S.F_TI2 + 1]
-
-    @property
-    def out(self) -> np.ndarray:
-        """What the supervisors let through to the drives in the latest tick (Nm)."""
-        return self.state[:, S.OUT1 : S.OUT2 + 1]
-
-    @property
-    def safety(self) -> np.ndarray:
-        """Each row's supervisor state, as exo_core.rig.layout codes it (IDLE ... ESTOP)."""
-        return self.state[:, S.SAFETY]
-
-    @property
-    def phase(self) -> np.ndarray:
-        return self.state[:, S.PHASE]
-
-    @property
-    def strides(self) -> np.ndarray:
-        return self.state[:, S.STRIDES]
-
-    @property
-    def stride_time_s(self) -> np.ndarray:
-        return self.state[:, S.STRIDE_T]

@@ -39,7 +39,7 @@ from exo_core.rig.compiled import grf_torques as _grf_torques
 from exo_core.rig.compiled import leaf, leaf_calling, stage
 from exo_core.rig.compiled import paper_drag as _paper_drag
 from exo_core.rig.compiled import passive_drag as _passive_drag
-from exo_core.rig.layout import EST_LEG, EST_LINKS, K, S
+from exo_core.rig.layout import EST_LEG, EST_LINKS, K, Pair, S, Slot
 
 AIR = PRESETS["earth"]
 
@@ -344,10 +344,9 @@ class WorldController:
         """The world rendered, at its intensity (the target of a blend in progress)."""
         return self._target
 
-    @property
-    def blend(self) -> float:
-        """Progress of the latest world change, 0..1 (1: the world is fully rendered)."""
-        return float(self._s[S.BLEND])
+    blend = Slot(
+        S.BLEND, doc="Progress of the latest world change, 0..1 (1: the world is fully rendered)."
+    )
 
     def set_world(self, env: World, t_s: float) -> None:
         """Start blending to ``env`` (a world, or a world at an intensity) from whatever is
@@ -378,28 +377,11 @@ class WorldController:
         clear_filters(self._s)
         self._s[S.ENGAGE_START] = t_s
 
-    @property
-    def tau_ref(self) -> tuple[float, float]:
-        return float(self._s[S.REF1]), float(self._s[S.REF2])
-
-    @property
-    def gravity(self) -> tuple[float, float]:
-        return float(self._s[S.GRAV1]), float(self._s[S.GRAV2])
-
-    @property
-    def buoyancy(self) -> tuple[float, float]:
-        return float(self._s[S.BUOY1]), float(self._s[S.BUOY2])
-
-    @property
-    def drag(self) -> tuple[float, float]:
-        return float(self._s[S.DRAG1]), float(self._s[S.DRAG2])
-
-    @property
-    def limited(self) -> bool:
-        """Whether the soft limit bent tau_ref in the latest tick."""
-        return bool(self._s[S.LIMITED])
-
-    @property
-    def limited_ever(self) -> bool:
-        """Whether it ever did, since construction: a report says so."""
-        return bool(self._s[S.LIMITED_EVER])
+    tau_ref = Pair(S.REF1, doc="Eq. 6's reference interaction torque (Nm) of the latest tick.")
+    gravity = Pair(S.GRAV1, doc="The world's G* as rendered (Nm).")
+    buoyancy = Pair(S.BUOY1, doc="The world's B* as rendered (Nm).")
+    drag = Pair(S.DRAG1, doc="The world's D* as rendered (Nm).")
+    limited = Slot(S.LIMITED, bool, doc="Whether the soft limit bent tau_ref in the latest tick.")
+    limited_ever = Slot(
+        S.LIMITED_EVER, bool, doc="Whether it ever did, since construction: a report says so."
+    )

@@ -95,3 +95,38 @@ TRUE_LEG, TRUE_LINKS, EST_LEG, EST_LINKS = range(4)
 
 # The supervisor's states as stored in s[S.SAFETY] (safety.SafetyState's order).
 IDLE, ACTIVE, FAULT, ESTOP = range(4)
+
+
+class Slot:
+    """A view's attribute that is one scalar of the state: ``phase = Slot(S.PHASE)``.
+
+    Read as ``kind`` (float, bool or int); ``settable`` ones write the state back (as a
+    float). The index is kept as a plain int: a member of an IntEnum costs a quarter of
+    a microsecond each time Python reads it, and the rig process reads these every tick.
+    The view keeps its state as ``_s``.
+    """
+
+    def __init__(self, index: int, kind: type = float, *, settable: bool = False, doc: str = ""):
+        self.index, self.kind, self.settable = int(index), kind, settable
+        self.__doc__ = doc
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, view, owner=None):
+        return self if view is None else self.kind(view._s[self.index])
+
+    def __set__(self, view, value) -> None:
+        if not self.settable:
+            raise AttributeError(f"{self.name} is the tick's to change")
+        view._s[self.index] = float(value)
+
+
+class Pair(Slot):
+    """Two consecutive scalars of the state (hip, knee) as a tuple of floats."""
+
+    def __get__(self, view, owner=None):
+        if view is None:
+            return self
+        s, i = view._s, self.index
+        return float(s[i]), float(s[i + 1])

@@ -35,7 +35,7 @@ from exo_core.rig.compiled import gravity as _gravity
 from exo_core.rig.compiled import grf_torques, leaf, leaf_calling, stage
 from exo_core.rig.compiled import passive_drag as _drag
 from exo_core.rig.compiled import stance_fraction as _stance
-from exo_core.rig.layout import TRUE_LEG, TRUE_LINKS, K, S
+from exo_core.rig.layout import TRUE_LEG, TRUE_LINKS, K, S, Slot
 from exo_core.rig.robot import SensorFrame
 from exo_core.rig.subject import SubjectParameters, VirtualSubject, subject_stage
 
@@ -417,14 +417,12 @@ class SimulatedRobot:
         """Safe torque off: the drives stop producing torque at once."""
         deactivate(self._s)
 
-    @property
-    def active(self) -> bool:
-        return bool(self._s[S.DRIVES_ON])
-
-    @property
-    def command_timed_out(self) -> bool:
-        """Whether the drives disabled their torque for want of a fresh command."""
-        return bool(self._s[S.TIMED_OUT])
+    active = Slot(S.DRIVES_ON, bool, doc="Whether the drives are powered.")
+    command_timed_out = Slot(
+        S.TIMED_OUT,
+        bool,
+        doc="Whether the drives disabled their torque for want of a fresh command.",
+    )
 
     def read(self) -> SensorFrame:
         return frame_of(self._s)
@@ -435,13 +433,8 @@ class SimulatedRobot:
     def truth(self) -> PlantTruth:
         return truth_of(self._s)
 
-    @property
-    def t_s(self) -> float:
-        return float(self._s[S.T])
-
-    @property
-    def body_weight_support(self) -> float:
-        return float(self._s[S.SUPPORT])
+    t_s = Slot(S.T, doc="The robot's clock (s).")
+    body_weight_support = Slot(S.SUPPORT, doc="The share of body weight the harness holds.")
 
     def set_body_weight_support(self, fraction: float) -> None:
         self._s[S.SUPPORT] = check_number("body_weight_support", fraction, 0.0, 1.0)

@@ -30,6 +30,7 @@ from exo_core.rig.layout import (
     TRUE_LEG,
     TRUE_LINKS,
     S,
+    Slot,
     state_size,
 )
 from exo_core.rig.plant import (
@@ -321,9 +322,7 @@ class Rig:
     def safety(self) -> SafetySupervisor:
         return self._safety
 
-    @property
-    def t_s(self) -> float:
-        return float(self._s[_T])
+    t_s = Slot(S.T, doc="The robot's clock (s).")
 
     @property
     def world(self) -> World:
@@ -337,9 +336,7 @@ class Rig:
     def body_weight_support(self) -> float:
         return self._robot.body_weight_support
 
-    @property
-    def strides_completed(self) -> int:
-        return int(self._s[_STRIDES])
+    strides_completed = Slot(S.STRIDES, int, doc="Strides completed since the start.")
 
     @property
     def truth(self) -> PlantTruth:
@@ -469,9 +466,7 @@ class Rig:
 
 # Python reads members of an IntEnum slowly (a quarter of a microsecond each); what is
 # read every tick takes plain indices once.
-_T, _STRIDES, _OUT1, _OUT2, _NOISE_AT, _EVENT = (
-    int(i) for i in (S.T, S.STRIDES, S.OUT1, S.OUT2, S.NOISE_AT, S.EVENT)
-)
+_OUT1, _OUT2, _NOISE_AT, _EVENT = (int(i) for i in (S.OUT1, S.OUT2, S.NOISE_AT, S.EVENT))
 _SCALARS = int(S.COUNT)
 _PUBLISHED = operator.itemgetter(
     *(

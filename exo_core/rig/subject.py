@@ -47,6 +47,7 @@ from exo_core.rig.layout import (
     TRUE_LEG,
     K,
     S,
+    Slot,
 )
 
 __all__ = ["PHASE_BINS", "SubjectParameters", "VirtualSubject"]
@@ -294,17 +295,9 @@ class VirtualSubject:
 
     # -- configuration --------------------------------------------------------------
 
-    @property
-    def walking(self) -> bool:
-        return bool(self._s[S.WALKING])
+    walking = Slot(S.WALKING, bool, settable=True, doc="Whether the subject walks (or stands).")
 
-    @walking.setter
-    def walking(self, walking: bool) -> None:
-        self._s[S.WALKING] = float(walking)
-
-    @property
-    def stride_time_s(self) -> float:
-        return float(self._s[S.STRIDE_T])
+    stride_time_s = Slot(S.STRIDE_T, doc="The stride time walked at (s).")
 
     def set_stride_time(self, stride_time_s: float) -> None:
         """Walk at a new stride time (s); the internal model is rebuilt for it."""
@@ -328,18 +321,9 @@ class VirtualSubject:
 
     # -- what the tick moved on ------------------------------------------------------
 
-    @property
-    def phase(self) -> float:
-        return float(self._s[S.PHASE])
-
-    @property
-    def cadence(self) -> float:
-        """0 standing .. 1 walking at the reference stride time."""
-        return float(self._s[S.CADENCE])
-
-    @property
-    def strides_completed(self) -> int:
-        return int(self._s[S.STRIDES])
+    phase = Slot(S.PHASE, doc="The gait phase, 0 at heel strike .. 1.")
+    cadence = Slot(S.CADENCE, doc="0 standing .. 1 walking at the reference stride time.")
+    strides_completed = Slot(S.STRIDES, int, doc="Strides completed since the start.")
 
     @property
     def target(self) -> tuple[float, ...]:

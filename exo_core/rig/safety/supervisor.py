@@ -13,7 +13,7 @@ import numpy as np
 
 from exo_core.errors import ParameterError
 from exo_core.rig import layout
-from exo_core.rig.layout import CONSTANTS_SIZE, SCALARS, K, S
+from exo_core.rig.layout import CONSTANTS_SIZE, SCALARS, K, S, Slot
 from exo_core.rig.robot import CommandFrame, SensorFrame
 from exo_core.rig.safety.checks import (
     JOINTS,
@@ -100,10 +100,9 @@ class SafetySupervisor:
         """True while a stop ramp is still bringing the output to zero (reset is refused)."""
         return self._s[S.RAMP_LEFT] > 0
 
-    @property
-    def power_off_requested(self) -> bool:
-        """Whether a drive that does not follow its command had the drives powered off."""
-        return bool(self._s[S.POWER_OFF])
+    power_off_requested = Slot(
+        S.POWER_OFF, bool, doc="Whether a drive that does not follow its command had them cut."
+    )
 
     @property
     def events(self) -> tuple[SafetyEvent, ...]:
