@@ -59,7 +59,7 @@ def gravity_scalar(leg: LegModel, theta1: float, theta2: float, g: float) -> tup
     return g * (leg.x1 * math.sin(theta1) + leg.y1 * math.cos(theta1)) + knee, knee
 
 
-def _strip_integrals(a: float, b: float, length: float) -> tuple[float, float]:
+def strip_integrals(a: float, b: float, length: float) -> tuple[float, float]:
     """I0 = int_0^L u|u| ds and I1 = int_0^L u|u| s ds for u = a + b s, exactly.
 
     Where u keeps its sign the integrands are polynomials; where it crosses zero inside
@@ -89,7 +89,7 @@ def passive_drag_scalar(
     l1_sq = l1 * l1
     thigh = drag_factor * leg.r1 * l1_sq * l1_sq * 0.25 * omega1 * abs(omega1)
     cos2 = math.cos(theta2)
-    i0, i1 = _strip_integrals(l1 * omega1 * cos2, omega1 + omega2, leg.shank_length_m)
+    i0, i1 = strip_integrals(l1 * omega1 * cos2, omega1 + omega2, leg.shank_length_m)
     return thigh + k2 * (l1 * cos2 * i0 + i1), k2 * i1
 
 

@@ -90,8 +90,8 @@ def leg_record(leg) -> tuple:
 
 
 gravity = leaf(dynamics.gravity_scalar)
-strip_integrals = leaf(dynamics._strip_integrals)
-passive_drag = leaf_calling(dynamics.passive_drag_scalar, _strip_integrals=strip_integrals)
+strip_integrals = leaf(dynamics.strip_integrals)
+passive_drag = leaf_calling(dynamics.passive_drag_scalar, strip_integrals=strip_integrals)
 paper_drag = leaf(dynamics.paper_drag_scalar)
 stance_fraction = leaf(grf.vertical_grf_fraction)
 grf_torques = leaf(grf.grf_joint_torques)
