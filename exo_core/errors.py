@@ -35,8 +35,7 @@ def check_number(
     open at an end with ``open_low`` / ``open_high``), else ParameterError saying what is
     allowed (and ``why``, appended). A bool is refused: True as a mass is a caller's
     mistake, not 1 kg."""
-    interval = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
-    allowed = f"a finite number in {interval} {unit}".rstrip()
+    allowed = f"a finite number{_bounds(low, high, open_low, open_high)} {unit}".rstrip()
     number = math.nan
     if isinstance(value, int | float) and not isinstance(value, bool):
         try:
@@ -49,6 +48,17 @@ def check_number(
     if not (math.isfinite(number) and inside):
         raise ParameterError(field, f"must be {allowed}, got {value!r}{why}")
     return number
+
+
+def _bounds(low: float, high: float, open_low: bool, open_high: bool) -> str:
+    """ " in [lo, hi]", " > lo", " <= hi" or nothing: the bounds a person needs to read."""
+    if math.isinf(high) and math.isinf(low):
+        return ""
+    if math.isinf(high):
+        return f" {'>' if open_low else '>='} {low:g}"
+    if math.isinf(low):
+        return f" {'<' if open_high else '<='} {high:g}"
+    return f" in {'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
 
 
 def check_int(field: str, value: Any, low: int, high: int | None = None) -> int:

@@ -322,6 +322,7 @@ class WorldController:
         k: np.ndarray,
         leg: LegModel,
         links: LinkInertia,
+        dt_s: float,
         params: ControllerParameters = ControllerParameters(),
         world: World = AIR,
     ):
@@ -329,7 +330,7 @@ class WorldController:
         self.leg = leg
         self.links = links
         self.params = params
-        controller_constants(k, params, k[K.DT])
+        controller_constants(k, params, dt_s)
         self._target = world
         s[S.WORLD_G], s[S.WORLD_RATIO], s[S.WORLD_DRAG] = (
             world.g_m_s2,

@@ -450,8 +450,8 @@ class SimulatedRobot:
         if kind == "loadcell_bias":
             value = 5.0 if value is None else check_number("value", value, -100.0, 100.0, "Nm")
         elif kind == "actuator_stuck":
-            if value is not None:  # its sign: which way the drive is stuck
-                check_number("value", value)
+            if value is not None:
+                check_number("value", value, why=": a stuck drive's value is its sign")
             sign = -1.0 if value is not None and value < 0 else 1.0
             value = sign * (self.exo.saturation_hip_nm, self.exo.saturation_knee_nm)[j]
         elif kind == "encoder_frozen":

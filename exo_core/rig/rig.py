@@ -271,7 +271,13 @@ class Rig:
         estimate, links_estimate = controller_estimates(config)
         self.estimated_leg = estimate
         self._controller = WorldController(
-            s, k, estimate, links_estimate, config.controller, world=PRESETS[config.world]
+            s,
+            k,
+            estimate,
+            links_estimate,
+            config.dt_s,
+            config.controller,
+            world=PRESETS[config.world],
         )
         self._safety = SafetySupervisor(config.limits, config.dt_s, s, k)
         self.legs = np.zeros(4, LEG_DTYPE)

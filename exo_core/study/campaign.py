@@ -23,6 +23,7 @@ from exo_core.errors import ParameterError
 from exo_core.model import dynamics
 from exo_core.model.body import LegModel
 from exo_core.model.environments import PRESET_ORDER, PRESETS, RenderedWorld, World
+from exo_core.model.gait import normal_gait
 from exo_core.rig.batch import BatchRig
 from exo_core.rig.feasibility import Predictor
 from exo_core.rig.rig import RigConfig
@@ -206,12 +207,15 @@ def run_campaign(
     guesses = perceiver.judge_labels(trials.tau_muscle)
     score = blind.score(list(zip(trial_world, guesses, strict=True)), worlds)
 
-    stride_time = BatchRig(legs[:1], [PRESETS["earth"]], config).stride_time_s[0]
+    # Each subject walks the speed at its own stride time (it goes with stature).
+    stride_times = [
+        normal_gait(config.walking_speed_m_s, leg.stature_m).stride_time_s for leg in legs
+    ]
     emg_r: dict[str, dict[str, float]] = {}
     examples: dict[str, EmgCheck] = {}
     for k, w in enumerate(worlds):
         checks = [
-            emg_check(legs[i], rendered[i][w], familiar, i * len(worlds) + k, stride_time, rng)
+            emg_check(legs[i], rendered[i][w], familiar, i * len(worlds) + k, stride_times[i], rng)
             for i in range(subjects)
         ]
         emg_r[w] = {m: float(np.mean([c.comparison.r[m] for c in checks])) for m in ("ham", "rf")}

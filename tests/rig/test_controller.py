@@ -25,8 +25,7 @@ LINKS = ExoParameters().links(PAPER_SUBJECT.thigh_length_m, PAPER_SUBJECT.shank_
 
 def _controller(world=AIR, params=ControllerParameters()):
     s, k = np.zeros(state_size(1)), np.zeros(CONSTANTS_SIZE)
-    k[K.DT] = DT
-    controller = WorldController(s, k, PAPER_SUBJECT, LINKS, params, world)
+    controller = WorldController(s, k, PAPER_SUBJECT, LINKS, DT, params, world)
     legs = np.zeros(4, LEG_DTYPE)
     legs[EST_LEG] = leg_record(PAPER_SUBJECT)
     legs[EST_LINKS] = leg_record(LINKS)

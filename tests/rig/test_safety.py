@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from exo_core.errors import ParameterError
+from exo_core.rig.robot import ZERO_COMMAND as ZERO
 from exo_core.rig.robot import CommandFrame, SensorFrame
 from exo_core.rig.safety import (
     EVENT_HISTORY_MAX,
@@ -124,19 +125,19 @@ def test_defaults_are_the_specified_limits():
         ({"hip_torque_max_nm": 85.0}, "hip_torque_max_nm", "(0, 80]"),
         ({"knee_torque_max_nm": 0.0}, "knee_torque_max_nm", "(0, 60]"),
         ({"knee_torque_max_nm": math.nan}, "knee_torque_max_nm", "nan"),
-        ({"hip_torque_rate_max_nm_s": -1.0}, "hip_torque_rate_max_nm_s", "(0, inf)"),
+        ({"hip_torque_rate_max_nm_s": -1.0}, "hip_torque_rate_max_nm_s", "> 0 Nm/s"),
         ({"hip_velocity_max_rad_s": 30.0}, "hip_velocity_max_rad_s", "(0, 25)"),
         ({"hip_angle_max_rad": 2.0}, "hip_angle_max_rad", "(-0.7, 1.9)"),
         ({"knee_angle_min_rad": -3.0}, "knee_angle_min_rad", "(-2.6, 0.5)"),
         ({"hip_angle_min_rad": 1.3}, "hip_angle_max_rad", "(1.3, 1.9)"),
-        ({"grf_plausible_max_n": -100.0}, "grf_plausible_max_n", "(-50, inf)"),
+        ({"grf_plausible_max_n": -100.0}, "grf_plausible_max_n", "> -50 N"),
         ({"sensor_stale_frames": 0}, "sensor_stale_frames", ">= 1"),
         ({"sensor_stale_frames": True}, "sensor_stale_frames", ">= 1"),
         ({"sensor_stale_frames": 1.5}, "sensor_stale_frames", ">= 1"),
-        ({"tick_overrun_max_s": 0.0}, "tick_overrun_max_s", "(0, inf)"),
-        ({"ramp_time_s": 0.01}, "ramp_time_s", "[0.0175, inf)"),
+        ({"tick_overrun_max_s": 0.0}, "tick_overrun_max_s", "> 0 s"),
+        ({"ramp_time_s": 0.01}, "ramp_time_s", ">= 0.0175 s"),
         ({"stop_mode": "brake"}, "stop_mode", "'zero' or 'damping'"),
-        ({"damping_nm_s_rad": -1.0}, "damping_nm_s_rad", "[0, inf)"),
+        ({"damping_nm_s_rad": -1.0}, "damping_nm_s_rad", ">= 0 Nm s/rad"),
     ],
 )
 def test_bad_limits_name_the_field_and_range(overrides, field, fragment):
@@ -737,3 +738,30 @@ def test_drive_that_ignores_its_command_faults_and_asks_for_power_off():
     assert sup.state is SafetyState.FAULT
     assert sup.power_off_requested
     assert "hip drive does not follow its command" in sup.cause
+
+
+@pytest.mark.parametrize(("joint", "slot"), [("hip", "tau_motor1"), ("knee", "tau_motor2")])
+def test_a_drive_that_reports_no_number_faults_and_asks_for_power_off(joint, slot):
+    limits = dataclasses.replace(TEST_LIMITS, actuator_tolerance_nm=12.0)
+    sup = SafetySupervisor(limits, dt_s=DT)
+    sup.activate(0.0)
+    healthy = {"tau_motor1": 0.0, "tau_motor2": 0.0}
+    frame = {"theta1": 0.2, "theta2": -0.4, "omega1": 0.0, "omega2": 0.0}
+    frame |= {"tau_int1": 0.0, "tau_int2": 0.0, "grf_n": 0.0}
+    for k in range(1, 5):
+        sup.filter(SensorFrame(t_s=k * DT, encoder_seq=k, loadcell_seq=k, **frame, **healthy), ZERO)
+    broken = healthy | {slot: math.nan}
+    sup.filter(SensorFrame(t_s=5 * DT, encoder_seq=5, loadcell_seq=5, **frame, **broken), ZERO)
+    assert sup.state is SafetyState.FAULT and sup.power_off_requested
+    assert f"{joint} drive does not follow its command: reports nan Nm" in sup.cause
+
+
+def test_without_drive_torques_to_check_a_nan_there_is_not_read():
+    """actuator_tolerance_nm=None: the robot's drives report nothing, so nothing is checked."""
+    sup = SafetySupervisor(dataclasses.replace(TEST_LIMITS, actuator_tolerance_nm=None), dt_s=DT)
+    sup.activate(0.0)
+    frame = {"theta1": 0.2, "theta2": -0.4, "omega1": 0.0, "omega2": 0.0, "tau_int1": 0.0}
+    frame |= {"tau_int2": 0.0, "grf_n": 0.0, "tau_motor1": math.nan, "tau_motor2": math.nan}
+    for k in range(1, 5):
+        sup.filter(SensorFrame(t_s=k * DT, encoder_seq=k, loadcell_seq=k, **frame), ZERO)
+    assert sup.state is SafetyState.ACTIVE

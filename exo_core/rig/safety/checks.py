@@ -170,11 +170,13 @@ def _find_fault(s, k, u1, u2, tick_late_s):
         return 4 * LC_KEY + STALLED, s[S.LC_STILL], 0.0
     if tick_late_s > k[K.OVERRUN]:
         return 4 * LATE_KEY + STALLED, tick_late_s, 0.0
-    # A drive whose reported torque strays from what it was sent, frame after frame.
+    # A drive whose reported torque strays from what it was sent, frame after frame (or
+    # reports no number at all: "not within" catches a NaN, "beyond" would not). An
+    # infinite tolerance is a robot whose drives report nothing: no check.
     tol = k[K.DRIVE_TOL]
     for j in range(2):
         measured, expected = s[S.F_TM1 + j], s[S.PRED1 + j]
-        if abs(measured - expected) > tol:
+        if tol < math.inf and not abs(measured - expected) <= tol:
             # A drive that ignores its command cannot ramp down: only cutting its power can.
             s[S.POWER_OFF] = 1.0
             s[S.PRED1] = s[S.PRED2] = 0.0
