@@ -98,7 +98,7 @@ class SafetySupervisor:
     @property
     def ramping(self) -> bool:
         """True while a stop ramp is still bringing the output to zero (reset is refused)."""
-        return self._s[S.RAMP_LEFT] > 0
+        return bool(self._s[S.RAMP_LEFT] > 0)
 
     power_off_requested = Slot(
         S.POWER_OFF, bool, doc="Whether a drive that does not follow its command had them cut."
