@@ -39,7 +39,7 @@ from exo_core.rig.compiled import grf_torques as _grf_torques
 from exo_core.rig.compiled import leaf, leaf_calling, stage
 from exo_core.rig.compiled import paper_drag as _paper_drag
 from exo_core.rig.compiled import passive_drag as _passive_drag
-from exo_core.rig.layout import EST_LEG, EST_LINKS, K, Pair, S, Slot
+from exo_core.rig.layout import EST_LEG, EST_LINKS, K, Pair, S, Slot, fill
 
 AIR = PRESETS["earth"]
 
@@ -168,7 +168,6 @@ def controller_constants(k: np.ndarray, p: ControllerParameters, dt_s: float) ->
         return 1.0 - math.exp(-2.0 * math.pi * hz * dt_s)
 
     values = {
-        K.DT: dt_s,
         # The insole filter's two stages, each at twice grf_filter_hz (see its comment).
         K.A_GRF: lag(2.0 * p.grf_filter_hz),
         K.A_ACC: lag(p.acceleration_filter_hz),
@@ -192,8 +191,7 @@ def controller_constants(k: np.ndarray, p: ControllerParameters, dt_s: float) ->
         K.AIR_DRAG: AIR.drag_factor,
         K.DRAG_MODEL: float(p.drag_model == "paper"),  # else passive
     }
-    for index, value in values.items():
-        k[index] = value
+    fill(k, values)
 
 
 @stage

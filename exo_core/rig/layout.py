@@ -17,6 +17,8 @@ docs/architecture.md, "The tick".
 
 import enum
 
+import numpy as np
+
 PHASE_BINS = 100
 """Bins of the gait cycle the subject's tables are kept in (101 knots: the cycle closes)."""
 
@@ -81,13 +83,27 @@ K = _numbered(
     " HISTORY_CAP STIFF1 STIFF2 DAMP1 DAMP2 RKP1 RKP2 RKD1 RKD2 STRENGTH1 STRENGTH2"
     " ADAPT_GAIN START_STOP LEARN_LEAD"
     " SAT1 SAT2 SUBSTEPS CK1 CK2 CC1 CC2 COUL1 COUL2 VISC1 VISC2 ENC_STEP BIAS1 BIAS2"
-    " LC_NOISE INSOLE_NOISE AIR_BUOY TRANSPARENT CMD_TIMEOUT",
+    " LC_NOISE INSOLE_NOISE AIR_BUOY REAL_AIR_DRAG TRANSPARENT CMD_TIMEOUT",
 )
 """Constants: the configuration and the filter gains derived from it."""
 
 # The gait reference over phase at unit stride time, (theta, omega, alpha) x knots x joints.
 REFERENCE = int(K.COUNT)
 CONSTANTS_SIZE = REFERENCE + 3 * (PHASE_BINS + 1) * 2
+
+
+def new_constants(dt_s: float) -> np.ndarray:
+    """A constants array for a tick of ``dt_s``; each stage's ``*_constants`` fills its own."""
+    k = np.zeros(CONSTANTS_SIZE)
+    k[K.DT] = dt_s
+    return k
+
+
+def fill(k: np.ndarray, values: dict) -> None:
+    """Write ``{K.name: value}`` into the constants ``k``."""
+    for index, value in values.items():
+        k[index] = value
+
 
 # The legs a tick reads (records of compiled.LEG_DTYPE): the true leg, the true frame,
 # the controller's estimates of both.

@@ -35,7 +35,7 @@ from exo_core.rig.compiled import gravity as _gravity
 from exo_core.rig.compiled import grf_torques, leaf, leaf_calling, stage
 from exo_core.rig.compiled import passive_drag as _drag
 from exo_core.rig.compiled import stance_fraction as _stance
-from exo_core.rig.layout import TRUE_LEG, TRUE_LINKS, K, S, Slot
+from exo_core.rig.layout import TRUE_LEG, TRUE_LINKS, K, S, Slot, fill
 from exo_core.rig.robot import SensorFrame
 from exo_core.rig.subject import SubjectParameters, VirtualSubject, subject_stage
 
@@ -205,7 +205,6 @@ AIR = PRESETS["earth"]  # what the real leg walks in
 def plant_constants(k: np.ndarray, exo: ExoParameters, dt_s: float) -> None:
     """Fill the plant's constants in ``k``: the hardware and its sensors' filters."""
     values = {
-        K.DT: dt_s,
         K.A_VEL: 1.0 - math.exp(-2.0 * math.pi * exo.velocity_filter_hz * dt_s),
         K.A_MOTOR: 1.0 - math.exp(-2.0 * math.pi * exo.actuator_bandwidth_hz * dt_s / exo.substeps),
         K.SAT1: exo.saturation_hip_nm,
@@ -226,12 +225,11 @@ def plant_constants(k: np.ndarray, exo: ExoParameters, dt_s: float) -> None:
         K.INSOLE_NOISE: exo.insole_noise_n,
         # Air acts on the real leg too: tiny, but the controller removes it (Eq. 6).
         K.AIR_BUOY: 1.0 - AIR.buoyancy_ratio,
-        K.AIR_DRAG: AIR.drag_factor,
+        K.REAL_AIR_DRAG: AIR.drag_factor,
         K.TRANSPARENT: float(exo.transparent),
         K.CMD_TIMEOUT: exo.command_timeout_s,
     }
-    for index, value in values.items():
-        k[index] = value
+    fill(k, values)
 
 
 @stage
@@ -254,7 +252,7 @@ def plant_stage(s, k, legs, noise):
     leg, links = legs[TRUE_LEG], legs[TRUE_LINKS]
     tau_m1, tau_m2 = subject_stage(s, k, legs)
     force = _stance(s[S.PHASE]) * leg.body_mass_kg * EARTH_G_M_S2 * (1.0 - s[S.SUPPORT])
-    d1, d2 = _drag(leg, s[S.TH2], s[S.OM1], s[S.OM2], k[K.AIR_DRAG])
+    d1, d2 = _drag(leg, s[S.TH2], s[S.OM1], s[S.OM2], k[K.REAL_AIR_DRAG])
     active = s[S.DRIVES_ON] != 0.0
     cmd1 = cmd2 = 0.0
     if active:
@@ -324,11 +322,14 @@ def measure(s, k, noise, cuff1, cuff2, force):
     lc1 = cuff1 + k[K.BIAS1] + k[K.LC_NOISE] * noise[at]
     lc2 = cuff2 + k[K.BIAS2] + k[K.LC_NOISE] * noise[at + 1]
     at += 2
-    lc1 += s[S.LC_BIAS1]
-    lc2 += s[S.LC_BIAS2]
-    if s[S.LC_NAN1] != 0.0:
+    # The simulated faults (a NaN slot: none).
+    if not math.isnan(s[S.LC_BIAS1]):
+        lc1 += s[S.LC_BIAS1]
+    if not math.isnan(s[S.LC_BIAS2]):
+        lc2 += s[S.LC_BIAS2]
+    if not math.isnan(s[S.LC_NAN1]):
         lc1 = math.nan
-    if s[S.LC_NAN2] != 0.0:
+    if not math.isnan(s[S.LC_NAN2]):
         lc2 = math.nan
     s[S.LC_SEQ] += 1.0
     insole = 0.0
@@ -360,12 +361,7 @@ _FAULT_SLOTS = {
     "loadcell_nan": (S.LC_NAN1, S.LC_NAN2),
     "actuator_stuck": (S.STUCK1, S.STUCK2),
 }
-_NO_FAULT = {
-    "encoder_frozen": math.nan,
-    "loadcell_bias": 0.0,
-    "loadcell_nan": 0.0,
-    "actuator_stuck": math.nan,
-}
+# A fault's slot holds its value (a broken load cell's: 1), NaN while it is not injected.
 
 
 class SimulatedRobot:
@@ -456,22 +452,25 @@ class SimulatedRobot:
             value = sign * (self.exo.saturation_hip_nm, self.exo.saturation_knee_nm)[j]
         elif kind == "encoder_frozen":
             value = self._s[S.ENC1 + j]
-        else:
-            value = math.nan
-        self._s[_FAULT_SLOTS[kind][j]] = 1.0 if kind == "loadcell_nan" else float(value)
-        self._faults[(kind, j)] = float(value)
+        else:  # loadcell_nan: broken, whatever the value
+            value = 1.0
+        self._s[_FAULT_SLOTS[kind][j]] = float(value)
 
     def clear_faults(self) -> None:
-        for kind, slots in _FAULT_SLOTS.items():
+        for slots in _FAULT_SLOTS.values():
             for slot in slots:
-                self._s[slot] = _NO_FAULT[kind]
-        self._faults: dict[tuple[str, int], float] = {}
+                self._s[slot] = math.nan
 
     @property
     def faults(self) -> dict[tuple[str, int], float]:
         """The injected faults by (kind, joint index): a bias's or a stuck drive's torque
         (Nm), a frozen encoder's angle (rad), NaN for a broken load cell."""
-        return dict(self._faults)
+        return {
+            (kind, j): math.nan if kind == "loadcell_nan" else float(self._s[slot])
+            for kind, slots in _FAULT_SLOTS.items()
+            for j, slot in enumerate(slots)
+            if not math.isnan(self._s[slot])
+        }
 
     def refill_noise(self) -> None:
         """Move the unread normals to the front and draw the rest afresh, in place."""

@@ -24,13 +24,13 @@ from exo_core.model.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
 from exo_core.rig.compiled import LEG_DTYPE, leg_record
 from exo_core.rig.controller import ControllerParameters, WorldController
 from exo_core.rig.layout import (
-    CONSTANTS_SIZE,
     EST_LEG,
     EST_LINKS,
     TRUE_LEG,
     TRUE_LINKS,
     S,
     Slot,
+    new_constants,
     state_size,
 )
 from exo_core.rig.plant import (
@@ -57,34 +57,36 @@ from exo_core.rig.tick import tick as _tick
 
 __all__ = ["FAULT_KINDS", "PUBLISHED_FIELDS", "Rig", "RigConfig", "Snapshot"]
 
-# What Rig.published gives, in order (pairs hip, knee): the console's numbers of a tick.
-PUBLISHED_FIELDS = (
-    "t_s",
-    "theta_hip",
-    "theta_knee",
-    "omega_hip",
-    "omega_knee",
-    "target_hip",
-    "target_knee",
-    "tau_int_hip",
-    "tau_int_knee",
-    "tau_ref_hip",
-    "tau_ref_knee",
-    "tau_motor_hip",
-    "tau_motor_knee",
-    "tau_muscle_hip",
-    "tau_muscle_knee",
-    "gravity_hip",
-    "gravity_knee",
-    "buoyancy_hip",
-    "buoyancy_knee",
-    "drag_hip",
-    "drag_knee",
-    "grf_n",
-    "render_limited",
-    "blend",
-    "gait_phase",
-)
+# What Rig.published gives, in order (pairs hip, knee): the console's numbers of a tick,
+# and the slot of the state each comes from.
+_PUBLISHED_SLOTS = {
+    "t_s": S.T,
+    "theta_hip": S.TH1,
+    "theta_knee": S.TH2,
+    "omega_hip": S.OM1,
+    "omega_knee": S.OM2,
+    "target_hip": S.TGT0,
+    "target_knee": S.TGT1,
+    "tau_int_hip": S.F_TI1,
+    "tau_int_knee": S.F_TI2,
+    "tau_ref_hip": S.REF1,
+    "tau_ref_knee": S.REF2,
+    "tau_motor_hip": S.MOTOR1,
+    "tau_motor_knee": S.MOTOR2,
+    "tau_muscle_hip": S.MUSCLE1,
+    "tau_muscle_knee": S.MUSCLE2,
+    "gravity_hip": S.GRAV1,
+    "gravity_knee": S.GRAV2,
+    "buoyancy_hip": S.BUOY1,
+    "buoyancy_knee": S.BUOY2,
+    "drag_hip": S.DRAG1,
+    "drag_knee": S.DRAG2,
+    "grf_n": S.F_GRF,
+    "render_limited": S.LIMITED,
+    "blend": S.BLEND,
+    "gait_phase": S.PHASE,
+}
+PUBLISHED_FIELDS = tuple(_PUBLISHED_SLOTS)
 
 # With the hip held, the controller cancels the ground reaction's joint torques (Eq. 6).
 # Below 83 % support that alone comes within 10 % of the render limit's soft bend at
@@ -254,7 +256,7 @@ class Rig:
         elif state.shape != (size,):
             raise ValueError(f"a rig's state has {size} numbers, got {state.shape}")
         self._s = s = state
-        self._k = k = np.zeros(CONSTANTS_SIZE)
+        self._k = k = new_constants(config.dt_s)
         gait = normal_gait(config.walking_speed_m_s, config.leg.stature_m)
         self._robot = SimulatedRobot(
             s,
@@ -351,7 +353,7 @@ class Rig:
     @property
     def last_command(self) -> CommandFrame:
         """What the supervisor let through to the robot in the latest tick (Nm)."""
-        return CommandFrame(float(self._s[_OUT1]), float(self._s[_OUT2]))
+        return self._safety.last_output
 
     @property
     def safety_state(self) -> tuple[SafetyState, str | None]:
@@ -472,18 +474,9 @@ class Rig:
 
 # Python reads members of an IntEnum slowly (a quarter of a microsecond each); what is
 # read every tick takes plain indices once.
-_OUT1, _OUT2, _NOISE_AT, _EVENT = (int(i) for i in (S.OUT1, S.OUT2, S.NOISE_AT, S.EVENT))
+_NOISE_AT, _EVENT = int(S.NOISE_AT), int(S.EVENT)
 _SCALARS = int(S.COUNT)
-_PUBLISHED = operator.itemgetter(
-    *(
-        int(i)
-        for i in (
-            *(S.T, S.TH1, S.TH2, S.OM1, S.OM2, S.TGT0, S.TGT1, S.F_TI1, S.F_TI2, S.REF1),
-            *(S.REF2, S.MOTOR1, S.MOTOR2, S.MUSCLE1, S.MUSCLE2, S.GRAV1, S.GRAV2, S.BUOY1),
-            *(S.BUOY2, S.DRAG1, S.DRAG2, S.F_GRF, S.LIMITED, S.BLEND, S.PHASE),
-        )
-    )
-)
+_PUBLISHED = operator.itemgetter(*(int(i) for i in _PUBLISHED_SLOTS.values()))
 """A state's scalars (as a list) in PUBLISHED_FIELDS' order."""
 
 

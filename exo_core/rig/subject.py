@@ -48,6 +48,7 @@ from exo_core.rig.layout import (
     K,
     S,
     Slot,
+    fill,
 )
 
 __all__ = ["PHASE_BINS", "SubjectParameters", "VirtualSubject"]
@@ -122,8 +123,7 @@ def subject_constants(k: np.ndarray, params: SubjectParameters, gait: FourierGai
         K.START_STOP: p.start_stop_time_s,
         K.LEARN_LEAD: LEARNING_LEAD_S,
     }
-    for index, value in values.items():
-        k[index] = value
+    fill(k, values)
     k[REFERENCE:] = np.array(_unit_reference(gait)).ravel()
 
 
@@ -286,7 +286,6 @@ class VirtualSubject:
         self.leg = leg
         self.params = params
         self.dt_s = dt_s
-        k[K.DT] = dt_s
         subject_constants(k, params, gait, dt_s)
         self._unit = _unit_reference(gait)
         s[S.STRIDE_T] = gait.stride_time_s

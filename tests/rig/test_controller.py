@@ -16,7 +16,7 @@ from exo_core.rig.controller import (
     controller_stage,
     smoothstep,
 )
-from exo_core.rig.layout import CONSTANTS_SIZE, EST_LEG, EST_LINKS, K, S, state_size
+from exo_core.rig.layout import EST_LEG, EST_LINKS, K, S, new_constants, state_size
 from exo_core.rig.plant import ExoParameters
 
 DT = 0.001
@@ -24,7 +24,7 @@ LINKS = ExoParameters().links(PAPER_SUBJECT.thigh_length_m, PAPER_SUBJECT.shank_
 
 
 def _controller(world=AIR, params=ControllerParameters()):
-    s, k = np.zeros(state_size(1)), np.zeros(CONSTANTS_SIZE)
+    s, k = np.zeros(state_size(1)), new_constants(DT)
     controller = WorldController(s, k, PAPER_SUBJECT, LINKS, DT, params, world)
     legs = np.zeros(4, LEG_DTYPE)
     legs[EST_LEG] = leg_record(PAPER_SUBJECT)

@@ -8,7 +8,7 @@ from exo_core.model.body import PAPER_SUBJECT
 from exo_core.model.environments import PRESETS
 from exo_core.model.gait import normal_gait
 from exo_core.rig.compiled import LEG_DTYPE, leg_record
-from exo_core.rig.layout import CONSTANTS_SIZE, LEARNED, PHASE_BINS, TRUE_LEG, S, state_size
+from exo_core.rig.layout import LEARNED, PHASE_BINS, TRUE_LEG, S, new_constants, state_size
 from exo_core.rig.subject import SubjectParameters, VirtualSubject, history_cap, subject_stage
 
 DT = 0.001
@@ -17,7 +17,7 @@ GAIT = normal_gait(1.0)
 
 
 def _subject():
-    s, k = np.zeros(state_size(history_cap(PARAMS, DT))), np.zeros(CONSTANTS_SIZE)
+    s, k = np.zeros(state_size(history_cap(PARAMS, DT))), new_constants(DT)
     subject = VirtualSubject(s, k, PAPER_SUBJECT, GAIT, PARAMS, DT)
     legs = np.zeros(4, LEG_DTYPE)
     legs[TRUE_LEG] = leg_record(PAPER_SUBJECT)

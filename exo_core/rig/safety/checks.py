@@ -13,7 +13,7 @@ import numpy as np
 
 from exo_core.rig import layout
 from exo_core.rig.compiled import leaf, stage
-from exo_core.rig.layout import K, S
+from exo_core.rig.layout import K, S, fill
 from exo_core.rig.safety.limits import SafetyLimits
 
 LIMIT_REARM_S = 0.05
@@ -122,8 +122,7 @@ def safety_constants(k: np.ndarray, limits: SafetyLimits, dt_s: float) -> None:
         K.DAMPING: lim.damping_nm_s_rad if lim.stop_mode == "damping" else math.nan,
         K.REARM: max(1, round(LIMIT_REARM_S / dt_s)),
     }
-    for index, value in values.items():
-        k[index] = value
+    fill(k, values)
 
 
 @stage

@@ -6,14 +6,15 @@ own :func:`~.checks.transition`), the log written from the tick's event slots, a
 ``filter`` for a supervisor used on its own.
 """
 
+import dataclasses
 import math
 from typing import Literal
 
 import numpy as np
 
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, check_number
 from exo_core.rig import layout
-from exo_core.rig.layout import CONSTANTS_SIZE, SCALARS, K, S, Slot
+from exo_core.rig.layout import SCALARS, S, Slot, new_constants
 from exo_core.rig.robot import CommandFrame, SensorFrame
 from exo_core.rig.safety.checks import (
     JOINTS,
@@ -30,12 +31,9 @@ from exo_core.rig.safety.events import (
     describe_finding,
     limit_causes,
 )
-from exo_core.rig.safety.limits import SafetyLimits, _require
+from exo_core.rig.safety.limits import SafetyLimits
 
-_FRAME_FIELDS = (
-    *("t_s", "theta1", "theta2", "omega1", "omega2", "tau_int1", "tau_int2", "grf_n"),
-    *("encoder_seq", "loadcell_seq", "tau_motor1", "tau_motor2"),
-)  # the frame slots' order
+_FRAME_FIELDS = tuple(f.name for f in dataclasses.fields(SensorFrame))
 _STATES = tuple(SafetyState)  # by their code in the state (layout.IDLE ...)
 
 
@@ -60,13 +58,12 @@ class SafetySupervisor:
         state: np.ndarray | None = None,
         constants: np.ndarray | None = None,
     ):
-        _require("dt_s", dt_s, 0.0, 1.0, "s")
+        check_number("dt_s", dt_s, 0.0, 1.0, "s", open_low=True, open_high=True)
         self._limits = limits
         self._dt_s = dt_s
         self._s = np.zeros(SCALARS) if state is None else state
-        self._k = np.zeros(CONSTANTS_SIZE) if constants is None else constants
+        self._k = new_constants(dt_s) if constants is None else constants
         s = self._s
-        self._k[K.DT] = dt_s
         safety_constants(self._k, limits, dt_s)
         s[S.SAFETY] = layout.IDLE
         s[S.ENC_PREV] = s[S.LC_PREV] = math.nan  # no frame seen yet
@@ -197,6 +194,7 @@ class SafetySupervisor:
         ``tick_overrun_max_s`` it is a FAULT.
         """
         s = self._s
+        # The frame slots are SensorFrame's fields, in its order.
         for slot, name in zip(range(S.F_T, S.F_TM2 + 1), _FRAME_FIELDS, strict=True):
             s[slot] = _as_float(getattr(frame, name))
         supervise(s, self._k, _as_float(cmd.tau1), _as_float(cmd.tau2), _as_float(tick_late_s))
