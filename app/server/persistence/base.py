@@ -23,7 +23,7 @@ from typing import Any
 from sqlalchemy import URL, Engine, create_engine, event, inspect, make_url, text
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.server.persistence.models import Base
+from app.server.persistence.models import SLUG_MAX_LEN, Base
 from app.server.persistence.records import SEED_DIGITS
 
 DATABASE_FILE = "exoworlds.db"
@@ -152,6 +152,24 @@ class StoreBase:
                     "ALTER TABLE blind_sessions ADD COLUMN walking_speed_m_s FLOAT",
                     "ALTER TABLE blind_sessions ADD COLUMN body_weight_support FLOAT",
                     "ALTER TABLE trials ADD COLUMN intensity FLOAT",
+                ):
+                    connection.execute(text(statement))
+            if "min_exposure_s" not in columns:
+                for statement in (
+                    "ALTER TABLE blind_sessions ADD COLUMN min_exposure_s FLOAT",
+                    "ALTER TABLE blind_sessions ADD COLUMN dose_json TEXT",
+                ):
+                    connection.execute(text(statement))
+            trial_columns = {c["name"] for c in inspect(connection).get_columns("trials")}
+            if "block" not in trial_columns:
+                # Earlier sessions have no blocks; one block keeps their order by n.
+                for statement in (
+                    "ALTER TABLE trials ADD COLUMN block INTEGER NOT NULL DEFAULT 0",
+                    "ALTER TABLE trials ADD COLUMN requeued_from INTEGER",
+                    "ALTER TABLE trials ADD COLUMN exposure_s FLOAT",
+                    "ALTER TABLE trials ADD COLUMN events_json TEXT",
+                    f"ALTER TABLE trials ADD COLUMN first_guess VARCHAR({SLUG_MAX_LEN})",
+                    "ALTER TABLE trials ADD COLUMN corrected_at TIMESTAMP WITH TIME ZONE",
                 ):
                     connection.execute(text(statement))
         (self._data_dir / RECORDINGS_DIR).mkdir(parents=True, exist_ok=True)

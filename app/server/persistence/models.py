@@ -135,10 +135,15 @@ class BlindSession(Base):
     body_weight_support: Mapped[float | None]
     reveal: Mapped[str] = mapped_column(String(16))
     trial_duration_s: Mapped[float]
+    # Answers unlock this long into a presentation (None: when it ends).
+    min_exposure_s: Mapped[float | None]
     guesser: Mapped[str] = mapped_column(String(16))
     status: Mapped[str] = mapped_column(String(16))
     created_at: Mapped[datetime]
     finished_at: Mapped[datetime | None]
+    # What the subject walked while it ran (JSON: walking_time_s, strides, distance_m,
+    # partial), stored when it finishes.
+    dose_json: Mapped[str | None] = mapped_column(Text)
 
     trials: Mapped[list["Trial"]] = relationship(
         order_by="Trial.n", lazy="selectin", cascade="all, delete-orphan"
@@ -160,6 +165,14 @@ class Trial(Base):
     ended_at: Mapped[datetime | None]
     guess: Mapped[str | None] = mapped_column(String(SLUG_MAX_LEN))
     guessed_at: Mapped[datetime | None]
+    # The block (repeat) it belongs to: trials are presented by (block, n), so a world
+    # re-queued after an interruption comes at the end of its own block.
+    block: Mapped[int] = mapped_column(default=0, server_default="0")
+    requeued_from: Mapped[int | None]  # the interrupted trial this one presents again
+    exposure_s: Mapped[float | None]  # how long the world was really presented
+    events_json: Mapped[str | None] = mapped_column(Text)  # safety events meanwhile
+    first_guess: Mapped[str | None] = mapped_column(String(SLUG_MAX_LEN))  # before a correction
+    corrected_at: Mapped[datetime | None]
 
 
 class Recording(Base):

@@ -109,6 +109,12 @@ class TrialRecord:
     ended_at: datetime | None
     guess: str | None
     guessed_at: datetime | None
+    block: int = 0  # the repeat it belongs to; presented in (block, n) order
+    requeued_from: int | None = None  # the interrupted trial this one presents again
+    exposure_s: float | None = None  # how long the world was really presented
+    events: tuple[str, ...] = ()  # the safety log's entries during the presentation
+    first_guess: str | None = None  # the answer before the one correction allowed
+    corrected_at: datetime | None = None
 
     @property
     def correct(self) -> bool | None:
@@ -139,6 +145,11 @@ class BlindSessionRecord:
     created_at: datetime
     finished_at: datetime | None
     trials: tuple[TrialRecord, ...]
+    # Answers unlock this long into a presentation; None: when the presentation ends.
+    min_exposure_s: float | None = None
+    # What the subject walked while it ran (walking_time_s, strides, distance_m and
+    # partial: true if a restart lost part of it); None until it finishes.
+    dose: dict[str, float] | None = None
 
     def intensity(self, slug: str) -> float:
         """The intensity world ``slug`` is rendered at in this session."""

@@ -2,13 +2,14 @@
 
 import json
 from collections.abc import Iterable, Mapping
+from datetime import datetime
 
-from sqlalchemy import select, update
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.server.persistence import validation as check
 from app.server.persistence.base import StoreBase, utc_now
-from app.server.persistence.models import BlindSession, Subject, Trial, World
+from app.server.persistence.models import BlindSession, SafetyEventRow, Subject, Trial, World
 from app.server.persistence.records import (
     GUESSERS,
     REVEAL_MODES,
@@ -31,12 +32,16 @@ from app.server.persistence.records import (
 )
 from exo_core.errors import ParameterError, check_number
 from exo_core.model.environments import PRESETS
+from exo_core.rig.controller import ControllerParameters
 from exo_core.study.blind import make_schedule
 
 # A presentation shorter than a stride or two cannot be felt while walking; one longer
 # than ten minutes is a walking session, not a trial.
 TRIAL_DURATION_RANGE_S = (1.0, 600.0)
 UNKNOWN_SHOWN = 5
+# An answer before the world has fully blended in is about a mix of two worlds.
+BLEND_TIME_S = ControllerParameters().blend_time_s
+EVENTS_KEPT = 20  # per trial: a fault that repeats every tick is not a list of thousands
 
 
 class BlindSessionsMixin(StoreBase):
@@ -57,6 +62,7 @@ class BlindSessionsMixin(StoreBase):
         intensities: Mapping[str, float] | None = None,
         walking_speed_m_s: float | None = None,
         body_weight_support: float | None = None,
+        min_exposure_s: float | None = None,
     ) -> BlindSessionRecord:
         """Create a pending session and all its trials, in one transaction.
 
@@ -64,12 +70,23 @@ class BlindSessionsMixin(StoreBase):
         and ``seed``, so the session can be re-derived from its record; ``reproducible``
         marks a seed the caller chose (the session is then not blind); ``operator_blind``
         withholds torques and angles from the operator while it runs; ``intensities``
-        fixes each offered world's intensity, for the speed and support given. Each world
-        is a preset or a custom world slug. ParameterError names the offending field.
+        fixes each offered world's intensity, for the speed and support given;
+        ``min_exposure_s`` lets answers in that long into a presentation (from the blend's
+        end to the presentation's; None: only once it ends). Each world is a preset or a
+        custom world slug. ParameterError names the offending field.
         """
         reveal = check.check_choice("reveal", reveal, REVEAL_MODES)
         guesser = check.check_choice("guesser", guesser, GUESSERS)
         duration = check_number("trial_duration_s", trial_duration_s, *TRIAL_DURATION_RANGE_S, "s")
+        if min_exposure_s is not None:
+            check_number(
+                "min_exposure_s",
+                min_exposure_s,
+                BLEND_TIME_S,
+                max(duration, BLEND_TIME_S),
+                "s",
+                why="from the world's blend (it takes 1.5 s) to the trial's duration",
+            )
         if isinstance(seed, int) and not isinstance(seed, bool) and seed > SEED_MAX:
             raise ParameterError("seed", f"must be an integer from 0 to {SEED_MAX}, got {seed}")
         if isinstance(subject_id, bool) or not isinstance(subject_id, int):
@@ -117,10 +134,14 @@ class BlindSessionsMixin(StoreBase):
                 body_weight_support=body_weight_support,
                 reveal=reveal,
                 trial_duration_s=duration,
+                min_exposure_s=None if min_exposure_s is None else float(min_exposure_s),
                 guesser=guesser,
                 status=SESSION_PENDING,
                 created_at=now,
-                trials=[Trial(n=n, world=w, status=TRIAL_PENDING) for n, w in enumerate(schedule)],
+                trials=[
+                    Trial(n=n, world=w, status=TRIAL_PENDING, block=n // len(offered))
+                    for n, w in enumerate(schedule)
+                ],
             )
             db.add(row)
             db.flush()
@@ -148,12 +169,12 @@ class BlindSessionsMixin(StoreBase):
             return [_session_record(row) for row in db.scalars(query)]
 
     def start_trial(self, session_id: int) -> TrialRecord:
-        """Start the session's next pending trial (lowest ``n``) and return it.
+        """Start the session's next pending trial (lowest ``(block, n)``) and return it.
 
         ConflictError while a trial is running or awaiting its guess, or once the session
-        is complete or aborted. Interrupted trials are skipped, not re-run. If nothing is
-        left to present (the last trials were interrupted), the session is marked
-        complete and ConflictError says so.
+        is complete or aborted. An interrupted trial is not re-run: its world was queued
+        again at the end of its block when it was interrupted. If nothing is left to
+        present, the session is marked complete and ConflictError says so.
         """
         now = utc_now()
         with self._writing() as db:
@@ -166,7 +187,8 @@ class BlindSessionsMixin(StoreBase):
                     f"trial {active.n} of session {session_id} {what}; "
                     "end it and record its guess before starting the next"
                 )
-            trial = next((t for t in row.trials if t.status == TRIAL_PENDING), None)
+            pending = [t for t in row.trials if t.status == TRIAL_PENDING]
+            trial = min(pending, key=lambda t: (t.block, t.n), default=None)
             if trial is not None:
                 trial.status = TRIAL_RUNNING
                 trial.started_at = now
@@ -190,17 +212,35 @@ class BlindSessionsMixin(StoreBase):
                     "trial can be ended"
                 )
             trial.status = TRIAL_AWAITING_GUESS
-            trial.ended_at = utc_now()
+            _close_presentation(db, trial, utc_now())
             return _trial_record(trial)
+
+    def interrupt_trial(self, session_id: int, n: int, why: str) -> TrialRecord | None:
+        """Trial ``n``'s presentation was cut (a fault, an e-stop): running -> interrupted.
+
+        Its exposure and the safety events so far are kept, it is left out of scoring,
+        and its world is queued again at the end of its block (a new pending trial, the
+        last ``n``). The new trial is returned; None if ``n`` was no longer running (it
+        ended, was answered, or the session closed meanwhile).
+        """
+        with self._writing() as db:
+            row = _lock_session(db, session_id)
+            trial = _trial(row, n)
+            if row.status in SESSION_FINISHED or trial.status != TRIAL_RUNNING:
+                return None
+            requeued = _interrupt(db, row, trial, utc_now(), why)
+            db.flush()
+            return _trial_record(requeued)
 
     def record_guess(self, session_id: int, n: int, slug: str) -> TrialRecord:
         """Record the subject's answer for trial ``n``; committed before this returns.
 
-        Allowed while the trial runs (the subject may answer early, which ends it) or
-        awaits its guess. ConflictError for a second guess, any other trial state, or a
-        finished session; ParameterError (field "guess") if ``slug`` is not one of the
-        session's worlds. The guess that answers the last open trial completes the
-        session in the same transaction.
+        Allowed once the trial awaits its guess, or while it runs if the session lets
+        answers in after ``min_exposure_s`` of it (an answer then ends the presentation).
+        ConflictError before that, for a second guess (see :meth:`correct_guess`), any
+        other trial state, or a finished session; ParameterError (field "guess") if
+        ``slug`` is not one of the session's worlds. The guess that answers the last open
+        trial completes the session in the same transaction.
         """
         now = utc_now()
         with self._writing() as db:
@@ -211,7 +251,7 @@ class BlindSessionsMixin(StoreBase):
             if trial.status == TRIAL_GUESSED:
                 raise ConflictError(
                     f"trial {n} of session {session_id} already has a guess; "
-                    "a guess cannot be changed"
+                    "it can be corrected once (POST .../correction) before the next trial"
                 )
             _require_open(row)
             if trial.status not in TRIAL_ACTIVE:
@@ -219,17 +259,62 @@ class BlindSessionsMixin(StoreBase):
                     f"trial {n} of session {session_id} is {trial.status}; only a running "
                     "trial or one awaiting its guess can take a guess"
                 )
-            offered = json.loads(row.worlds_json)
-            if slug not in offered:
-                raise ParameterError("guess", f"must be one of {offered}, got {slug!r}")
+            if trial.status == TRIAL_RUNNING:
+                _require_exposed(row, trial, now)
+            _require_offered(row, slug)
+            if trial.status == TRIAL_RUNNING:
+                _close_presentation(db, trial, now)
             trial.guess = slug
             trial.guessed_at = now
-            trial.ended_at = trial.ended_at or now
             trial.status = TRIAL_GUESSED
             if all(t.status in (TRIAL_GUESSED, TRIAL_INTERRUPTED) for t in row.trials):
                 row.status = SESSION_COMPLETE
                 row.finished_at = now
             return _trial_record(trial)
+
+    def correct_guess(self, session_id: int, n: int, slug: str) -> TrialRecord:
+        """Replace trial ``n``'s answer, once; the first answer is kept beside it.
+
+        Only for the latest answer of a running session that reveals at its end, and only
+        before the next trial starts: once a world has been shown to the subject, or the
+        next one felt, a changed answer is no longer the first impression the test asks
+        for. ConflictError says which rule refused it.
+        """
+        now = utc_now()
+        with self._writing() as db:
+            row = _lock_session(db, session_id)
+            trial = _trial(row, n)
+            where = f"trial {n} of session {session_id}"
+            if trial.status != TRIAL_GUESSED:
+                raise ConflictError(f"{where} is {trial.status}; only an answer can be corrected")
+            if trial.first_guess is not None:
+                raise ConflictError(f"{where} was corrected already; an answer is corrected once")
+            if row.status in SESSION_FINISHED:
+                raise ConflictError(
+                    f"session {session_id} is {row.status} and its worlds are revealed; "
+                    "its answers are final"
+                )
+            if row.reveal != "at_end":
+                raise ConflictError(
+                    f"session {session_id} reveals each world after its answer, so the "
+                    "subject has seen it; answers cannot be corrected"
+                )
+            later = [t.n for t in row.trials if t.started_at and t.started_at > trial.started_at]
+            if later:
+                raise ConflictError(
+                    f"trial {later[0]} has started since; only the latest answer can be "
+                    "corrected, before the next trial"
+                )
+            _require_offered(row, slug)
+            trial.first_guess = trial.guess
+            trial.guess = slug
+            trial.corrected_at = now
+            return _trial_record(trial)
+
+    def set_session_dose(self, session_id: int, dose: Mapping[str, float]) -> None:
+        """Store what the subject walked during the session (when it finishes)."""
+        with self._writing() as db:
+            _lock_session(db, session_id).dose_json = json.dumps(dict(dose))
 
     def abort_session(self, session_id: int) -> BlindSessionRecord:
         """Stop a session for good; repeating it on an aborted session changes nothing.
@@ -252,28 +337,25 @@ class BlindSessionsMixin(StoreBase):
                 row.finished_at = now
             return _session_record(row)
 
-    def interrupt_running_trials(self) -> int:
+    def interrupt_running_trials(self, why: str = "the server stopped uncleanly") -> int:
         """Mark every running trial interrupted (after an unclean stop, or when the rig
-        process stopped during one); return how many.
+        process stopped during one) and queue its world again; return how many.
 
         A running trial lost part of its presentation, so a guess about it would not be
-        about what the subject was meant to feel; it is excluded from scoring, and its
-        ``ended_at`` stays empty since when the rendering stopped is unknown. A trial
-        awaiting its guess was presented in full and keeps that state, so the subject can
-        still answer it. Nothing else changes; sessions stay open and :meth:`start_trial`
-        goes on with the next pending trial.
+        about what the subject was meant to feel; it is excluded from scoring and its
+        world comes again at the end of its block. Its ``ended_at`` and exposure stay
+        empty since when the rendering stopped is unknown. A trial awaiting its guess was
+        presented in full and keeps that state, so the subject can still answer it.
 
         It assumes no other process is running trials on this database, as holds for the
         one console that owns the robot.
         """
         with self._writing() as db:
-            result = db.execute(
-                update(Trial)
-                .where(Trial.status == TRIAL_RUNNING)
-                .values(status=TRIAL_INTERRUPTED)
-                .execution_options(synchronize_session=False)
-            )
-            return result.rowcount
+            running = db.scalars(select(Trial).where(Trial.status == TRIAL_RUNNING)).all()
+            for trial in running:
+                row = _lock_session(db, trial.session_id)
+                _interrupt(db, row, trial, None, why)
+            return len(running)
 
     def session_trials_for_scoring(
         self, session_ids: Iterable[int] | None = None, *, subject_id: int | None = None
@@ -282,14 +364,15 @@ class BlindSessionsMixin(StoreBase):
 
         Selects the given sessions, those of ``subject_id``, both filters together, or
         every session when neither is given; in session then trial order. Trials never
-        started are left out (they were not presented); interrupted or unanswered ones
-        come with guess None, which score counts as unanswered. NotFoundError if a given
+        started are left out (they were not presented), and so are interrupted ones (their
+        world was presented again); unanswered ones come with guess None, which score
+        counts as unanswered. NotFoundError if a given
         session id does not exist, since silently scoring fewer sessions would mislead.
         """
         query = (
             select(Trial.session_id, Trial.world, Trial.guess)
             .join(BlindSession, BlindSession.id == Trial.session_id)
-            .where(Trial.status != TRIAL_PENDING)
+            .where(Trial.status.not_in((TRIAL_PENDING, TRIAL_INTERRUPTED)))
             .order_by(Trial.session_id, Trial.n)
         )
         wanted: set[int] | None = None
@@ -327,6 +410,60 @@ def _trial(row: BlindSession, n: int) -> Trial:
     return row.trials[n]
 
 
+def _require_offered(row: BlindSession, slug: str) -> None:
+    offered = json.loads(row.worlds_json)
+    if slug not in offered:
+        raise ParameterError("guess", f"must be one of {offered}, got {slug!r}")
+
+
+def _require_exposed(row: BlindSession, trial: Trial, now: datetime) -> None:
+    """An answer during a presentation only after the session's minimum exposure."""
+    presented = (now - trial.started_at).total_seconds()
+    if row.min_exposure_s is None:
+        raise ConflictError(
+            f"trial {trial.n} is still being presented ({presented:.1f} of "
+            f"{row.trial_duration_s:g} s); answers unlock when it ends"
+        )
+    if presented < row.min_exposure_s:
+        raise ConflictError(
+            f"trial {trial.n} has been presented {presented:.1f} s; answers unlock after "
+            f"{row.min_exposure_s:g} s"
+        )
+
+
+def _close_presentation(db: Session, trial: Trial, now: datetime) -> None:
+    """The presentation is over: its real exposure and the safety events during it."""
+    trial.ended_at = now
+    trial.exposure_s = (now - trial.started_at).total_seconds()
+    rows = db.scalars(
+        select(SafetyEventRow)
+        .where(SafetyEventRow.wall_time >= trial.started_at, SafetyEventRow.wall_time <= now)
+        .order_by(SafetyEventRow.id)
+        .limit(EVENTS_KEPT)
+    )
+    trial.events_json = json.dumps([f"{e.kind}: {e.cause}" for e in rows])
+
+
+def _interrupt(
+    db: Session, row: BlindSession, trial: Trial, now: datetime | None, why: str
+) -> Trial:
+    """``trial`` interrupted (``now`` None: when is unknown), its world queued again."""
+    if now is not None:
+        _close_presentation(db, trial, now)
+    events = json.loads(trial.events_json or "[]")
+    trial.events_json = json.dumps([*events, f"interrupted: {why}"])
+    trial.status = TRIAL_INTERRUPTED
+    again = Trial(
+        n=len(row.trials),
+        world=trial.world,
+        status=TRIAL_PENDING,
+        block=trial.block,
+        requeued_from=trial.n,
+    )
+    row.trials.append(again)
+    return again
+
+
 def _trial_record(row: Trial) -> TrialRecord:
     return TrialRecord(
         row.session_id,
@@ -338,6 +475,12 @@ def _trial_record(row: Trial) -> TrialRecord:
         row.ended_at,
         row.guess,
         row.guessed_at,
+        block=row.block,
+        requeued_from=row.requeued_from,
+        exposure_s=row.exposure_s,
+        events=tuple(json.loads(row.events_json or "[]")),
+        first_guess=row.first_guess,
+        corrected_at=row.corrected_at,
     )
 
 
@@ -355,6 +498,8 @@ def _session_record(row: BlindSession) -> BlindSessionRecord:
         body_weight_support=row.body_weight_support,
         reveal=row.reveal,
         trial_duration_s=row.trial_duration_s,
+        min_exposure_s=row.min_exposure_s,
+        dose=None if row.dose_json is None else json.loads(row.dose_json),
         guesser=row.guesser,
         status=row.status,
         created_at=row.created_at,
