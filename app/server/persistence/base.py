@@ -23,7 +23,12 @@ from typing import Any
 from sqlalchemy import URL, Engine, create_engine, event, inspect, make_url, text
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.server.persistence.models import SLUG_MAX_LEN, Base
+from app.server.persistence.models import (
+    SLUG_MAX_LEN,
+    SUBJECT_CODE_MAX_LEN,
+    VERSION_MAX_LEN,
+    Base,
+)
 from app.server.persistence.records import SEED_DIGITS
 
 DATABASE_FILE = "exoworlds.db"
@@ -126,6 +131,21 @@ class StoreBase:
                         "ALTER TABLE recordings ADD COLUMN lost_samples INTEGER NOT NULL DEFAULT 0"
                     )
                 )
+            if "subject_id" not in columns:
+                # How a recording began; earlier recordings keep nulls (unknown).
+                add = "ALTER TABLE recordings ADD COLUMN"
+                for statement in (
+                    f"{add} subject_id INTEGER REFERENCES subjects (id)",
+                    f"{add} subject_code VARCHAR({SUBJECT_CODE_MAX_LEN})",
+                    f"{add} world VARCHAR({SLUG_MAX_LEN})",
+                    f"{add} intensity FLOAT",
+                    f"{add} walking_speed_m_s FLOAT",
+                    f"{add} body_weight_support FLOAT",
+                    f"{add} world_sealed BOOLEAN NOT NULL DEFAULT FALSE",
+                    f"{add} software_version VARCHAR({VERSION_MAX_LEN})",
+                    "CREATE INDEX ix_recordings_subject_id ON recordings (subject_id)",
+                ):
+                    connection.execute(text(statement))
             columns = {c["name"] for c in inspect(connection).get_columns("blind_sessions")}
             if "schedule_seed" not in columns:
                 # Seeds were 64-bit integers and could be chosen by the caller: they move

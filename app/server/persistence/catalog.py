@@ -1,25 +1,64 @@
 """Subjects and custom worlds: the things a blind session refers to."""
 
 import json
+from collections.abc import Callable
+from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from app.server.persistence import validation as check
 from app.server.persistence.base import StoreBase, utc_now
-from app.server.persistence.models import WORLD_NAME_MAX_LEN, BlindSession, Subject, World
+from app.server.persistence.models import (
+    WORLD_NAME_MAX_LEN,
+    BlindSession,
+    Subject,
+    SubjectChange,
+    World,
+)
 from app.server.persistence.records import (
     SESSION_FINISHED,
+    SUBJECT_FIELDS,
     ConflictError,
+    NotFoundError,
+    SubjectChangeRecord,
     SubjectRecord,
     WorldRecord,
 )
-from exo_core.errors import check_number
+from exo_core.errors import Collector, ParameterError, check_number
 from exo_core.model.environments import PRESETS, Environment
 
 BODY_MASS_RANGE_KG = (20.0, 250.0)
 HEIGHT_RANGE_M = (1.0, 2.3)
 NOTES_MAX_LEN = 2000
+REASON_MAX_LEN = 500
+
+SUBJECT_CHECKS: dict[str, Callable[[Any], Any]] = {
+    "code": check.check_subject_code,
+    "body_mass_kg": lambda value: check_number("body_mass_kg", value, *BODY_MASS_RANGE_KG, "kg"),
+    "height_m": lambda value: check_number("height_m", value, *HEIGHT_RANGE_M, "m"),
+    "notes": lambda value: check.check_text("notes", value, NOTES_MAX_LEN),
+}
+"""Each field's check (it returns the value as stored), for the store and the API's forms."""
+
+
+def check_reason(value: Any) -> str:
+    """Why a subject is edited: 1-500 characters, kept with each change."""
+    return check.check_text("reason", value, REASON_MAX_LEN, min_len=1)
+
+
+def _checked(values: dict[str, Any], errors: Collector) -> dict[str, Any]:
+    """``values`` as stored; every wrong field goes to ``errors``, so a form hears of all."""
+    checked = {}
+    for field, value in values.items():
+        with errors.check():
+            checked[field] = SUBJECT_CHECKS[field](value)
+    return checked
+
+
+def _as_text(value: str | float) -> str:
+    # repr keeps every digit of a float; the audit must show exactly what was stored.
+    return value if isinstance(value, str) else repr(value)
 
 
 class CatalogMixin(StoreBase):
@@ -30,17 +69,18 @@ class CatalogMixin(StoreBase):
     ) -> SubjectRecord:
         """Register a subject under a pseudonymous ``code``.
 
-        Raises ParameterError for a field out of range and ConflictError if ``code`` is
-        taken (codes are compared exactly; "S01" and "s01" are different subjects).
+        Raises ParameterError for a field out of range (ParameterErrors for several) and
+        ConflictError if ``code`` is taken (codes are compared exactly; "S01" and "s01"
+        are different subjects).
         """
-        row = Subject(
-            code=check.check_subject_code(code),
-            body_mass_kg=check_number("body_mass_kg", body_mass_kg, *BODY_MASS_RANGE_KG, "kg"),
-            height_m=check_number("height_m", height_m, *HEIGHT_RANGE_M, "m"),
-            notes=check.check_text("notes", notes, NOTES_MAX_LEN),
-            created_at=utc_now(),
+        errors = Collector()
+        values = _checked(
+            {"code": code, "body_mass_kg": body_mass_kg, "height_m": height_m, "notes": notes},
+            errors,
         )
-        taken = ConflictError(f"subject code {code!r} is already taken; choose another code")
+        errors.done()
+        row = Subject(**values, created_at=utc_now())
+        taken = _code_taken(code)
         try:
             with self._writing() as db:
                 if db.scalar(select(Subject.id).where(Subject.code == code)) is not None:
@@ -61,6 +101,76 @@ class CatalogMixin(StoreBase):
         with self._reading() as db:
             rows = db.scalars(select(Subject).order_by(Subject.id).limit(limit).offset(offset))
             return [_subject_record(row) for row in rows]
+
+    def update_subject(
+        self,
+        subject_id: int,
+        *,
+        code: str | None = None,
+        body_mass_kg: float | None = None,
+        height_m: float | None = None,
+        notes: str | None = None,
+        reason: str,
+    ) -> SubjectRecord:
+        """Change the fields given (None: unchanged), checked as :meth:`add_subject` checks
+        them, and write one audit row per field whose value changes, with ``reason``, in
+        the same transaction. A value equal to the stored one changes nothing.
+
+        ParameterError (ParameterErrors for several) names every wrong field, a missing
+        reason and a call that gives no field at all; NotFoundError for an unknown id;
+        ConflictError if the new code is another subject's.
+        """
+        given = {
+            field: value
+            for field, value in zip(
+                SUBJECT_FIELDS, (code, body_mass_kg, height_m, notes), strict=True
+            )
+            if value is not None
+        }
+        errors = Collector()
+        values = _checked(given, errors)
+        with errors.check():
+            reason = check_reason(reason)
+        if not given:
+            errors.errors.append(
+                ParameterError("fields", f"give at least one of {list(SUBJECT_FIELDS)} to change")
+            )
+        errors.done()
+        now = utc_now()
+        try:
+            with self._writing() as db:
+                row = db.scalar(select(Subject).where(Subject.id == subject_id).with_for_update())
+                if row is None:
+                    raise NotFoundError(f"no subject has id {subject_id!r}")
+                changed = {f: v for f, v in values.items() if getattr(row, f) != v}
+                clash = select(Subject.id).where(Subject.code == changed.get("code"))
+                if "code" in changed and db.scalar(clash) is not None:
+                    raise _code_taken(changed["code"])
+                for field, value in changed.items():
+                    db.add(
+                        SubjectChange(
+                            subject_id=row.id,
+                            field=field,
+                            old_value=_as_text(getattr(row, field)),
+                            new_value=_as_text(value),
+                            reason=reason,
+                            changed_at=now,
+                        )
+                    )
+                    setattr(row, field, value)
+                return _subject_record(row)
+        except IntegrityError as error:  # a concurrent insert took the code first
+            raise _code_taken(values.get("code")) from error
+
+    def list_subject_changes(self, subject_id: int) -> list[SubjectChangeRecord]:
+        """The subject's audit trail, newest first (empty for an unknown id)."""
+        query = (
+            select(SubjectChange)
+            .where(SubjectChange.subject_id == subject_id)
+            .order_by(SubjectChange.id.desc())
+        )
+        with self._reading() as db:
+            return [_change_record(row) for row in db.scalars(query)]
 
     # --- custom worlds -------------------------------------------------------------
 
@@ -164,6 +274,22 @@ class CatalogMixin(StoreBase):
             else:
                 db.delete(row)
         return True
+
+
+def _code_taken(code: str | None) -> ConflictError:
+    return ConflictError(f"subject code {code!r} is already taken; choose another code")
+
+
+def _change_record(row: SubjectChange) -> SubjectChangeRecord:
+    return SubjectChangeRecord(
+        row.id,
+        row.subject_id,
+        row.field,
+        row.old_value,
+        row.new_value,
+        row.reason,
+        row.changed_at,
+    )
 
 
 def _subject_record(row: Subject) -> SubjectRecord:

@@ -17,6 +17,7 @@ from sqlalchemy import (
     String,
     Text,
     TypeDecorator,
+    false,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -32,6 +33,8 @@ SLUG_MAX_LEN = 40
 WORLD_NAME_MAX_LEN = 60
 SUBJECT_CODE_MAX_LEN = 32
 RECORDING_LABEL_MAX_LEN = 100
+SUBJECT_FIELD_MAX_LEN = 32
+VERSION_MAX_LEN = 40
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -89,6 +92,21 @@ class Subject(Base):
     height_m: Mapped[float]
     notes: Mapped[str] = mapped_column(Text)
     created_at: Mapped[datetime]
+
+
+class SubjectChange(Base):
+    """One field of a subject changed: the audit trail a study's records need. Values are
+    kept as text (numbers in SI units, as the subject's columns), whatever their type."""
+
+    __tablename__ = "subject_changes"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    subject_id: Mapped[int] = mapped_column(ForeignKey("subjects.id"), index=True)
+    field: Mapped[str] = mapped_column(String(SUBJECT_FIELD_MAX_LEN))
+    old_value: Mapped[str] = mapped_column(Text)
+    new_value: Mapped[str] = mapped_column(Text)
+    reason: Mapped[str] = mapped_column(Text)
+    changed_at: Mapped[datetime]
 
 
 class World(Base):
@@ -186,6 +204,18 @@ class Recording(Base):
     n_samples: Mapped[int | None]
     # Samples gone from the rig's ring before the server read them (0: complete).
     lost_samples: Mapped[int] = mapped_column(default=0, server_default="0")
+    # How it began (null in recordings made before these were kept): the subject and its
+    # code then (codes can be edited later), the world and intensity rendered, the speed
+    # and support. ``world_sealed``: it began in a blinded trial, so world and intensity
+    # are shown only when a download would merge the sealed samples back.
+    subject_id: Mapped[int | None] = mapped_column(ForeignKey("subjects.id"), index=True)
+    subject_code: Mapped[str | None] = mapped_column(String(SUBJECT_CODE_MAX_LEN))
+    world: Mapped[str | None] = mapped_column(String(SLUG_MAX_LEN))
+    intensity: Mapped[float | None]
+    walking_speed_m_s: Mapped[float | None]
+    body_weight_support: Mapped[float | None]
+    world_sealed: Mapped[bool] = mapped_column(default=False, server_default=false())
+    software_version: Mapped[str | None] = mapped_column(String(VERSION_MAX_LEN))
 
 
 class SafetyEventRow(Base):

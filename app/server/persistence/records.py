@@ -74,6 +74,27 @@ class SubjectRecord:
     created_at: datetime
 
 
+SUBJECT_FIELDS: tuple[str, ...] = ("code", "body_mass_kg", "height_m", "notes")
+"""What an edit may change; the id and the registration time stay."""
+
+
+@dataclass(frozen=True, slots=True)
+class SubjectChangeRecord:
+    """One field of a subject changed, and why (the audit trail).
+
+    Values are text as stored: numbers in the field's SI unit (``body_mass_kg`` in kg,
+    ``height_m`` in m) written in full (``repr``), so no digit is lost.
+    """
+
+    id: int
+    subject_id: int
+    field: str
+    old_value: str
+    new_value: str
+    reason: str
+    changed_at: datetime
+
+
 @dataclass(frozen=True, slots=True)
 class WorldRecord:
     """A custom world defined by an operator (the presets live in exo_core.model.environments)."""
@@ -185,6 +206,26 @@ class RecordingRecord:
         could only ever disagree with it.
         """
         return f"recordings/{self.id}.csv"
+
+
+@dataclass(frozen=True, slots=True)
+class RecordingSetup:
+    """How a recording began: for whom, in which world at what intensity, speed and
+    support, by which version. None where unknown (recordings made before it was kept).
+
+    ``world`` and ``intensity`` are the TRUE values even when ``world_sealed`` (the
+    recording began while a blinded trial was on): anything shown must then withhold
+    them while a trial is blinded, as the recording's sealed samples are.
+    """
+
+    subject_id: int | None = None
+    subject_code: str | None = None  # the subject's code when the recording began
+    world: str | None = None  # slug
+    intensity: float | None = None  # 0 (transparent) to 1 (as declared)
+    walking_speed_m_s: float | None = None
+    body_weight_support: float | None = None  # fraction of body weight carried, 0 to 1
+    world_sealed: bool = False
+    software_version: str | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,17 +1,19 @@
 """The persistence facade: one :class:`Store` per process, safe to share between threads.
 
 The methods are grouped by topic in mixins (:mod:`~app.server.persistence.catalog`,
-:mod:`~app.server.persistence.sessions`, :mod:`~app.server.persistence.logs`) over one engine and
+:mod:`~app.server.persistence.sessions`, :mod:`~app.server.persistence.logs`,
+:mod:`~app.server.persistence.recording_setups`) over one engine and
 transaction discipline (:mod:`~app.server.persistence.base`, whose docstring explains the
 locking).
 """
 
 from app.server.persistence.catalog import CatalogMixin
 from app.server.persistence.logs import LogsMixin
+from app.server.persistence.recording_setups import RecordingSetupsMixin
 from app.server.persistence.sessions import BlindSessionsMixin
 
 
-class Store(CatalogMixin, BlindSessionsMixin, LogsMixin):
+class Store(CatalogMixin, BlindSessionsMixin, LogsMixin, RecordingSetupsMixin):
     """Thread-safe persistence for subjects, worlds, blind sessions, recordings and safety.
 
     Parameters
