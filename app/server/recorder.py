@@ -13,19 +13,34 @@ during an operator-blind session every torque and angle column is emptied too
 (``sealed`` 2). The values go to a side file (``N.sealed.csv``: row number, level, then
 the values) that no route serves. A download, allowed once nothing is blinded, merges
 them back in.
+
+Setup: each recording keeps how it began (the subject, the world and intensity, speed,
+support, the version; :class:`~app.server.persistence.RecordingSetup`), and a download
+starts with it as ``# key: value`` lines (:func:`metadata_header`) before the column
+names. A recording begun while a blinded trial is on has its setup's world sealed the
+same way: the header says ``hidden (blinded trial)`` for world and intensity whenever
+the samples' world columns would be withheld.
 """
 
 import csv
+import dataclasses
 import io
 import logging
 import os
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from app.server.persistence import STORAGE_ERRORS, ConflictError, RecordingRecord, Store
+from app.server.persistence import (
+    STORAGE_ERRORS,
+    ConflictError,
+    RecordingRecord,
+    RecordingSetup,
+    Store,
+)
 from app.server.redaction import OPERATOR_WITHHELD, SNAPSHOT_WITHHELD
 from exo_core.errors import check_number
 
@@ -63,6 +78,17 @@ _COLUMNS: tuple[tuple[str, str], ...] = (
 _POSITIONS = ("ankle_target_m", "ankle_actual_m")
 SEALED = "sealed"  # the last column: what was sealed in the row (a level below)
 NOT_SEALED, WORLD_SEALED, OPERATOR_SEALED = 0, 1, 2
+HIDDEN = "hidden (blinded trial)"  # a header's world and intensity while they are sealed
+
+
+def _version() -> str:
+    try:
+        return metadata.version("exoworlds")
+    except metadata.PackageNotFoundError:  # run from a source tree never installed
+        return "unknown"
+
+
+SOFTWARE_VERSION = _version()
 
 
 def _expanded() -> list[tuple[str, str]]:
@@ -138,6 +164,39 @@ def merged_rows(path, sealed_path) -> Iterator[list[str]]:
                 for i, value in zip(columns, values, strict=True):
                     row[i] = value
             yield row
+
+
+def metadata_header(record: RecordingRecord, setup: RecordingSetup, *, hidden: bool) -> str:
+    """The ``# key: value`` lines a download starts with; ``hidden``: the setup's world
+    and intensity are withheld (it began in a blinded trial that is still blinded).
+
+    Readers skip them as comments (``pandas.read_csv(path, comment="#")``; a line that
+    starts with ``#``). Values the recording predates (made before setups were kept)
+    read ``unknown``; a recording for no subject reads ``none``.
+    """
+    known = setup.software_version is not None
+
+    def value(item: Any, missing: str = "unknown") -> str:
+        if item is None:
+            return missing if known else "unknown"
+        return repr(item) if isinstance(item, float) else str(item)
+
+    world = HIDDEN if hidden else value(setup.world)
+    intensity = HIDDEN if hidden else value(setup.intensity)
+    lines = {
+        "exoworlds_recording": str(record.id),
+        "label": " ".join(record.label.splitlines()),  # one line, whatever was typed
+        "subject": value(setup.subject_code, "none"),
+        "subject_id": value(setup.subject_id, "none"),
+        "world": world,
+        "intensity": intensity,
+        "speed_m_s": value(setup.walking_speed_m_s),
+        "body_weight_support": value(setup.body_weight_support),
+        "started_at": record.started_at.isoformat(),
+        "sample_rate_hz": repr(float(record.sample_rate_hz)),
+        "exoworlds_version": value(setup.software_version),
+    }
+    return "".join(f"# {key}: {text}\r\n" for key, text in lines.items())
 
 
 # Below this a number is noise of the integration (a torque of 1e-323 Nm): written as 0,
@@ -237,16 +296,29 @@ class Recorder:
         if self._queue is not None:
             self.lost_samples += -(-ticks // self._every)
 
-    def start(self, label: str, sample_rate_hz: float) -> RecordingRecord:
-        """Start a recording; ConflictError if one is running."""
+    def start(
+        self, label: str, sample_rate_hz: float, setup: RecordingSetup | None = None
+    ) -> RecordingRecord:
+        """Start a recording; ConflictError if one is running.
+
+        ``setup`` says how it begins (the version is filled in here). Its world is sealed
+        if a trial is blinded now, as the first samples will be, or if the caller read it
+        while one was.
+        """
         every = decimation(sample_rate_hz)
+        setup = setup or RecordingSetup()
+        setup = dataclasses.replace(
+            setup,
+            world_sealed=setup.world_sealed or self._blinded() != NOT_SEALED,
+            software_version=SOFTWARE_VERSION,
+        )
         with self._lock:
             if self._record is not None or self._unfinished is not None:
                 busy = self._record or self._unfinished[0]  # type: ignore[index]
                 raise ConflictError(
                     f"recording {busy.id} is running; stop it before starting another"
                 )
-            record = self._store.start_recording(label, TICK_RATE_HZ / every)
+            record, _ = self._store.start_recording_with_setup(label, TICK_RATE_HZ / every, setup)
             self._file = _CsvFile(self._store.recording_path(record.id))
             try:
                 self._file.append([header()])

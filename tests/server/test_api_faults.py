@@ -19,7 +19,8 @@ TICK_S = 1e-3
 
 def _recorded(client, recording_id):
     text = client.get(f"/api/recordings/{recording_id}.csv").text
-    return list(csv.DictReader(io.StringIO(text)))
+    # The download's first lines ("# key: value") say how the recording began.
+    return list(csv.DictReader(line for line in io.StringIO(text) if not line.startswith("#")))
 
 
 def _inject(client, body):

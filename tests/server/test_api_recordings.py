@@ -1,10 +1,39 @@
-"""Recordings: CSV at >= 200 Hz with units in the header, and their errors."""
+"""Recordings: CSV at >= 200 Hz with units in the header, how each began in the lines
+before it (blinded trials withheld), and their errors."""
 
 import csv
-import io
 import itertools
+from datetime import UTC, datetime
+from importlib import metadata
 
-from tests.server.conftest import start_walking, wait_for
+from app.server.persistence import RecordingRecord, RecordingSetup
+from app.server.recorder import HIDDEN, metadata_header
+from exo_core.study.blind import make_schedule
+from tests.server.conftest import make_subject, start_walking, wait_for
+
+HEADER_KEYS = [
+    "exoworlds_recording",
+    "label",
+    "subject",
+    "subject_id",
+    "world",
+    "intensity",
+    "speed_m_s",
+    "body_weight_support",
+    "started_at",
+    "sample_rate_hz",
+    "exoworlds_version",
+]
+
+
+def read_download(text: str) -> tuple[dict[str, str], list[list[str]]]:
+    """A download: its ``# key: value`` lines, then its rows (the column names first)."""
+    lines = text.splitlines(keepends=True)
+    setup = {}
+    while lines and lines[0].startswith("#"):
+        key, _, value = lines.pop(0)[1:].strip().partition(": ")
+        setup[key] = value
+    return setup, list(csv.reader(lines))
 
 
 def _numbers(row: list[str]):
@@ -30,7 +59,8 @@ def test_recording_at_250_hz_has_units_and_every_sample(client):
     response = client.get(record["csv_url"])
     assert response.status_code == 200
     assert response.headers["content-type"].startswith("text/csv")
-    rows = list(csv.reader(io.StringIO(response.text)))
+    setup, rows = read_download(response.text)
+    assert list(setup) == HEADER_KEYS and setup["subject"] == "none"
     header = rows[0]
     for column in (
         "t_s",
@@ -69,3 +99,102 @@ def test_recording_conflicts_and_errors(client):
     empty = client.post("/api/recordings/start", json={"label": "  "})
     assert empty.status_code == 422 and "label" in empty.json()["detail"]
     assert client.get("/api/recordings/99.csv").status_code == 404
+
+
+def test_a_download_starts_with_how_the_recording_began(client):
+    subject = make_subject(client, "S01")
+    start_walking(client)
+    world = client.put("/api/session/environment", json={"environment": "water", "intensity": 0.5})
+    assert world.status_code == 200, world.text
+    started = client.post(
+        "/api/recordings/start", json={"label": "water\nat half", "subject_id": subject}
+    ).json()
+    assert (started["subject_id"], started["subject_code"]) == (subject, "S01")
+    assert (started["world"], started["intensity"], started["world_hidden"]) == (
+        "water",
+        0.5,
+        False,
+    )
+    t0 = client.get("/api/state").json()["t_s"]
+    wait_for(lambda: client.get("/api/state").json()["t_s"] > t0 + 0.2)
+    stopped = client.post("/api/recordings/stop").json()
+    # A later edit of the code does not rewrite what the recording says.
+    client.patch(f"/api/subjects/{subject}", json={"code": "P-01", "reason": "study code"})
+
+    setup, rows = read_download(client.get(started["csv_url"]).text)
+    assert list(setup) == HEADER_KEYS
+    assert setup["exoworlds_recording"] == str(started["id"])
+    assert setup["label"] == "water at half"  # one line
+    assert (setup["subject"], setup["subject_id"]) == ("S01", str(subject))
+    assert (setup["world"], setup["intensity"]) == ("water", "0.5")
+    assert float(setup["speed_m_s"]) == started["walking_speed_m_s"] > 0
+    assert float(setup["body_weight_support"]) == started["body_weight_support"] == 0.9
+    assert setup["sample_rate_hz"] == "250.0"
+    assert setup["exoworlds_version"] == metadata.version("exoworlds")
+    began = datetime.fromisoformat(setup["started_at"])
+    assert began == datetime.fromisoformat(started["started_at"].replace("Z", "+00:00"))
+    assert began.utcoffset().total_seconds() == 0
+    assert rows[0][0] == "t_s" and len(rows) - 1 == stopped["n_samples"]
+    listed = client.get("/api/recordings").json()[0]
+    assert listed["subject_code"] == "S01" and listed["world"] == "water"
+
+
+def test_a_recording_begun_in_a_blinded_trial_names_no_world_until_the_reveal(client, settings):
+    subject = make_subject(client)
+    start_walking(client)
+    worlds = ["honey", "water"]
+    body = {
+        "subject_id": subject,
+        "environments": worlds,
+        "seed": 3,
+        "reproducible": True,
+        "trial_duration_s": 1.5,
+    }
+    sid = client.post("/api/blind-sessions", json=body).json()["id"]
+    hidden = make_schedule(worlds, 1, 3)[0]
+    assert client.post(f"/api/blind-sessions/{sid}/next").status_code == 200
+    started = client.post(
+        "/api/recordings/start", json={"label": "in a trial", "subject_id": subject}
+    ).json()
+    shown = [
+        started,
+        client.get("/api/recordings").json()[0],
+        client.get(f"/api/subjects/{subject}/history").json()["recordings"][0],
+    ]
+    for recording in shown:
+        assert recording["world_hidden"] is True
+        assert recording["world"] is None and recording["intensity"] is None
+        assert hidden not in str(recording)
+        assert recording["subject_code"] == "S01"  # who walked is no secret
+    assert client.get(started["csv_url"]).status_code == 409
+    csv_path = settings.data_dir / "recordings" / f"{started['id']}.csv"
+    wait_for(lambda: len(csv_path.read_text().splitlines()) > 10, what="samples on disk")
+    assert hidden not in csv_path.read_text()
+
+    client.post(f"/api/blind-sessions/{sid}/abort")  # the reveal
+    wait_for(lambda: client.get("/api/state").json()["blinded"] is False)
+    client.post("/api/recordings/stop")
+    intensity = client.get(f"/api/blind-sessions/{sid}").json()["intensities"][hidden]
+    listed = client.get("/api/recordings").json()[0]
+    assert (listed["world"], listed["intensity"], listed["world_hidden"]) == (
+        hidden,
+        intensity,
+        False,
+    )
+    setup, rows = read_download(client.get(started["csv_url"]).text)
+    assert (setup["world"], float(setup["intensity"])) == (hidden, intensity)
+    # The header is revealed with the samples: both name the world now.
+    assert rows[1][rows[0].index("environment")] == hidden
+
+
+def test_a_sealed_header_withholds_world_and_intensity():
+    record = RecordingRecord(7, "trial", 250.0, datetime(2025, 1, 2, tzinfo=UTC), None, None)
+    setup = RecordingSetup(1, "S01", "honey", 0.75, 0.56, 0.9, True, "0.1.0")
+    sealed = metadata_header(record, setup, hidden=True)
+    assert f"# world: {HIDDEN}\r\n" in sealed and f"# intensity: {HIDDEN}\r\n" in sealed
+    assert "honey" not in sealed and "0.75" not in sealed and "# subject: S01\r\n" in sealed
+    revealed = metadata_header(record, setup, hidden=False)
+    assert "# world: honey\r\n" in revealed and "# intensity: 0.75\r\n" in revealed
+    # A recording made before setups were kept says so rather than guess.
+    before = metadata_header(record, RecordingSetup(), hidden=False)
+    assert "# world: unknown\r\n" in before and "# subject: unknown\r\n" in before

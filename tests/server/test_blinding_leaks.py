@@ -179,6 +179,11 @@ def test_a_blinded_trial_leaks_nothing(client, caplog):
     assert any("parameter" in leak for leak in leaks(client.get("/api/environments").json(), ""))
 
 
+def _rows(download: str) -> list[dict[str, str]]:
+    """A download's samples: after its "# key: value" lines, the columns and rows."""
+    return list(csv.DictReader(line for line in io.StringIO(download) if not line.startswith("#")))
+
+
 def test_a_recording_through_a_blinded_trial_keeps_the_world_out_of_its_files(client, settings):
     """While a trial is blinded the recording's file holds no world values (they are
     sealed in a side file no route serves); the download after the reveal has them."""
@@ -214,7 +219,8 @@ def test_a_recording_through_a_blinded_trial_keeps_the_world_out_of_its_files(cl
     client.post("/api/recordings/stop")
     downloaded = client.get(f"/api/recordings/{recording['id']}.csv")
     assert downloaded.status_code == 200
-    merged = list(csv.DictReader(io.StringIO(downloaded.text)))
+    merged = _rows(downloaded.text)
+    assert "# world: earth\r\n" in downloaded.text  # as it began, before the trial
     assert len(merged) == len(list(csv.DictReader(csv_path.open())))
     for row in merged:
         if row["sealed"] == "1":
@@ -282,7 +288,5 @@ def test_an_operator_blind_session_withholds_every_torque_and_angle_until_it_end
     wait_for(lambda: client.get("/api/state").json()["operator_blind"] is False)
     assert all(v is not None for v in client.get("/api/state").json()["tau_ref"])
     client.post("/api/recordings/stop")
-    merged = list(
-        csv.DictReader(io.StringIO(client.get(f"/api/recordings/{recording['id']}.csv").text))
-    )
+    merged = _rows(client.get(f"/api/recordings/{recording['id']}.csv").text)
     assert all(row["tau_motor_hip_nm"] != "" for row in merged)
