@@ -21,6 +21,7 @@ from app.server.api import (
     environments,
     health,
     recordings,
+    reports,
     safety,
     session,
     subjects,
@@ -121,7 +122,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(telemetry.router)  # checks its query token itself
     app.include_router(viewer_gate.router)  # as do the viewer's page and socket
     guarded = [Depends(require_token)]
-    for module in (environments, session, safety, subjects, blind, recordings, analysis):
+    for module in (environments, session, safety, subjects, blind, reports, recordings, analysis):
         app.include_router(module.router, dependencies=guarded)
     app.include_router(viewer_router, dependencies=guarded)
     _mount_console(app)
