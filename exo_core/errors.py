@@ -4,6 +4,8 @@ The errors subclass built-ins so callers can catch broadly.
 """
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from numbers import Integral
 from typing import Any
 
@@ -18,6 +20,40 @@ class ParameterError(ValueError):
         super().__init__(f"{field}: {message}")
         self.field = field
         self.reason = message
+
+
+class ParameterErrors(ValueError):
+    """Several parameters of one request are wrong: each is a :class:`ParameterError`,
+    so a form can flag every field at once rather than one per attempt."""
+
+    def __init__(self, errors: list[ParameterError]):
+        super().__init__("; ".join(str(error) for error in errors))
+        self.errors = list(errors)
+
+
+class Collector:
+    """Gathers the ParameterErrors of several checks; :meth:`done` raises them together.
+
+    ``with collector.check(): ...`` runs one check and keeps its error instead of raising.
+    """
+
+    def __init__(self) -> None:
+        self.errors: list[ParameterError] = []
+
+    @contextmanager
+    def check(self) -> Iterator[None]:
+        try:
+            yield
+        except ParameterErrors as several:
+            self.errors.extend(several.errors)
+        except ParameterError as error:
+            self.errors.append(error)
+
+    def done(self) -> None:
+        if len(self.errors) == 1:
+            raise self.errors[0]
+        if self.errors:
+            raise ParameterErrors(self.errors)
 
 
 def check_number(

@@ -7,6 +7,12 @@ session owns the rig at a time; the next session's ``next`` waits until it is co
 or aborted. The scope is re-derived from the database at startup, so a restart
 mid-session stays blinded.
 
+A presentation is protected: answers unlock when it ends (or after the session's
+minimum exposure, checked by the store), and a presentation the subject stops feeling (a
+fault, an e-stop, walking stopped) is interrupted: left out of scoring, its world queued
+again at the end of its block, the rig blended back to Earth, and the blinded scope held
+until that blend is over, so the operator never sees the hidden world fade out.
+
 The rig itself is the runtime's (:class:`app.server.runtime.Runtime`); this service asks
 it for what it needs through :class:`Rendering`, and holds :attr:`lock`, which the
 runtime's own world and settings changes take too, so a blind decision and an operator's
@@ -19,6 +25,7 @@ import time
 from dataclasses import dataclass
 from typing import Protocol
 
+from app.server.dose import Dose
 from app.server.persistence import (
     STORAGE_ERRORS,
     BlindSessionRecord,
@@ -34,10 +41,11 @@ from app.server.persistence.records import (
     TRIAL_AWAITING_GUESS,
     TRIAL_PENDING,
 )
+from app.server.persistence.sessions import BLEND_TIME_S
 from app.server.redaction import BlindScope, Redactor
 from app.server.virtual_guesser import VirtualGuesser
 from exo_core.errors import ParameterError
-from exo_core.model.environments import Environment, World
+from exo_core.model.environments import PRESETS, Environment, World
 
 log = logging.getLogger("exoworlds")
 
@@ -49,6 +57,8 @@ class Rendering(Protocol):
 
     def settings(self) -> dict[str, float]: ...
     def safety_state(self) -> tuple[str, str | None]: ...
+    def presenting(self) -> str | None: ...  # None, or why the subject feels no world now
+    def dose(self) -> Dose: ...
     def resolve_world(self, slug: str) -> Environment: ...
     def present(self, env: World) -> None: ...  # blend to ``env``, as requested
     def read_ring(self) -> None: ...  # the ticks so far, under the scope they had
@@ -59,6 +69,13 @@ class _TrialClock:
     session_id: int
     n: int
     ends_at: float  # time.monotonic() when the presentation is over
+    started_at: float
+    unlocks_at: float  # when answers are let in (the store checks it again)
+
+
+NEUTRAL = PRESETS["earth"].at(1.0)  # what the rig blends back to after an interruption
+# The blend back takes the controller's blend time; the scope stays a little longer.
+SETTLE_S = BLEND_TIME_S + 0.5
 
 
 class BlindTrials:
@@ -81,6 +98,9 @@ class BlindTrials:
         self.lock = threading.RLock()
         self._active_session: int | None = None
         self._clock: _TrialClock | None = None
+        # After an interruption: (session id, monotonic time the blend back is over).
+        self._settling: tuple[int, float] | None = None
+        self._dose_at_start: dict[int, Dose] = {}  # per session, at its first trial
 
     @property
     def active_session_id(self) -> int | None:
@@ -91,6 +111,18 @@ class BlindTrials:
         """Seconds left in the running trial's presentation, or None."""
         clock = self._clock
         return None if clock is None else max(0.0, clock.ends_at - time.monotonic())
+
+    @property
+    def trial_elapsed_s(self) -> float | None:
+        """Seconds the running trial's world has been presented, or None."""
+        clock = self._clock
+        return None if clock is None else time.monotonic() - clock.started_at
+
+    @property
+    def answers_unlock_in_s(self) -> float | None:
+        """Seconds until the running trial takes answers (0: now), or None."""
+        clock = self._clock
+        return None if clock is None else max(0.0, clock.unlocks_at - time.monotonic())
 
     # -- the flow ---------------------------------------------------------------------
 
@@ -119,11 +151,16 @@ class BlindTrials:
                     f"and {fixed_for[1]!r} support; the rig is at {now[0]!r} m/s and "
                     f"{now[1]!r}: set those back (PUT /api/session/settings) to run it"
                 )
-            state = self._rig.safety_state()[0]
-            if state != "active":
+            absent = self._rig.presenting()
+            if absent is not None:
                 raise ConflictError(
-                    f"the rig is {state}, not walking; a trial can only be presented to a "
-                    "walking subject (POST /api/session/start, after an e-stop reset)"
+                    f"{absent}; a trial can only be presented to a walking subject: reset "
+                    "any fault or e-stop and start walking first"
+                )
+            if self._settling is not None:
+                raise ConflictError(
+                    "the interrupted trial's world is still blending out; run the next "
+                    "trial in a second"
                 )
             worlds = tuple(self._rig.resolve_world(slug) for slug in session.worlds)
             if session.guesser == "virtual":
@@ -157,8 +194,15 @@ class BlindTrials:
                 self._virtual.start_trial()
             self._rig.present(env)
             self._active_session = session_id
+            self._dose_at_start.setdefault(session_id, self._rig.dose())
+            started = time.monotonic()
+            exposure = session.min_exposure_s or session.trial_duration_s
             self._clock = _TrialClock(
-                session_id, trial.n, time.monotonic() + session.trial_duration_s
+                session_id,
+                trial.n,
+                started + session.trial_duration_s,
+                started,
+                started + min(exposure, session.trial_duration_s),
             )
             log.info(
                 "session %d trial %d started: rendering %s for %.1f s",
@@ -182,6 +226,18 @@ class BlindTrials:
                 self._clock = None
             self._refresh_scope(session_id)
             log.info("session %d trial %d guessed", session_id, n)
+            session = self._session(session_id)
+            self._keep_dose(session)
+            return session, trial
+
+    def correct(self, session_id: int, n: int, slug: str) -> tuple[BlindSessionRecord, TrialRecord]:
+        """Correct trial ``n``'s answer, once (the store says when that is allowed)."""
+        with self.lock:
+            try:
+                trial = self.store.correct_guess(session_id, n, slug)
+            except ParameterError as error:
+                raise ParameterError("environment", error.reason) from None
+            log.info("session %d trial %d answer corrected", session_id, n)
             return self._session(session_id), trial
 
     def abort(self, session_id: int) -> BlindSessionRecord:
@@ -192,12 +248,26 @@ class BlindTrials:
                 self._clock = None
             self._refresh_scope(session_id)
             log.info("session %d aborted", session_id)
-            return session
+            self._keep_dose(session)
+            return self._session(session_id)
 
     def end_due_trial(self) -> None:
-        """The housekeeper's pass: a presentation whose time is up awaits its guess."""
+        """The housekeeper's pass: a presentation the subject stopped feeling is
+        interrupted; one whose time is up awaits its guess; after an interruption, the
+        scope follows the store once the blend back is over."""
+        settling = self._settling
+        if settling is not None and time.monotonic() >= settling[1]:
+            with self.lock:
+                self._settling = None
+                self._refresh_scope(settling[0])
         clock = self._clock
-        if clock is None or time.monotonic() < clock.ends_at:
+        if clock is None:
+            return
+        absent = self._rig.presenting()
+        if absent is not None:
+            self._interrupt_presentation(clock, absent)
+            return
+        if time.monotonic() < clock.ends_at:
             return
         with self.lock:
             if self._clock is not clock:
@@ -218,6 +288,29 @@ class BlindTrials:
                 if named is not None:
                     self.guess(clock.session_id, clock.n, named)
 
+    def _interrupt_presentation(self, clock: _TrialClock, why: str) -> None:
+        """Trial ``clock.n`` lost its presentation (``why``): interrupted, queued again."""
+        with self.lock:
+            if self._clock is not clock:
+                return  # guessed or aborted meanwhile
+            requeued = self.store.interrupt_trial(clock.session_id, clock.n, why)
+            # Forgotten only once stored: a failed write raises and is retried next period.
+            self._clock = None
+            if self._virtual_trial == (clock.session_id, clock.n):
+                self._virtual_trial = None
+            if requeued is None:
+                self._refresh_scope(clock.session_id)
+                return
+            log.warning(
+                "session %d trial %d interrupted (%s); its world comes again as trial %d",
+                clock.session_id,
+                clock.n,
+                why,
+                requeued.n,
+            )
+            self._rig.present(NEUTRAL)
+            self._settling = (clock.session_id, time.monotonic() + SETTLE_S)
+
     def interrupt(self) -> None:
         """A trial running when the rig stopped lost its presentation (a fresh rig starts
         on Earth): interrupted, left out of scoring, as after an unclean stop."""
@@ -226,7 +319,7 @@ class BlindTrials:
             if clock is None:
                 return
             try:
-                self.store.interrupt_running_trials()
+                self.store.interrupt_running_trials("the rig process stopped")
             except STORAGE_ERRORS as error:
                 log.error("trial %d could not be marked interrupted: %s", clock.n, error)
                 return
@@ -251,6 +344,18 @@ class BlindTrials:
                     awaiting,
                 )
                 return
+
+    def _keep_dose(self, session: BlindSessionRecord) -> None:
+        """A session that has just finished keeps what the subject walked during it."""
+        if session.status not in SESSION_FINISHED or session.dose is not None:
+            return
+        start = self._dose_at_start.pop(session.id, None)
+        if start is None and not any(t.started_at for t in session.trials):
+            return  # never presented: nothing walked for it
+        dose = self._rig.dose()
+        # A restart mid-session lost the count before it: what is left is partial.
+        walked = dose.minus(start if start is not None else Dose(0.0, 0, 0.0, dose.since))
+        self.store.set_session_dose(session.id, {**walked, "partial": start is None})
 
     # -- the scope ----------------------------------------------------------------------
 

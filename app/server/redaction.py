@@ -47,6 +47,8 @@ SNAPSHOT_WITHHELD = (
     "gravity",
     "buoyancy",
     "drag",
+    "air",
+    "grf",
     "render_limited",
 )
 # Withheld as well for the whole of an operator-blind session: every torque and angle
@@ -244,6 +246,13 @@ class Redactor:
             "started_at": trial.started_at,
             "ended_at": trial.ended_at,
             "guessed_at": trial.guessed_at,
+            "block": trial.block,
+            "requeued_from": trial.requeued_from,
+            "exposure_s": trial.exposure_s,
+            # A limit's cause names torques the world produced: shown with the world.
+            "events": list(trial.events) if visible else None,
+            "first_guess": trial.first_guess,
+            "corrected_at": trial.corrected_at,
         }
 
     def log_filter(self) -> logging.Filter:

@@ -30,6 +30,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 from app.server.blind_trials import BlindTrials
+from app.server.dose import Dose, DoseCounter
 from app.server.persistence import (
     STORAGE_ERRORS,
     ConflictError,
@@ -50,7 +51,7 @@ from app.server.rig_process.host import LoopStats, RigHost, RigUnavailable, exit
 from app.server.rig_process.realtime import Obtained, RealtimeOptions
 from app.server.rig_process.shared import SLOT
 from app.server.virtual_guesser import VirtualGuesser
-from exo_core.errors import ParameterError
+from exo_core.errors import Collector, ParameterError
 from exo_core.model.environments import PRESETS, Environment, World
 from exo_core.rig.feasibility import AUTO, Feasibility, Predictor, choose_intensity
 from exo_core.rig.plant import ExoParameters
@@ -61,6 +62,7 @@ log = logging.getLogger("exoworlds")
 # How long a soft-limit hit keeps render_limited on in the session view: longer than a
 # stride, so that a world beyond the actuators reads as such and does not flicker.
 RENDER_LIMITED_HOLD_S = 2.0
+RAMP_DONE_NM = 0.02  # below this the drives' torque has ramped out
 
 
 def _shown(text: str, limit: int = 40) -> str:
@@ -116,6 +118,7 @@ class Runtime:
         limits = SafetyLimits(tick_overrun_max_s=tick_overrun_s)
         exo = dataclasses.replace(ExoParameters(), command_timeout_s=drive_timeout_s)
         self._config = RigConfig(seed=seed, limits=limits, exo=exo)
+        self._dose = DoseCounter(self._config.dt_s)
         self._realtime = realtime
         self._host_timeout_s = host_timeout_s
         self._host: RigHost | None = None
@@ -309,6 +312,36 @@ class Runtime:
         snap = self.snapshot
         return snap.safety_state.lower(), snap.safety_cause
 
+    def tracking_error_rad(self) -> tuple[float | None, float | None]:
+        """RMS of each joint's angle minus its target over the last strides walked."""
+        return self._dose.tracking_error_rad()
+
+    @property
+    def ramping_down(self) -> bool:
+        """Whether the drives, out of ACTIVE, still ramp their torque to zero."""
+        if not self._host.alive:
+            return False
+        snap = self.snapshot
+        return snap.safety_state != "ACTIVE" and max(map(abs, snap.tau_motor)) > RAMP_DONE_NM
+
+    def dose(self) -> Dose:
+        """What the subject has walked since the server started (see app.server.dose)."""
+        return self._dose.now()
+
+    def presenting(self) -> str | None:
+        """None while the subject walks with the drives active (a world is felt), else
+        why not, in words for the operator."""
+        state, cause = self.safety_state()
+        if state == "fault":
+            return f"the rig is in a fault ({cause})"
+        if state == "estop":
+            return "the e-stop is engaged"
+        if state != "active":
+            return "the drives are off"
+        if not self.walking:
+            return "the subject is not walking"
+        return None
+
     @property
     def render_limited(self) -> bool:
         """Whether the world's torque reached the soft limit within the last stride or
@@ -429,9 +462,14 @@ class Runtime:
                 if body_weight_support is None
                 else body_weight_support
             )
-            # The rig's own checks, before a prediction is made for the values.
-            check_support(support)
-            check_walking_speed(speed)
+            # The rig's own checks, before a prediction is made for the values; both
+            # reported if both are wrong.
+            found = Collector()
+            with found.check():
+                check_walking_speed(speed)
+            with found.check():
+                check_support(support)
+            found.done()
             world, request = self._world, self._intensity_request
             feasibility = self.feasibility(world.declared, speed, support)
             notice = None
@@ -522,6 +560,15 @@ class Runtime:
             read = host.read_from(self._cursor)
             self._cursor = read.next_tick
             rows, recorder = read.rows, self.recorder
+            if len(rows):
+                self._dose.add(
+                    rows[:, SLOT["walking"]],
+                    rows[:, SLOT["safety_state"]],
+                    rows[:, SLOT["gait_phase"]],
+                    self._walking_speed,
+                    rows[:, [SLOT["theta_hip"], SLOT["theta_knee"]]]
+                    - rows[:, [SLOT["target_hip"], SLOT["target_knee"]]],
+                )
             if recorder.current is not None:
                 recorder.lose(read.lost)
                 for row in rows[rows[:, SLOT["tick"]] % recorder.every == 0]:

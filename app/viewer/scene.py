@@ -23,13 +23,20 @@ from exo_core.model.body import LegModel
 BAR_M_PER_NM = 0.01
 BAR_MAX_M = 0.25  # 25 Nm; the label still gives the true value beyond
 BAR_ZERO_X = -0.8
-BAR_ROW_M = 0.075
-BAR_THICKNESS_M = 0.05
+BAR_ROW_M = 0.055  # seven rows a joint fit between the hip's and the knee's heights
+BAR_THICKNESS_M = 0.04
+# Every term of the torque the robot applies (tau_ref, Eq. 6), so the rows add up to the
+# total: the world's loads rendered against the leg (-G, -B, -D), the leg's own weight
+# and air drag cancelled (+W), the ground reaction cancelled (-GRF), and what the soft
+# limit cut from a world beyond the actuators.
 BAR_COMPONENTS: tuple[tuple[str, str, RGB], ...] = (
-    ("gravity", "G", (60, 100, 220)),
-    ("buoyancy", "B", (30, 170, 160)),
-    ("drag", "D", (235, 130, 30)),
-    ("total", "total", (190, 30, 110)),
+    ("gravity", "−G", (60, 100, 220)),
+    ("buoyancy", "−B", (30, 170, 160)),
+    ("drag", "−D", (235, 130, 30)),
+    ("air", "+W", (120, 120, 120)),
+    ("grf", "−GRF", (140, 90, 40)),
+    ("cut", "limit", (200, 40, 40)),
+    ("total", "= total", (190, 30, 110)),
 )
 BAR_MIN_M = 0.003
 _BAR_ROW = {key: i for i, (key, _, _) in enumerate(BAR_COMPONENTS)}
@@ -90,7 +97,10 @@ class Scene:
         l1, l2 = leg.thigh_length_m, leg.shank_length_m
         self.hip_z = l1 + l2 + FOOT[2] + 0.04
         self._bar_rows = {
-            joint: [centre + (1.5 - i) * BAR_ROW_M for i in range(len(BAR_COMPONENTS))]
+            joint: [
+                centre + ((len(BAR_COMPONENTS) - 1) / 2 - i) * BAR_ROW_M
+                for i in range(len(BAR_COMPONENTS))
+            ]
             for joint, centre in (("hip", self.hip_z), ("knee", self.hip_z - l1))
         }
         self._camera()
@@ -288,7 +298,8 @@ class Scene:
         )
         gui.add_html(
             f'<div style="font-size:12px;line-height:1.6">Torque bars, Nm (right = positive;'
-            f" total = the torque rendered, tau_ref):<br>{swatches}<br>"
+            f" the terms of the torque the robot applies, which add up to the total,"
+            f" tau_ref):<br>{swatches}<br>"
             '<span style="color:rgb(30,170,70)">&#9679;</span> ankle target &nbsp; '
             '<span style="color:rgb(220,40,40)">&#9679;</span> actual ankle</div>'
         )
@@ -369,10 +380,7 @@ class Scene:
                 marker.position = (x, y, self.hip_z + up)
         values = {}
         for j, joint in enumerate(("hip", "knee")):
-            for key, _, _ in BAR_COMPONENTS:
-                pair = view["tau_ref"] if key == "total" else view[key]
-                if pair is not None and pair[j] is not None:
-                    values[(joint, key)] = pair[j]
+            values.update(_bar_values(joint, j, view))
         self._show_bars(values, relabel=self._updates % LABEL_EVERY_N_UPDATES == 0)
         self._updates += 1
         world = "hidden (blinded trial)" if view["blinded"] else self._label.text
@@ -435,6 +443,21 @@ class Scene:
                 }
             )
         return out
+
+
+def _bar_values(joint: str, j: int, view: dict[str, Any]) -> dict[tuple[str, str], float]:
+    """Joint ``j``'s bar values from a view: each term with the sign it enters tau_ref
+    with; none of the parts where the view withholds them (a blinded trial)."""
+    total = view["tau_ref"][j]
+    out = {} if total is None else {(joint, "total"): total}
+    parts = [view[key] for key in ("gravity", "buoyancy", "drag", "air", "grf")]
+    if total is None or any(pair is None or pair[j] is None for pair in parts):
+        return out
+    gravity, buoyancy, drag, air, grf = (pair[j] for pair in parts)
+    terms = {"gravity": -gravity, "buoyancy": -buoyancy, "drag": -drag, "air": air, "grf": -grf}
+    terms["cut"] = total - sum(terms.values())
+    out.update({(joint, key): value for key, value in terms.items()})
+    return out
 
 
 _LEG = "/leg/thigh_frame"

@@ -9,7 +9,7 @@ paper does, and kept constant while the leg moves.
 
 from dataclasses import dataclass, field
 
-from exo_core.errors import ParameterError, check_number
+from exo_core.errors import Collector, ParameterError, check_number
 
 REFERENCE_FLOW_SPEED_M_S = 0.55
 REFERENCE_LENGTH_M = 0.2
@@ -66,9 +66,14 @@ class Environment:
             raise ParameterError("slug", "must be a non-empty string")
         if not isinstance(self.name, str) or not self.name.strip():
             raise ParameterError("name", "must be a non-empty string")
-        check_number("g", self.g_m_s2, *G_RANGE_M_S2, "m/s^2")
-        check_number("rho", self.rho_kg_m3, *RHO_RANGE_KG_M3, "kg/m^3")
-        check_number("mu", self.mu_pa_s, *MU_RANGE_PA_S, "Pa s")
+        found = Collector()  # a form with several wrong parameters hears of each
+        with found.check():
+            check_number("g", self.g_m_s2, *G_RANGE_M_S2, "m/s^2")
+        with found.check():
+            check_number("rho", self.rho_kg_m3, *RHO_RANGE_KG_M3, "kg/m^3")
+        with found.check():
+            check_number("mu", self.mu_pa_s, *MU_RANGE_PA_S, "Pa s")
+        found.done()
         re = reynolds_number(self.rho_kg_m3, self.mu_pa_s)
         object.__setattr__(self, "re", re)
         # Eq. 13 diverges as Re -> 0; a fluid that thin has no drag to speak of, and an

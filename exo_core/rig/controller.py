@@ -248,6 +248,8 @@ def controller_stage(s, k, legs):
     s[S.GRF_STAGE] += k[K.A_GRF] * (s[S.F_GRF] - s[S.GRF_STAGE])
     s[S.GRF] += k[K.A_GRF] * (s[S.GRF_STAGE] - s[S.GRF])
     f1, f2 = _grf_torques(leg.thigh_length_m, leg.shank_length_m, th1, th2, s[S.GRF])
+    # Kept for the console, whose torque bars show every term of tau_ref.
+    s[S.AIR1], s[S.AIR2], s[S.GRFT1], s[S.GRFT2] = ag1 + ad1, ag2 + ad2, f1, f2
     raw1 = ag1 + ad1 - (g1 + b1 + d1) - f1
     raw2 = ag2 + ad2 - (g2 + b2 + d2) - f2
     ref1 = _soft_limit(raw1, k[K.RENDER1])

@@ -81,6 +81,10 @@ _PUBLISHED_SLOTS = {
     "buoyancy_knee": S.BUOY2,
     "drag_hip": S.DRAG1,
     "drag_knee": S.DRAG2,
+    "air_hip": S.AIR1,
+    "air_knee": S.AIR2,
+    "grf_hip": S.GRFT1,
+    "grf_knee": S.GRFT2,
     "grf_n": S.F_GRF,
     "render_limited": S.LIMITED,
     "blend": S.BLEND,
@@ -145,7 +149,10 @@ class Snapshot(NamedTuple):
     """One tick's state for the console. Angles rad, torques Nm, positions m, time s.
 
     Pairs are (hip, knee); positions (x forward, y up) relative to the hip.
-    ``gravity``, ``buoyancy`` and ``drag`` are the world's parts as rendered (G*, B*, D*).
+    ``gravity``, ``buoyancy`` and ``drag`` are the world's parts as rendered (G*, B*, D*);
+    ``air`` the leg's own weight and air drag the robot cancels (W), ``grf`` the ground
+    reaction's joint torques it cancels: ``tau_ref = air - (gravity + buoyancy + drag) -
+    grf``, less whatever the soft limit cut.
     Immutable like the frames; a named tuple because the server builds one every tick,
     and that costs a quarter of a frozen dataclass's construction.
     """
@@ -167,6 +174,8 @@ class Snapshot(NamedTuple):
     gravity: tuple[float, float]
     buoyancy: tuple[float, float]
     drag: tuple[float, float]
+    air: tuple[float, float]
+    grf: tuple[float, float]
     grf_n: float
     render_limited: bool
     safety_state: str
@@ -492,7 +501,7 @@ def snapshot_of(
 ) -> Snapshot:
     """The snapshot of ``v``, a tick's numbers in :data:`PUBLISHED_FIELDS` order."""
     t, th1, th2, om1, om2, target1, target2, ti1, ti2, r1, r2, m1, m2, mu1, mu2, *v = v
-    g1, g2, b1, b2, d1, d2, grf_n, limited, blend, phase = v
+    g1, g2, b1, b2, d1, d2, a1, a2, f1, f2, grf_n, limited, blend, phase = v
     l1, l2 = leg.thigh_length_m, leg.shank_length_m
     return Snapshot(
         t,
@@ -512,6 +521,8 @@ def snapshot_of(
         (g1, g2),
         (b1, b2),
         (d1, d2),
+        (a1, a2),
+        (f1, f2),
         grf_n,
         bool(limited),
         safety_state,

@@ -60,7 +60,7 @@ def assert_hidden_everywhere(page: Page, viewer: Page, subject: Page, server) ->
     assert not nodes["/world/fluid"]["visible"]
     assert not nodes["/bars/parts"]["visible"]  # gravity, buoyancy and drag are withheld
     assert not nodes["/bars/hip/gravity_label"]["visible"]
-    assert nodes["/bars/hip/gravity_label"]["text"] == "G"  # no value left behind
+    assert nodes["/bars/hip/gravity_label"]["text"] == "\u2212G"  # no value left behind
     assert nodes["/world/fluid"]["color"] == list(NEUTRAL.ground)
     assert nodes["/world/ground"]["color"] == list(NEUTRAL.ground)
     assert nodes["/bars/totals"]["visible"]

@@ -41,7 +41,7 @@ def test_viewer_scene_holds_the_leg_markers_and_bars(server, pages):
     assert not nodes["/world/fluid"]["visible"]  # air is not drawn as a fluid
     for joint in ("hip", "knee"):
         label = nodes[f"/bars/{joint}/gravity_label"]["text"]
-        assert label.startswith("G ") and math.isfinite(float(label.split()[1]))
+        assert label.startswith("\u2212G ") and math.isfinite(float(label.split()[1]))
 
     # The markers are where the telemetry puts the ankle (x forward, y up from the hip).
     # Read right after each other; the ankle moves < 3 cm in one 30 Hz frame, but a

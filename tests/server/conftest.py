@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -124,3 +125,30 @@ def serve(tmp_path):
             server.stop()
         # No process outlives its server, whichever way the server ended.
         wait_for(lambda s=server: gone(s.rig_pid), timeout_s=5.0, what="the rig to exit")
+
+
+def presented(client: TestClient, session_id: int, n: int, timeout_s: float = 10.0) -> None:
+    """Wait for trial ``n``'s presentation to end: only then does it take an answer."""
+    wait_for(
+        lambda: (
+            client.get(f"/api/blind-sessions/{session_id}").json()["trials"][n]["status"]
+            == "awaiting_guess"
+        ),
+        timeout_s,
+        what=f"trial {n} of session {session_id} to await its guess",
+    )
+
+
+def answer(client: Any, session_id: int, n: int, world: str, timeout_s: float = 10.0) -> dict:
+    """Answer trial ``n`` as soon as it takes answers (a 409 says it does not yet)."""
+
+    def attempt():
+        reply = client.post(
+            f"/api/blind-sessions/{session_id}/trials/{n}/guess", json={"environment": world}
+        )
+        if reply.status_code == 409 and "answers unlock" in reply.json()["detail"]:
+            return None
+        assert reply.status_code == 200, reply.text
+        return reply.json()
+
+    return wait_for(attempt, timeout_s, what=f"trial {n} of session {session_id} to take answers")

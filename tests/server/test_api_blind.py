@@ -3,7 +3,7 @@
 import pytest
 
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule, score
-from tests.server.conftest import make_subject, start_walking, wait_for
+from tests.server.conftest import answer, make_subject, presented, start_walking
 
 
 def _create(client, subject_id, **fields):
@@ -41,21 +41,12 @@ def test_eight_trials_end_to_end_with_a_scripted_guesser(client):
         assert trial.status_code == 200, trial.text
         assert trial.json()["n"] == n and trial.json()["world"] is None
         assert client.get("/api/session").json()["environment"] is None
-        if n == 0:
-            # The presentation lasts trial_duration_s, then the trial awaits its guess.
-            wait_for(
-                lambda: (
-                    client.get(f"/api/blind-sessions/{session['id']}").json()["trials"][0]["status"]
-                    == "awaiting_guess"
-                ),
-                what="trial 0 to await its guess",
-            )
-        answer = client.post(
-            f"/api/blind-sessions/{session['id']}/trials/{n}/guess",
-            json={"environment": _scripted_guess(truth[n], n)},
-        )
-        assert answer.status_code == 200, answer.text
-        assert answer.json()["world"] == (truth[n] if n == 7 else None)
+        # The presentation lasts trial_duration_s, then the trial awaits its guess.
+        presented(client, session["id"], n)
+        reply = answer(client, session["id"], n, _scripted_guess(truth[n], n))
+        assert reply["world"] == (truth[n] if n == 7 else None)
+        assert 1.0 <= reply["exposure_s"] < 2.0
+        assert reply["events"] == ([] if n == 7 else None)  # hidden with the world
 
     done = client.get(f"/api/blind-sessions/{session['id']}").json()
     assert done["status"] == "complete" and done["seed"] == "7" and done["reproducible"]
@@ -80,9 +71,15 @@ def test_eight_trials_end_to_end_with_a_scripted_guesser(client):
 def test_conflicts_while_a_trial_is_on(client):
     subject = make_subject(client)
     start_walking(client)
-    session = _create(client, subject, environments=["water", "moon"], trial_duration_s=60.0)
+    session = _create(
+        client, subject, environments=["water", "moon"], trial_duration_s=60.0, min_exposure_s=1.5
+    )
     sid = session["id"]
     assert client.post(f"/api/blind-sessions/{sid}/next").status_code == 200
+    early = client.post(f"/api/blind-sessions/{sid}/trials/0/guess", json={"environment": "moon"})
+    assert early.status_code == 409 and "answers unlock after 1.5 s" in early.json()["detail"]
+    unlock = client.get("/api/session").json()["blind"]["answers_unlock_in_s"]
+    assert 0.0 < unlock <= 1.5
 
     again = client.post(f"/api/blind-sessions/{sid}/next")
     assert again.status_code == 409 and "trial 0" in again.json()["detail"]
@@ -96,13 +93,22 @@ def test_conflicts_while_a_trial_is_on(client):
 
     wrong = client.post(f"/api/blind-sessions/{sid}/trials/0/guess", json={"environment": "mars"})
     assert wrong.status_code == 422 and wrong.json()["detail"].startswith("environment:")
-    first = client.post(f"/api/blind-sessions/{sid}/trials/0/guess", json={"environment": "moon"})
-    assert first.status_code == 200
+    first = answer(client, sid, 0, "moon")  # after 1.5 s of 60: it ends the presentation
+    assert first["status"] == "guessed" and 1.5 <= first["exposure_s"] < 60.0
     second = client.post(f"/api/blind-sessions/{sid}/trials/0/guess", json={"environment": "moon"})
     assert second.status_code == 409 and "already has a guess" in second.json()["detail"]
+    corrected = client.post(
+        f"/api/blind-sessions/{sid}/trials/0/correction", json={"environment": "water"}
+    )
+    assert corrected.status_code == 200, corrected.text
+    assert (corrected.json()["guess"], corrected.json()["first_guess"]) == ("water", "moon")
+    twice = client.post(
+        f"/api/blind-sessions/{sid}/trials/0/correction", json={"environment": "moon"}
+    )
+    assert twice.status_code == 409 and "corrected once" in twice.json()["detail"]
     # at_end: still blinded between trials, the label stays hidden.
     assert client.get("/api/session").json()["blinded"] is True
-    assert first.json()["world"] is None
+    assert first["world"] is None
 
     aborted = client.post(f"/api/blind-sessions/{sid}/abort")
     assert aborted.status_code == 200 and aborted.json()["status"] == "aborted"
@@ -116,11 +122,9 @@ def test_after_each_reveals_the_world_once_guessed(client):
     sid = _create(client, subject, environments=["honey", "mars"], reveal="after_each")["id"]
     trial = client.post(f"/api/blind-sessions/{sid}/next").json()
     assert client.get("/api/state").json()["blinded"] is True
-    answer = client.post(
-        f"/api/blind-sessions/{sid}/trials/{trial['n']}/guess", json={"environment": "honey"}
-    ).json()
+    reply = answer(client, sid, trial["n"], "honey")
     truth = make_schedule(["honey", "mars"], 1, 7)[0]
-    assert answer["world"] == truth and answer["correct"] is (truth == "honey")
+    assert reply["world"] == truth and reply["correct"] is (truth == "honey")
     assert client.get("/api/state").json()["blinded"] is False
 
 

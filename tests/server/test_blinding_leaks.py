@@ -26,7 +26,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from exo_core.model.environments import PRESETS
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule
-from tests.server.conftest import TOKEN, make_subject, start_walking, wait_for
+from tests.server.conftest import TOKEN, answer, make_subject, start_walking, wait_for
 
 SEED = 15
 SECRETS = [PRESETS["honey"], PRESETS["water"]]
@@ -140,7 +140,7 @@ def test_a_blinded_trial_leaks_nothing(client, caplog):
     body = {"subject_id": subject, "seed": SEED, "reproducible": True, "trial_duration_s": 1.5}
     sid = client.post("/api/blind-sessions", json=body).json()["id"]
     client.post(f"/api/blind-sessions/{sid}/next")
-    client.post(f"/api/blind-sessions/{sid}/trials/0/guess", json={"environment": "moon"})
+    answer(client, sid, 0, "moon")
     client.post("/api/sim/faults", json={"type": "loadcell_bias", "joint": "hip", "value": 2})
     caplog.clear()
     trial = client.post(f"/api/blind-sessions/{sid}/next")

@@ -6,12 +6,14 @@ tables in) to run each test that takes the ``store`` fixture on PostgreSQL too.
 """
 
 import dataclasses
+import math
 import os
 import signal
 import sqlite3
 import subprocess
 import sys
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -28,7 +30,7 @@ from app.server.persistence import (
     TrialRecord,
 )
 from app.server.persistence.models import Base, Trial
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, ParameterErrors
 from exo_core.model.environments import Environment
 from exo_core.rig.safety import SafetyEvent, SafetyState
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule, score
@@ -398,11 +400,15 @@ def test_full_blinded_session_lifecycle(store, subject):
         assert is_utc(started.started_at) and started.guess is None
         with pytest.raises(ConflictError, match=f"trial {n} of session {session.id} is running"):
             store.start_trial(session.id)
-        if n % 2 == 0:  # the subject may also answer before the presentation ends
-            ended = store.end_trial(session.id, n)
-            assert (ended.status, ended.guess) == ("awaiting_guess", None)
-            with pytest.raises(ConflictError, match="awaits its guess"):
-                store.start_trial(session.id)
+        # Answers unlock when the presentation ends (no minimum exposure was set).
+        with pytest.raises(ConflictError, match="answers unlock when it ends"):
+            store.record_guess(session.id, n, true_world)
+        ended = store.end_trial(session.id, n)
+        assert (ended.status, ended.guess) == ("awaiting_guess", None)
+        assert ended.exposure_s == (ended.ended_at - ended.started_at).total_seconds()
+        assert ended.events == ()
+        with pytest.raises(ConflictError, match="awaits its guess"):
+            store.start_trial(session.id)
         with pytest.raises(ParameterError) as caught:
             store.record_guess(session.id, n, "atlantis")
         assert caught.value.field == "guess"
@@ -412,7 +418,7 @@ def test_full_blinded_session_lifecycle(store, subject):
         assert (guessed.status, guessed.guess, guessed.world) == ("guessed", guess, true_world)
         assert guessed.correct == (guess == true_world)
         assert guessed.started_at <= guessed.ended_at <= guessed.guessed_at
-        with pytest.raises(ConflictError, match="already has a guess"):
+        with pytest.raises(ConflictError, match="already has a guess; it can be corrected once"):
             store.record_guess(session.id, n, guess)
         expected_status = "complete" if n == len(schedule) - 1 else "running"
         assert store.get_blind_session(session.id).status == expected_status
@@ -464,6 +470,7 @@ def test_unknown_session_is_not_found(store):
 def test_abort_interrupts_the_active_trial_and_closes_the_session(store, subject):
     session = new_session(store, subject.id)
     store.start_trial(session.id)
+    store.end_trial(session.id, 0)
     store.record_guess(session.id, 0, "water")
     store.start_trial(session.id)
 
@@ -502,6 +509,7 @@ def test_concurrent_starts_start_exactly_one_trial(store, subject):
 def test_concurrent_guesses_record_exactly_one(store, subject):
     session = new_session(store, subject.id)
     store.start_trial(session.id)
+    store.end_trial(session.id, 0)
     threads = 8
     barrier = threading.Barrier(threads)
     worlds = list(DEFAULT_WORLDS)
@@ -527,6 +535,7 @@ def test_concurrent_guesses_record_exactly_one(store, subject):
 def test_guess_is_visible_to_a_second_store(store, subject):
     session = new_session(store, subject.id)
     store.start_trial(session.id)
+    store.end_trial(session.id, 0)
     guessed = store.record_guess(session.id, 0, "honey")
 
     # The first store stays open: the guess must be committed, not merely cached by it.
@@ -549,6 +558,7 @@ os.kill(os.getpid(), signal.SIGKILL)
 def test_guess_survives_the_process_being_killed_right_after(store, subject):
     session = new_session(store, subject.id)
     store.start_trial(session.id)
+    store.end_trial(session.id, 0)
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
 
@@ -577,6 +587,7 @@ def test_recovery_interrupts_only_the_running_trial(store, subject):
     store.end_trial(session.id, 0)
     store.record_guess(session.id, 0, "water")
     store.start_trial(session.id)
+    store.end_trial(session.id, 1)
     store.record_guess(session.id, 1, "honey")
     store.start_trial(session.id)  # trial 2 is on the leg when the process dies
     other_subject = store.add_subject("S02", 60, 1.6)
@@ -591,9 +602,17 @@ def test_recovery_interrupts_only_the_running_trial(store, subject):
         assert restarted.interrupt_running_trials() == 0
         after = restarted.get_blind_session(session.id)
         assert after.trials[:2] == before.trials[:2]
-        assert after.trials[2] == dataclasses.replace(before.trials[2], status="interrupted")
-        assert after.trials[2].ended_at is None and after.trials[2].guess is None
-        assert after.trials[3:] == before.trials[3:]
+        assert after.trials[2] == dataclasses.replace(
+            before.trials[2],
+            status="interrupted",
+            events=("interrupted: the server stopped uncleanly",),
+        )
+        assert after.trials[2].ended_at is None and after.trials[2].exposure_s is None
+        assert after.trials[3:8] == before.trials[3:]
+        # Its world comes again, at the end of its block (the only block here).
+        again = after.trials[8]
+        assert (again.n, again.world, again.status) == (8, before.trials[2].world, "pending")
+        assert (again.block, again.requeued_from) == (0, 2)
         assert dataclasses.replace(after, trials=()) == dataclasses.replace(before, trials=())
 
         with pytest.raises(ConflictError, match="is interrupted"):
@@ -603,37 +622,113 @@ def test_recovery_interrupts_only_the_running_trial(store, subject):
         assert restarted.record_guess(waiting.id, 0, "moon").status == "guessed"
 
         scoring = restarted.session_trials_for_scoring([session.id])
-        assert scoring == [
+        assert scoring == [  # the interrupted trial is not scored
             (before.trials[0].world, "water"),
             (before.trials[1].world, "honey"),
-            (before.trials[2].world, None),
             (before.trials[3].world, None),  # running now, not yet answered
         ]
     finally:
         restarted.close()
 
 
-def test_session_whose_last_trial_was_interrupted_completes(store, subject):
+def test_a_last_trial_interrupted_is_presented_again(store, subject):
     session = new_session(store, subject.id, ["water", "moon"])
     store.start_trial(session.id)
+    store.end_trial(session.id, 0)
     store.record_guess(session.id, 0, "moon")
     store.start_trial(session.id)
     assert store.interrupt_running_trials() == 1
 
-    with pytest.raises(ConflictError, match="no trials left to present; it is complete"):
-        store.start_trial(session.id)
+    again = store.start_trial(session.id)
+    assert (again.n, again.requeued_from, again.world) == (2, 1, session.trials[1].world)
+    store.end_trial(session.id, 2)
+    store.record_guess(session.id, 2, "water")
     finished = store.get_blind_session(session.id)
     assert finished.status == "complete" and finished.finished_at is not None
-    assert [t.status for t in finished.trials] == ["guessed", "interrupted"]
+    assert [t.status for t in finished.trials] == ["guessed", "interrupted", "guessed"]
+    with pytest.raises(ConflictError, match="is complete"):
+        store.start_trial(session.id)
 
 
-def test_guess_completes_a_session_with_an_interrupted_trial(store, subject):
-    session = new_session(store, subject.id, ["water", "moon"])
+def test_an_interrupted_world_comes_again_at_the_end_of_its_block(store, subject):
+    session = new_session(store, subject.id, ["water", "moon", "mars"], repeats=2, seed=4)
+    first = store.start_trial(session.id)
+    requeued = store.interrupt_trial(session.id, 0, "the e-stop is engaged")
+    assert (requeued.n, requeued.world, requeued.block) == (6, first.world, 0)
+    trial = store.get_blind_session(session.id).trials[0]
+    assert trial.status == "interrupted" and trial.exposure_s >= 0
+    assert trial.events == ("interrupted: the e-stop is engaged",)
+    assert store.interrupt_trial(session.id, 0, "again") is None  # no longer running
+    order = []
+    while (session := store.get_blind_session(session.id)).status != "complete":
+        started = store.start_trial(session.id)
+        order.append(started.n)
+        store.end_trial(session.id, started.n)
+        store.record_guess(session.id, started.n, "water")
+    # Block 0's other trials, then the re-queued one, then block 1.
+    assert order == [1, 2, 6, 3, 4, 5]
+    scored = store.session_trials_for_scoring([session.id])
+    assert len(scored) == 6 and all(guess == "water" for _, guess in scored)
+
+
+def test_answers_unlock_after_the_minimum_exposure(store, subject):
+    session = store.create_blind_session(
+        subject.id, ["water", "moon"], 1, 7, "at_end", 30.0, min_exposure_s=1.5
+    )
     store.start_trial(session.id)
-    store.interrupt_running_trials()
+    with pytest.raises(ConflictError, match=r"presented 0\.\d s; answers unlock after 1\.5 s"):
+        store.record_guess(session.id, 0, "moon")
+    time.sleep(1.6)
+    guessed = store.record_guess(session.id, 0, "moon")  # early, and it ends the presentation
+    assert guessed.status == "guessed" and 1.5 <= guessed.exposure_s < 30.0
+
+
+@pytest.mark.parametrize("value", [1.0, 31.0, math.nan])
+def test_a_minimum_exposure_lies_between_the_blend_and_the_duration(store, subject, value):
+    with pytest.raises(ParameterError, match="min_exposure_s: must be a finite number in "):
+        store.create_blind_session(
+            subject.id, ["water", "moon"], 1, 7, "at_end", 30.0, min_exposure_s=value
+        )
+
+
+def test_an_answer_is_corrected_once_before_the_next_trial(store, subject):
+    session = new_session(store, subject.id, ["water", "moon", "mars"])
     store.start_trial(session.id)
+    store.end_trial(session.id, 0)
+    store.record_guess(session.id, 0, "water")
+    with pytest.raises(ParameterError, match="must be one of"):
+        store.correct_guess(session.id, 0, "atlantis")
+    corrected = store.correct_guess(session.id, 0, "moon")
+    assert (corrected.guess, corrected.first_guess) == ("moon", "water")
+    assert corrected.corrected_at >= corrected.guessed_at
+    with pytest.raises(ConflictError, match="corrected already"):
+        store.correct_guess(session.id, 0, "mars")
+    store.start_trial(session.id)
+    store.end_trial(session.id, 1)
     store.record_guess(session.id, 1, "water")
-    assert store.get_blind_session(session.id).status == "complete"
+    store.start_trial(session.id)
+    with pytest.raises(ConflictError, match="trial 2 has started since"):
+        store.correct_guess(session.id, 1, "moon")
+    store.end_trial(session.id, 2)
+    store.record_guess(session.id, 2, "water")  # the last answer completes the session
+    with pytest.raises(ConflictError, match="its answers are final"):
+        store.correct_guess(session.id, 2, "moon")
+    after_each = new_session(store, subject.id, ["water", "moon"], reveal="after_each")
+    store.start_trial(after_each.id)
+    store.end_trial(after_each.id, 0)
+    store.record_guess(after_each.id, 0, "water")
+    with pytest.raises(ConflictError, match="the subject has seen it"):
+        store.correct_guess(after_each.id, 0, "moon")
+
+
+def test_a_session_form_reports_every_wrong_field(store, subject):
+    with pytest.raises(ParameterErrors) as caught:
+        store.create_blind_session(subject.id, ["water", "moon"], 0, 7, "later", 0.1)
+    assert {error.field for error in caught.value.errors} == {
+        "reveal",
+        "trial_duration_s",
+        "repeats",
+    }
 
 
 # --- scoring ----------------------------------------------------------------------
@@ -674,13 +769,16 @@ def test_trials_for_scoring_by_subject(store, subject):
     _run(store, first)
     second = new_session(store, subject.id, seed=2)
     store.start_trial(second.id)
-    store.abort_session(second.id)  # one interrupted trial, seven never presented
+    store.abort_session(second.id)  # one interrupted trial (not scored), seven never presented
+    third = new_session(store, subject.id, seed=4)
+    store.start_trial(third.id)
+    store.end_trial(third.id, 0)  # presented, still to be answered
     elsewhere = new_session(store, other.id, seed=3)
     _run(store, elsewhere)
 
     mine = store.session_trials_for_scoring(subject_id=subject.id)
     assert len(mine) == 9
-    assert mine[-1] == (make_schedule(DEFAULT_WORLDS, 1, 2)[0], None)
+    assert mine[-1] == (make_schedule(DEFAULT_WORLDS, 1, 4)[0], None)
     result = score(mine, DEFAULT_WORLDS)
     assert (result.n_trials, result.n_unanswered) == (8, 1)
 

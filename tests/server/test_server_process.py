@@ -9,7 +9,7 @@ import time
 from websockets.sync.client import connect
 
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule
-from tests.server.conftest import TOKEN, wait_for
+from tests.server.conftest import TOKEN, answer, wait_for
 
 SEED = 3
 
@@ -89,15 +89,13 @@ def test_kill_minus_nine_mid_session_then_restart_on_the_same_data_dir(serve, tm
     api.post("/api/recordings/start", json={"label": "crash"})
     body = {"subject_id": subject.json()["id"], "seed": SEED, "reproducible": True}
     body["trial_duration_s"] = 60
+    body["min_exposure_s"] = 1.5
     sid = api.post("/api/blind-sessions", json=body).json()["id"]
     truth = make_schedule(DEFAULT_WORLDS, 1, SEED)
     guesses = ["water", "moon", "mars"]
     for n, guess in enumerate(guesses):
         assert api.post(f"/api/blind-sessions/{sid}/next").status_code == 200
-        answer = api.post(
-            f"/api/blind-sessions/{sid}/trials/{n}/guess", json={"environment": guess}
-        )
-        assert answer.status_code == 200  # durable from here on
+        answer(api, sid, n, guess)  # durable from here on
     assert api.post(f"/api/blind-sessions/{sid}/next").json()["n"] == 3
     before = api.get(f"/api/blind-sessions/{sid}").json()
     wait_for(lambda: (data / "recordings" / "1.csv").stat().st_size > 1000, what="samples")
@@ -112,7 +110,9 @@ def test_kill_minus_nine_mid_session_then_restart_on_the_same_data_dir(serve, tm
         assert after["trials"][n]["guess"] == guess
         assert after["trials"][n]["guessed_at"] == before["trials"][n]["guessed_at"]
     assert after["trials"][3]["status"] == "interrupted"
-    assert [t["status"] for t in after["trials"][4:]] == ["pending"] * 4
+    # Its world comes again at the end of the block, as trial 8.
+    assert [t["status"] for t in after["trials"][4:]] == ["pending"] * 5
+    assert after["trials"][8]["requeued_from"] == 3
     assert "marked 1 running trial(s) interrupted" in restarted.output()
     # Still blinded (reveal at_end); the faults logged before the crash are still there.
     assert api.get("/api/session").json()["blinded"] is True
@@ -125,13 +125,13 @@ def test_kill_minus_nine_mid_session_then_restart_on_the_same_data_dir(serve, tm
     # The session goes on with the next pending trial and scores without the lost one.
     assert api.post("/api/session/start").status_code == 200
     wait_for(lambda: api.get("/api/state").json()["safety_state"] == "active")
-    for n in range(4, 8):
+    for n in (4, 5, 6, 7, 8):
         assert api.post(f"/api/blind-sessions/{sid}/next").json()["n"] == n
-        api.post(f"/api/blind-sessions/{sid}/trials/{n}/guess", json={"environment": truth[n]})
+        answer(api, sid, n, truth[3] if n == 8 else truth[n])
     results = api.get(f"/api/blind-sessions/{sid}/results").json()
-    assert results["n_unanswered"] == 1 and results["n_trials"] == 7
-    correct = sum(g == truth[n] for n, g in enumerate(guesses)) + 4
-    assert results["accuracy"] == correct / 7
+    assert results["n_unanswered"] == 0 and results["n_trials"] == 8  # the lost one not scored
+    correct = sum(g == truth[n] for n, g in enumerate(guesses)) + 5
+    assert results["accuracy"] == correct / 8
     assert restarted.stop() is not None
     assert "Application shutdown complete" in restarted.output()
 

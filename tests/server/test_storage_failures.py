@@ -116,7 +116,7 @@ def test_a_full_disk_loses_nothing_acknowledged_and_every_error_is_json(disk, se
         what="the e-stop in the safety log (from memory)",
     )
     assert events[0]["cause"].startswith("operator")
-    time.sleep(1.5)  # trial 1's time runs out while its end cannot be stored
+    time.sleep(1.5)  # the e-stop cut trial 1, and its interruption cannot be stored
     assert api.get(trials).json()["trials"][1]["status"] == "running"
     listed = wait_for(lambda: (r := api.get("/api/recordings").json()[0])["write_error"] and r)
     assert listed["id"] == recording["id"]
@@ -125,14 +125,16 @@ def test_a_full_disk_loses_nothing_acknowledged_and_every_error_is_json(disk, se
 
     disk.free()
     wait_for(
-        lambda: api.get(trials).json()["trials"][1]["status"] == "awaiting_guess",
-        what="trial 1's end, retried once the disk takes it",
+        lambda: api.get(trials).json()["trials"][1]["status"] == "interrupted",
+        what="trial 1's interruption, retried once the disk takes it",
     )
     stopped = api.post("/api/recordings/stop")
     assert stopped.status_code == 200, stopped.text
     stopped = stopped.json()
     assert stopped["write_error"] is None and stopped["incomplete"] == (stopped["lost_samples"] > 0)
-    assert api.post(f"{trials}/trials/1/guess", json={"environment": "mars"}).status_code == 200
+    refused = api.post(f"{trials}/trials/1/guess", json={"environment": "mars"})
+    assert refused.status_code == 409  # an interrupted trial takes no answer
+    assert api.get(trials).json()["trials"][-1]["requeued_from"] == 1  # its world comes again
     rows = list(csv.reader((disk.root / "data" / "recordings" / f"{recording['id']}.csv").open()))
     assert all(len(row) == len(rows[0]) for row in rows)  # no row cut off by the full disk
     assert stopped["n_samples"] == len(rows) - 1 >= 1000
@@ -143,7 +145,7 @@ def test_a_full_disk_loses_nothing_acknowledged_and_every_error_is_json(disk, se
     db = sqlite3.connect(disk.root / "data" / "exoworlds.db")
     try:
         guesses = db.execute("SELECT n, guess FROM trials WHERE session_id = ? ORDER BY n", (sid,))
-        assert list(guesses)[:2] == [(0, "moon"), (1, "mars")]
+        assert list(guesses)[:2] == [(0, "moon"), (1, None)]
         causes = [c for (c,) in db.execute("SELECT cause FROM safety_events")]
     finally:
         db.close()

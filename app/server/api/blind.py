@@ -97,6 +97,12 @@ class BlindSessionIn(Model):
     )
     reveal: Literal["at_end", "after_each"] = "at_end"
     trial_duration_s: float = Field(30.0, description="presentation per trial, 1 to 600 s")
+    min_exposure_s: float | None = Field(
+        None,
+        description="answers unlock this long into a presentation (an answer then ends it): "
+        "from 1.5 s (the world's blend) to trial_duration_s; null (default): only when the "
+        "presentation ends",
+    )
     guesser: Literal["human", "virtual"] = "human"
     intensities: Annotated[str | dict[str, float | str], BeforeValidator(_intensities)] = Field(
         "auto",
@@ -120,6 +126,26 @@ class TrialOut(BaseModel):
     started_at: datetime | None
     ended_at: datetime | None
     guessed_at: datetime | None
+    block: int = Field(description="the block (repeat) it belongs to; presented by block, then n")
+    requeued_from: int | None = Field(
+        description="the interrupted trial whose world this one presents again"
+    )
+    exposure_s: float | None = Field(
+        description="how long the world was really presented, s (null until it ends; an "
+        "interruption by a restart leaves it unknown)"
+    )
+    events: list[str] | None = Field(
+        description="safety events during the presentation; null until the world is revealed"
+    )
+    first_guess: str | None = Field(description="the answer before its one correction")
+    corrected_at: datetime | None
+
+
+class DoseOut(BaseModel):
+    walking_time_s: float = Field(description="time walked with the drives active, s")
+    strides: int
+    distance_m: float = Field(description="belt speed times time walked, m")
+    partial: bool = Field(description="a restart during the session lost part of the count")
 
 
 class BlindSessionOut(BaseModel):
@@ -141,10 +167,14 @@ class BlindSessionOut(BaseModel):
     body_weight_support: float | None = Field(description="the support they are for")
     reveal: str
     trial_duration_s: float
+    min_exposure_s: float | None = Field(
+        description="answers unlock this long into a presentation; null: when it ends"
+    )
     guesser: str
     status: str
     created_at: datetime
     finished_at: datetime | None
+    dose: DoseOut | None = Field(description="what the subject walked during it, once finished")
     trials: list[TrialOut]
 
 
@@ -193,10 +223,12 @@ def session_out(session: BlindSessionRecord, redactor: Redactor) -> BlindSession
         body_weight_support=session.body_weight_support,
         reveal=session.reveal,
         trial_duration_s=session.trial_duration_s,
+        min_exposure_s=session.min_exposure_s,
         guesser=session.guesser,
         status=session.status,
         created_at=session.created_at,
         finished_at=session.finished_at,
+        dose=None if session.dose is None else DoseOut(**session.dose),
         trials=[trial_out(session, trial.n, redactor) for trial in session.trials],
     )
 
@@ -287,6 +319,7 @@ def create_session(body: BlindSessionIn, runtime: RuntimeDep):
         intensities=intensities,
         walking_speed_m_s=settings["walking_speed_m_s"],
         body_weight_support=settings["body_weight_support"],
+        min_exposure_s=body.min_exposure_s,
     )
     return session_out(session, redactor)
 
@@ -329,6 +362,18 @@ def next_trial(session_id: RecordId, runtime: RuntimeDep) -> TrialOut:
 def guess(session_id: RecordId, n: TrialN, body: GuessIn, runtime: RuntimeDep) -> TrialOut:
     """Record the subject's answer; it is committed when this returns 200."""
     session, trial = runtime.blind.guess(session_id, n, body.environment)
+    return trial_out(session, trial.n, runtime.redactor)
+
+
+@router.post(
+    "/api/blind-sessions/{session_id}/trials/{n}/correction",
+    response_model=TrialOut,
+    responses=errors(404, 409, 422),
+)
+def correct(session_id: RecordId, n: TrialN, body: GuessIn, runtime: RuntimeDep) -> TrialOut:
+    """Correct the latest answer, once, before the next trial (sessions revealing at their
+    end only); the first answer is kept as ``first_guess``."""
+    session, trial = runtime.blind.correct(session_id, n, body.environment)
     return trial_out(session, trial.n, runtime.redactor)
 
 

@@ -1,7 +1,9 @@
 """Every error leaves as JSON ``{"detail": "..."}`` with the status the issue assigns.
 
 Core and store errors carry messages written for a person (field and allowed range,
-what clashed and what to do), so they are passed through unchanged.
+what clashed and what to do), so they are passed through unchanged. A 422 also lists
+every invalid field of the request, ``"errors": [{"field", "message"}]``, so a form can
+flag them all at once.
 """
 
 import logging
@@ -13,7 +15,7 @@ from sqlalchemy.exc import OperationalError
 
 from app.server.persistence import STORAGE_ERRORS, ConflictError, NotFoundError
 from app.server.rig_process.host import RigUnavailable
-from exo_core.errors import ParameterError
+from exo_core.errors import ParameterError, ParameterErrors
 from exo_core.rig.safety import SafetyTransitionError
 
 log = logging.getLogger("exoworlds")
@@ -44,17 +46,32 @@ def _location(loc: tuple) -> str:
     return ".".join(parts) or "body"
 
 
-def validation_detail(error: RequestValidationError) -> str:
-    """One readable line per problem: ``field: message (got value)``."""
-    lines = []
+def field_errors(error: RequestValidationError) -> list[dict[str, str]]:
+    """Every problem of a request as ``{"field", "message"}``, in our validators' words."""
+    found = []
     for item in error.errors():
         message = item.get("msg", "invalid")
         # Our validators' own words, without pydantic's label in front.
         message = message.removeprefix("Value error, ")
         if item.get("type") == "missing":
             message = "is required"
-        lines.append(f"{_location(tuple(item.get('loc', ())))}: {message}")
+        found.append({"field": _location(tuple(item.get("loc", ()))), "message": message})
+    return found
+
+
+def validation_detail(error: RequestValidationError) -> str:
+    """One readable line per problem: ``field: message (got value)``."""
+    lines = [f"{item['field']}: {item['message']}" for item in field_errors(error)]
     return "; ".join(lines) or "invalid request"
+
+
+def _invalid_fields(found: list[dict[str, str]]) -> JSONResponse:
+    detail = "; ".join(f"{item['field']}: {item['message']}" for item in found)
+    return JSONResponse({"detail": detail or "invalid request", "errors": found}, 422)
+
+
+def _parameter_fields(errors: list[ParameterError]) -> list[dict[str, str]]:
+    return [{"field": error.field, "message": error.reason} for error in errors]
 
 
 def install(app: FastAPI) -> None:
@@ -74,11 +91,15 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_request: Request, error: RequestValidationError) -> JSONResponse:
-        return _json(422, validation_detail(error))
+        return _invalid_fields(field_errors(error))
 
     @app.exception_handler(ParameterError)
     async def _parameter(_request: Request, error: ParameterError) -> JSONResponse:
-        return _json(422, str(error))
+        return _invalid_fields(_parameter_fields([error]))
+
+    @app.exception_handler(ParameterErrors)
+    async def _parameters(_request: Request, error: ParameterErrors) -> JSONResponse:
+        return _invalid_fields(_parameter_fields(error.errors))
 
     @app.exception_handler(NotFoundError)
     async def _not_found(_request: Request, error: NotFoundError) -> JSONResponse:

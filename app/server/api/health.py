@@ -79,7 +79,9 @@ def safety_view(runtime: Runtime, redactor: Redactor) -> SafetyOut:
             joint=event.joint,
             cause=redactor.text(event.cause) or "",
         )
-    return SafetyOut(state=state, cause=redactor.text(cause), last_event=last)
+    return SafetyOut(
+        state=state, cause=redactor.text(cause), last_event=last, ramping=runtime.ramping_down
+    )
 
 
 class LivenessOut(BaseModel):

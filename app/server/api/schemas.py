@@ -67,8 +67,16 @@ class Model(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
 
+class FieldErrorOut(BaseModel):
+    field: str = Field(description="the field, dotted for a nested one (query./path. prefixed)")
+    message: str = Field(description="what is wrong with it and what is allowed")
+
+
 class ErrorOut(BaseModel):
     detail: str = Field(description="what went wrong and what to do, readable by a person")
+    errors: list[FieldErrorOut] | None = Field(
+        None, description="422 only: every invalid field of the request, not just the first"
+    )
 
 
 ERRORS = {
@@ -119,6 +127,11 @@ class SafetyOut(BaseModel):
     state: Literal["idle", "active", "fault", "estop"]
     cause: str | None
     last_event: SafetyEventOut | None
+    ramping: bool = Field(
+        False,
+        description="drives leaving ACTIVE still ramp their torque to zero (a stop under "
+        "way; a reset waits for it)",
+    )
 
 
 class StateOut(BaseModel):
@@ -149,6 +162,15 @@ class StateOut(BaseModel):
     gravity: Pair | None
     buoyancy: Pair | None
     drag: Pair | None
+    air: Pair | None = Field(
+        description="the leg's own weight and air drag, which the robot cancels (W); null "
+        "while blinded"
+    )
+    grf: Pair | None = Field(
+        description="the ground reaction's joint torques, which the robot cancels; null "
+        "while blinded. tau_ref = air - (gravity + buoyancy + drag) - grf, less the soft "
+        "limit's cut"
+    )
     grf_n: float | None
     render_limited: bool | None = Field(
         description="the world's torque reached the actuators' soft limit; null while blinded"

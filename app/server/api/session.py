@@ -1,7 +1,10 @@
 """The walking session: the world rendered, start/stop, settings, e-stop and the state."""
 
 import asyncio
+import dataclasses
+import math
 import time
+from datetime import datetime
 from typing import Literal
 
 from fastapi import APIRouter, Request
@@ -12,6 +15,7 @@ from app.server.api.schemas import (
     EnvironmentOut,
     Intensity,
     Model,
+    Pair,
     SafetyOut,
     StateOut,
     Text,
@@ -32,6 +36,11 @@ class BlindStatusOut(BaseModel):
     session_id: int
     trial_n: int | None = Field(description="the trial running or awaiting its guess")
     trial_ends_in_s: float | None = Field(description="time left in the presentation")
+    presented_s: float | None = Field(description="how long the running trial has run, s")
+    answers_unlock_in_s: float | None = Field(
+        description="time until the running trial takes answers (0: it does now); null "
+        "when no trial is being presented (one awaiting its guess takes them)"
+    )
 
 
 class IntensityOut(BaseModel):
@@ -40,6 +49,13 @@ class IntensityOut(BaseModel):
         description='what was asked: "auto" (min(1, a_max), following the settings) or a number'
     )
     a_max: float = Field(description="the most the actuators render at the current settings")
+
+
+class LiveDoseOut(BaseModel):
+    walking_time_s: float = Field(description="time walked with the drives active, s")
+    strides: int
+    distance_m: float = Field(description="belt speed times time walked, m")
+    since: datetime = Field(description="counted since the server started")
 
 
 class SessionOut(BaseModel):
@@ -57,6 +73,11 @@ class SessionOut(BaseModel):
     render_limited: bool | None = Field(
         description="the world's torque reached the actuators' soft limit in the last 2 s "
         "(a world beyond the actuators at this speed); null while blinded"
+    )
+    dose: LiveDoseOut = Field(description="what the subject has walked (therapy dose)")
+    tracking_error_deg: Pair = Field(
+        description="(hip, knee) RMS of angle minus target over the last strides, degrees; "
+        "null before any walking and while an operator-blind session withholds angles"
     )
     notice: str | None = Field(
         None, description="what the request changed besides what it asked (an intensity lowered)"
@@ -102,6 +123,8 @@ def session_view(runtime: Runtime, notice: str | None = None) -> SessionOut:
             session_id=scope.session_id,
             trial_n=scope.trial_n,
             trial_ends_in_s=runtime.blind.trial_ends_in_s,
+            presented_s=runtime.blind.trial_elapsed_s,
+            answers_unlock_in_s=runtime.blind.answers_unlock_in_s,
         )
     recording = runtime.recorder.current
     return SessionOut(
@@ -118,6 +141,10 @@ def session_view(runtime: Runtime, notice: str | None = None) -> SessionOut:
         recording_id=None if recording is None else recording.id,
         # Only the thickest world reaches the limit: while blinded the flag would name it.
         render_limited=None if scope is not None else runtime.render_limited,
+        dose=LiveDoseOut(**dataclasses.asdict(runtime.dose())),
+        tracking_error_deg=[None, None]
+        if redactor.operator_blind
+        else [None if e is None else math.degrees(e) for e in runtime.tracking_error_rad()],
         notice=notice,
     )
 

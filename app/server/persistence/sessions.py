@@ -1,6 +1,7 @@
 """Blind sessions and their trials: the blinded perception protocol's durable state."""
 
 import json
+import math
 from collections.abc import Iterable, Mapping
 from datetime import datetime
 
@@ -30,7 +31,7 @@ from app.server.persistence.records import (
     NotFoundError,
     TrialRecord,
 )
-from exo_core.errors import ParameterError, check_number
+from exo_core.errors import Collector, ParameterError, check_number
 from exo_core.model.environments import PRESETS
 from exo_core.rig.controller import ControllerParameters
 from exo_core.study.blind import make_schedule
@@ -75,25 +76,40 @@ class BlindSessionsMixin(StoreBase):
         end to the presentation's; None: only once it ends). Each world is a preset or a
         custom world slug. ParameterError names the offending field.
         """
-        reveal = check.check_choice("reveal", reveal, REVEAL_MODES)
-        guesser = check.check_choice("guesser", guesser, GUESSERS)
-        duration = check_number("trial_duration_s", trial_duration_s, *TRIAL_DURATION_RANGE_S, "s")
-        if min_exposure_s is not None:
-            check_number(
-                "min_exposure_s",
-                min_exposure_s,
-                BLEND_TIME_S,
-                max(duration, BLEND_TIME_S),
-                "s",
-                why="from the world's blend (it takes 1.5 s) to the trial's duration",
+        errors = Collector()  # every wrong field of the form is reported, not the first
+        with errors.check():
+            reveal = check.check_choice("reveal", reveal, REVEAL_MODES)
+        with errors.check():
+            guesser = check.check_choice("guesser", guesser, GUESSERS)
+        duration = math.nan
+        with errors.check():
+            duration = check_number(
+                "trial_duration_s", trial_duration_s, *TRIAL_DURATION_RANGE_S, "s"
             )
+        if min_exposure_s is not None:
+            with errors.check():
+                check_number(
+                    "min_exposure_s",
+                    min_exposure_s,
+                    BLEND_TIME_S,
+                    duration if duration >= BLEND_TIME_S else TRIAL_DURATION_RANGE_S[1],
+                    "s",
+                    why=f": answers unlock once the world has blended in ({BLEND_TIME_S:g} s) "
+                    "and at the latest when the presentation ends",
+                )
         if isinstance(seed, int) and not isinstance(seed, bool) and seed > SEED_MAX:
-            raise ParameterError("seed", f"must be an integer from 0 to {SEED_MAX}, got {seed}")
+            errors.errors.append(
+                ParameterError("seed", f"must be an integer from 0 to {SEED_MAX}, got {seed}")
+            )
         if isinstance(subject_id, bool) or not isinstance(subject_id, int):
-            raise ParameterError("subject_id", f"must be an integer id, got {subject_id!r}")
+            errors.errors.append(
+                ParameterError("subject_id", f"must be an integer id, got {subject_id!r}")
+            )
         # make_schedule rejects a bare string with a clear message; tuple() would split it.
         offered = worlds if isinstance(worlds, str | bytes) else tuple(worlds)
-        schedule = make_schedule(offered, repeats, seed)
+        with errors.check():
+            schedule = make_schedule(offered, repeats, seed)
+        errors.done()
         offered = tuple(offered)
         now = utc_now()
         with self._writing() as db:
@@ -259,9 +275,9 @@ class BlindSessionsMixin(StoreBase):
                     f"trial {n} of session {session_id} is {trial.status}; only a running "
                     "trial or one awaiting its guess can take a guess"
                 )
+            _require_offered(row, slug)
             if trial.status == TRIAL_RUNNING:
                 _require_exposed(row, trial, now)
-            _require_offered(row, slug)
             if trial.status == TRIAL_RUNNING:
                 _close_presentation(db, trial, now)
             trial.guess = slug
