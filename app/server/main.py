@@ -121,6 +121,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(telemetry.router)  # checks its query token itself
     app.include_router(viewer_gate.router)  # as do the viewer's page and socket
+    # A page a browser navigates to carries no token header: its script sends one.
+    app.include_router(subjects.page_router)
     guarded = [Depends(require_token)]
     for module in (environments, session, safety, subjects, blind, reports, recordings, analysis):
         app.include_router(module.router, dependencies=guarded)
