@@ -3,6 +3,8 @@
 // The true worlds come from the API only once its reveal policy allows.
 
 import { api, clearFormErrors, el, failed, fmt, numberOrText, showFormErrors, showMessage } from "/lib.js";
+import { wireReports } from "/reports.js";
+import { gate } from "/state.js";
 
 const $ = (id) => document.getElementById(id);
 const FINISHED = new Set(["complete", "aborted"]);
@@ -17,6 +19,7 @@ export class BlindPanel {
     this.busy = false;
     this.asked = 0;
     this.resultsFor = null;
+    this.correcting = null; // the trial whose answer the next choice corrects
     panels.onSubjects((subjects) => this.fillSubjects(subjects));
     $("blind-form").addEventListener("submit", (event) => this.create(event));
     // The seed is the caller's only in a reproducible session; otherwise the server draws it.
@@ -28,6 +31,22 @@ export class BlindPanel {
     $("blind-abort").addEventListener("click", () => this.abort());
     $("results-scope").addEventListener("change", () => this.loadResults());
     $("b-past").addEventListener("change", (event) => event.target.value && this.open(Number(event.target.value)));
+    $("blind-correct").addEventListener("click", () => this.startCorrection());
+    // Keys 1-8 answer (in the order of the buttons) while the blind tab is open and no
+    // field has the focus; Escape stays the e-stop.
+    document.addEventListener("keydown", (event) => this.key(event));
+    wireReports({ sessionId: () => (this.session && FINISHED.has(this.session.status) ? this.session.id : null) });
+  }
+
+  key(event) {
+    if ($("panel-blind").hidden || !this.session || event.ctrlKey || event.metaKey || event.altKey) return;
+    if (event.target.closest?.("input, select, textarea")) return;
+    const i = Number(event.key) - 1;
+    if (!Number.isInteger(i) || i < 0 || i >= this.session.worlds.length) return;
+    const button = $("guess-buttons").children[i];
+    if (!button || button.disabled || $("guess-set").disabled) return;
+    event.preventDefault();
+    button.click();
   }
 
   /** Open the session that owns the rig (after a reload, say), else the newest open one. */
@@ -42,6 +61,7 @@ export class BlindPanel {
   /** Called after every status poll: the countdown comes from the session view. */
   update(app) {
     this.status = app.session;
+    this.state = app.state;
     if (this.session) this.render();
   }
 
@@ -78,7 +98,7 @@ export class BlindPanel {
       reproducible,
       operator_blind: form.elements.operator_blind.checked,
     };
-    for (const name of ["subject_id", "repeats", "trial_duration_s"]) {
+    for (const name of ["subject_id", "repeats", "trial_duration_s", "min_exposure_s"]) {
       const value = numberOrText(form.elements[name].value);
       if (value !== undefined) body[name] = value;
     }
@@ -157,10 +177,29 @@ export class BlindPanel {
       `${answered} of ${total} answered${interrupted ? `, ${interrupted} interrupted` : ""}`;
     $("blind-state").textContent = this.describe(s, active, pending);
     const finished = FINISHED.has(s.status);
-    $("blind-next").disabled = this.busy || active !== null || !pending;
+    const why = this.state?.why ?? {};
+    const owns = this.status?.blind?.session_id === s.id || !this.status?.blind;
+    gate($("blind-next"), this.busy ? "the last request is still under way"
+      : active !== null ? `trial ${active.n + 1} is still on`
+      : !pending ? "no trials are left"
+      : !owns ? `session #${this.status.blind.session_id} owns the rig`
+      : why.next ?? null);
     $("blind-next").textContent = pending ? `Run trial ${pending.n + 1} of ${total}` : "No trials left";
     for (const id of ["blind-actions", "guess-set", "blind-abort"]) $(id).hidden = finished;
-    $("guess-set").disabled = this.busy || active === null;
+    const answerWhy = this.correcting !== null ? null
+      : this.busy ? "the last request is still under way"
+      : active === null ? "no trial is waiting for an answer"
+      : why.answer ?? null;
+    $("guess-set").disabled = answerWhy !== null;
+    for (const button of $("guess-buttons").children) gate(button, answerWhy);
+    $("guess-lock").textContent = answerWhy && active ? `Answers are locked: ${answerWhy}.` : "";
+    $("guess-legend").textContent = this.correcting !== null
+      ? `Correcting trial ${this.correcting + 1}'s answer: which world did the subject mean? (keys 1–${s.worlds.length})`
+      : `The subject's answer: which world did they feel? (keys 1–${s.worlds.length})`;
+    const correctable = this.correctable(s);
+    $("blind-correct").hidden = correctable === null || this.correcting !== null;
+    if (correctable !== null) $("blind-correct").textContent = `Correct trial ${correctable.n + 1}'s answer (${this.panels.worldName(correctable.guess)})`;
+    this.renderTrials(s);
     $("blind-results").hidden = !finished;
     if (finished && this.resultsFor !== s.id) {
       this.resultsFor = s.id;
@@ -172,20 +211,56 @@ export class BlindPanel {
   describe(s, active, pending) {
     if (s.status === "complete") return "Session complete: every trial has its answer.";
     if (s.status === "aborted") return "Session aborted.";
+    const state = this.state;
     if (active?.status === "running") {
       const blind = this.status?.blind;
       const left = blind && blind.session_id === s.id ? blind.trial_ends_in_s : null;
       const time = left ? ` ${Math.ceil(left)} s left.` : "";
-      return `Trial ${active.n + 1} is on: the world is hidden.${time} Ask the subject which world they feel.`;
+      const unlock = blind?.answers_unlock_in_s;
+      const answers = unlock > 0 ? ` Answers unlock in ${Math.ceil(unlock)} s.` : " The subject may answer now.";
+      return `Trial ${active.n + 1} is on: the world is hidden.${time}${answers}`;
     }
     if (active) return `Trial ${active.n + 1}: presentation over. Enter the subject's answer.`;
-    if (pending) return `Ready for trial ${pending.n + 1}. The subject must be walking.`;
+    const last = [...s.trials].filter((t) => t.started_at).sort((a, b) => a.started_at.localeCompare(b.started_at)).pop();
+    const lost = last?.status === "interrupted"
+      ? `Trial ${last.n + 1} was interrupted (${(last.exposure_s ?? 0).toFixed(1)} s presented): not scored, its world comes again later. `
+      : "";
+    if (pending && state && state.why.next) return `${lost}Trial ${pending.n + 1} waits: ${state.why.next}.`;
+    if (pending) return `${lost}Ready for trial ${pending.n + 1}.`;
     return "";
   }
 
+  /** The latest answer, if the server would take its one correction now. */
+  correctable(s) {
+    if (FINISHED.has(s.status) || s.reveal !== "at_end" || this.active()) return null;
+    const started = s.trials.filter((t) => t.started_at).sort((a, b) => a.started_at.localeCompare(b.started_at));
+    const last = started.pop();
+    return last && last.status === "guessed" && last.first_guess === null ? last : null;
+  }
+
+  startCorrection() {
+    const trial = this.correctable(this.session);
+    if (!trial) return;
+    this.correcting = trial.n;
+    this.render();
+  }
+
+  renderTrials(s) {
+    const name = (slug) => (slug ? this.panels.worldName(slug) : "hidden");
+    const rows = s.trials.map((t) => el("tr", { class: t.status === "interrupted" ? "muted" : undefined },
+      el("td", { class: "num" }, String(t.n + 1)),
+      el("td", {}, t.status.replace("_", " ") + (t.requeued_from !== null ? ` (again for #${t.requeued_from + 1})` : "")),
+      el("td", {}, t.started_at ? name(t.world) : "–"),
+      el("td", { class: "num" }, t.exposure_s === null ? "–" : t.exposure_s.toFixed(1)),
+      el("td", {}, t.guess ? (t.first_guess ? `${name(t.guess)} (first: ${name(t.first_guess)})` : name(t.guess)) : "–"),
+      el("td", {}, t.events === null ? (t.status === "pending" ? "" : "hidden") : t.events.length ? t.events.join("; ") : "none")));
+    $("blind-trials").tBodies[0].replaceChildren(...rows);
+  }
+
   renderGuessButtons() {
-    const buttons = this.session.worlds.map((slug) => {
-      const button = el("button", { type: "button", class: "btn", "data-slug": slug }, this.panels.worldName(slug));
+    const buttons = this.session.worlds.map((slug, i) => {
+      const button = el("button", { type: "button", class: "btn", "data-slug": slug, "aria-keyshortcuts": String(i + 1) },
+        el("kbd", {}, String(i + 1)), ` ${this.panels.worldName(slug)}`);
       button.addEventListener("click", () => this.guess(slug));
       return button;
     });
@@ -206,6 +281,10 @@ export class BlindPanel {
   }
 
   async guess(slug) {
+    if (this.correcting !== null) {
+      await this.correct(this.correcting, slug);
+      return;
+    }
     const active = this.active();
     if (!active) return;
     this.busy = true;
@@ -221,6 +300,20 @@ export class BlindPanel {
     this.busy = false;
     await this.refresh();
     $("blind-state").focus();
+  }
+
+  async correct(n, slug) {
+    this.correcting = null;
+    this.busy = true;
+    this.render();
+    try {
+      const trial = await api("POST", `/api/blind-sessions/${this.session.id}/trials/${n}/correction`, { environment: slug });
+      $("blind-last").textContent = `Trial ${trial.n + 1}: the answer is corrected to "${this.panels.worldName(trial.guess)}" (first answer "${this.panels.worldName(trial.first_guess)}" kept).`;
+    } catch (error) {
+      failed("Correcting the answer", error);
+    }
+    this.busy = false;
+    await this.refresh();
   }
 
   async abort() {

@@ -7,6 +7,7 @@ import {
 } from "/lib.js";
 import { Panels, percent } from "/panels.js";
 import { BlindPanel } from "/blind.js";
+import { deriveState, gate } from "/state.js";
 
 const POLL_MS = 500;
 const VIEWER_PREF = "exoworlds.viewer";
@@ -62,36 +63,61 @@ $("login-form").addEventListener("submit", async (event) => {
 
 // -- status bar --------------------------------------------------------------------------
 
-function safetyChip(node, state, cause) {
-  node.textContent = state || "–";
-  node.className = `${node.classList.contains("v") ? "v " : ""}chip state-${state || "none"}`;
-  node.title = cause || "";
+function stateChip(node, state) {
+  node.textContent = state.words;
+  node.className = `v chip tone-${state.tone} state-${state.key}`;
+  node.title = state.cause ? `${state.cause}. ${state.next}` : state.next;
+}
+
+function clockTime(seconds) {
+  const s = Math.floor(seconds);
+  const h = Math.floor(s / 3600);
+  const mmss = `${String(Math.floor((s % 3600) / 60)).padStart(2, "0")}:${String(s % 60).padStart(2, "0")}`;
+  return h ? `${h}:${mmss}` : mmss;
+}
+
+function renderWalk(session) {
+  const dose = session.dose;
+  $("ws-time").textContent = clockTime(dose.walking_time_s);
+  $("ws-strides").textContent = String(dose.strides);
+  $("ws-distance").textContent = `${dose.distance_m.toFixed(0)} m`;
+  const [hip, knee] = session.tracking_error_deg;
+  $("ws-tracking").textContent = hip === null ? (session.operator_blind ? "withheld (operator blind)" : "–")
+    : `${hip.toFixed(1)}° / ${knee.toFixed(1)}°`;
+  $("st-walking").textContent = `${clockTime(dose.walking_time_s)} · ${dose.strides} strides`;
 }
 
 function renderStatus() {
   const { health, session } = app;
   const rate = $("st-rate");
   const lag = $("st-lag");
+  const state = deriveState(health, session, app.offline);
+  app.state = state;
   if (health) {
     const rigDown = !health.rig.alive;
+    // A stop is said in full under the bar: what happened, in plain words, and what next.
     const banner = $("rig-banner");
-    banner.hidden = !rigDown;
-    if (rigDown) {
-      banner.textContent = `The rig process has stopped (${health.rig.exit}). Its drives are off: no torque reaches the leg. Press “Reset e-stop / fault” to start a fresh rig.`;
-    }
+    banner.hidden = !["rig_down", "fault", "estop"].includes(state.key);
+    banner.textContent = rigDown
+      ? `The rig process has stopped (${health.rig.exit}). Its drives are off: no torque reaches the leg. Press “Reset” to start a fresh rig.`
+      : `${state.words}: ${state.cause}. The torque ramps to zero. ${state.next}`;
     rate.textContent = rigDown ? "stopped" : `${health.loop.rate_hz.toFixed(0)} Hz`;
     rate.classList.toggle("bad", rigDown || health.loop.rate_hz < 0.98 * health.loop.target_rate_hz);
     lag.textContent = `${health.loop.sim_lag_ms.toFixed(1)} ms`;
     lag.classList.toggle("bad", health.loop.sim_lag_ms > 10);
-    safetyChip($("st-safety"), health.safety.state, health.safety.cause);
-    if (app.announcedState !== undefined && app.announcedState !== health.safety.state) {
-      // Polled changes (a fault the server found) are read out, not only coloured.
-      $("st-announce").textContent = `Safety ${health.safety.state}${health.safety.cause ? `: ${health.safety.cause}` : ""}`;
-    }
-    app.announcedState = health.safety.state;
-    const stopped = health.safety.state === "fault" || health.safety.state === "estop";
-    $("reset").classList.toggle("attention", stopped);
   }
+  stateChip($("st-safety"), state);
+  if (app.announcedState !== undefined && app.announcedState !== state.key) {
+    // Polled changes (a fault the server found) are read out, not only coloured.
+    $("st-announce").textContent = `${state.words}${state.cause ? `: ${state.cause}` : ""}`;
+  }
+  app.announcedState = state.key;
+  gate($("walk-start"), state.why.start);
+  gate($("walk-stop"), state.why.stop);
+  gate($("reset"), state.why.reset);
+  gate($("settings-apply"), state.why.settings);
+  $("reset").classList.toggle("attention", state.why.reset === null);
+  $("walk-start").classList.toggle("primary", state.why.start === null);
   if (session) {
     const world = session.environment;
     const dose = session.intensity;
@@ -102,15 +128,17 @@ function renderStatus() {
       ? "an operator-blind session runs: the world, the torques and the angles are not shown"
       : session.blinded ? "a blinded trial is on: the world is not shown"
       : world ? `${world.name} at intensity ${percent(dose.value)}${dose.requested === "auto" ? " (auto)" : ""}; at most ${percent(dose.a_max)} at ${session.settings.walking_speed_m_s.toFixed(2)} m/s` : "";
-    $("st-walking").textContent = session.walking ? "walking" : "standing";
+    renderWalk(session);
+    describeSettings();
     const extra = [];
-    const safety = health?.safety;
-    if (safety && (safety.state === "fault" || safety.state === "estop") && safety.cause) {
-      extra.push(`${safety.state === "fault" ? "Fault" : "E-stop"}: ${safety.cause}`);
+    if (["fault", "estop", "rig_down"].includes(state.key)) {
+      extra.push(`${state.words}: ${state.cause}. ${state.next}`);
     }
-    if (session.blind && session.blind.trial_n !== null) {
+    if (state.trial === "presenting") {
       const left = session.blind.trial_ends_in_s;
-      extra.push(`Blind trial ${session.blind.trial_n + 1}${left ? ` · ${Math.ceil(left)} s left` : " · awaiting answer"}`);
+      extra.push(`Blind trial ${session.blind.trial_n + 1} · ${Math.ceil(left)} s left`);
+    } else if (state.trial === "awaiting") {
+      extra.push(`Blind trial ${session.blind.trial_n + 1} · awaiting the answer`);
     }
     if (session.render_limited) {
       extra.push("Beyond the actuators: capped");
@@ -119,9 +147,29 @@ function renderStatus() {
     $("st-extra").textContent = extra.join(" · ");
     $("st-extra").title = extra.join("\n");
     $("st-extra-wrap").hidden = extra.length === 0;
+    $("st-extra-wrap").classList.toggle("bad", state.tone === "bad");
   }
+  applyOperatorBlind(Boolean(session?.operator_blind));
   panels.update(app);
   blind.update(app);
+}
+
+/** An operator-blind session hides the 3D view and the worlds' panel for its whole run:
+ * the operator sees the walk and the safety state, never what is rendered. */
+function applyOperatorBlind(on) {
+  if (on === app.operatorBlind) return;
+  app.operatorBlind = on;
+  document.body.classList.toggle("operator-blind", on);
+  for (const id of ["world-cards", "intensity-form", "custom-world"]) $(id).hidden = on;
+  $("viewer-toggle").disabled = on || !viewer.url;
+  if (on) {
+    $("viewer").hidden = true;
+    $("viewer").removeAttribute("src");
+    $("viewer-note").hidden = false;
+    $("viewer-note").textContent = "Operator blind: the 3D view is hidden until the blind session ends.";
+  } else if (viewer.url) {
+    showViewer(localStorage.getItem(VIEWER_PREF) !== "off");
+  }
 }
 
 async function poll() {
@@ -133,6 +181,8 @@ async function poll() {
     app.offline = true;
     $("st-rate").textContent = "offline";
     $("st-rate").classList.add("bad");
+    app.state = deriveState(null, null, true);
+    stateChip($("st-safety"), app.state);
     return;
   }
   if (app.offline) showMessage("The server answers again.", "info");
@@ -157,8 +207,7 @@ function stopPolling() {
 
 async function estop(cause) {
   try {
-    const safety = await api("POST", "/api/estop", { cause });
-    safetyChip($("st-safety"), safety.state, safety.cause);
+    await api("POST", "/api/estop", { cause });
     showMessage("E-stop engaged: the torque ramps to zero. Reset when the subject is safe.", "info");
   } catch (error) {
     failed("The e-stop request", error, "E-STOP NOT CONFIRMED: use the hardware stop now");
@@ -186,14 +235,15 @@ document.addEventListener("keyup", (event) => {
 $("reset").addEventListener("click", async () => {
   try {
     await api("POST", "/api/estop/reset");
-    // Say "idle" only if it holds: a cause still present faults the rig again at once.
-    await new Promise((resolve) => setTimeout(resolve, 300));
-    const health = await api("GET", "/api/health");
-    safetyChip($("st-safety"), health.safety.state, health.safety.cause);
-    if (health.safety.state === "idle") {
-      showMessage("Reset: the robot is idle. Start walking when ready.", "info");
+    // Say it is clear only if that holds: a cause still present (a sensor that still
+    // reads no number) faults the rig again within a tick or two.
+    await new Promise((resolve) => setTimeout(resolve, 1000));
+    const [health, session] = await Promise.all([api("GET", "/api/health"), api("GET", "/api/session")]);
+    const state = deriveState(health, session);
+    if (state.key === "idle") {
+      showMessage("Reset done: the drives are off and the robot is ready. Start walking when the subject is.", "info");
     } else {
-      showMessage(`Reset, but the robot is ${health.safety.state} again: ${health.safety.cause ?? "see the safety log"}. Remove the cause (see the Safety tab), then reset.`, "error");
+      showMessage(`Reset, but the robot is in ${state.words} again: ${state.cause}. ${state.next}`, "error");
     }
   } catch (error) {
     failed("Reset", error);
@@ -207,8 +257,7 @@ $("walk-start").addEventListener("click", async () => {
   try {
     app.session = await api("POST", "/api/session/start");
   } catch (error) {
-    const stopped = ["fault", "estop"].includes(app.health?.safety.state);
-    failed("Starting to walk", error, stopped ? "Press “Reset e-stop / fault” first, when the subject is safe." : "");
+    failed("Starting to walk", error, app.state?.why.start ?? "");
   }
   poll();
 });
@@ -229,8 +278,19 @@ function fillSettings(settings) {
 }
 
 function describeSettings() {
-  const speed = Number($("set-speed").value);
-  const bws = Number($("set-bws").value);
+  const speed = numberOrText($("set-speed").value);
+  const bws = numberOrText($("set-bws").value);
+  // A typed value that is not applied yet says so: the robot still walks at the old one.
+  const applied = app.session?.settings;
+  const pending = [];
+  if (applied && typeof speed === "number" && Math.abs(speed - applied.walking_speed_m_s) > 0.005) {
+    pending.push(`speed ${speed} m/s (now ${applied.walking_speed_m_s.toFixed(2)})`);
+  }
+  if (applied && typeof bws === "number" && Math.abs(bws - applied.body_weight_support) > 0.005) {
+    pending.push(`support ${bws} (now ${applied.body_weight_support.toFixed(2)})`);
+  }
+  $("settings-pending").hidden = pending.length === 0;
+  $("settings-pending").textContent = pending.length ? `Not applied yet: ${pending.join(", ")}. Press Apply.` : "";
   $("set-speed-hint").textContent = Number.isFinite(speed) ? `0.3–1.5 · ${(speed * 3.6).toFixed(1)} km/h` : "0.3–1.5";
   const inRange = Number.isFinite(bws) && bws >= 0.85 && bws <= 1;
   $("set-bws-hint").textContent = inRange ? `0.85–1 · ${(bws * 100).toFixed(0)} % carried` : "0.85–1";
@@ -295,7 +355,7 @@ async function loadViewer() {
     const scheme = location.protocol === "https:" ? "wss" : "ws";
     const socket = `${scheme}://${location.host}/viewer/ws?token=${token}`;
     viewer.url = `${info.url}?token=${token}&websocket=${encodeURIComponent(socket)}`;
-    showViewer(localStorage.getItem(VIEWER_PREF) !== "off");
+    if (!app.operatorBlind) showViewer(localStorage.getItem(VIEWER_PREF) !== "off");
   } catch (error) {
     $("viewer-note").textContent = `The 3D viewer is not available: ${error.detail}`;
   }

@@ -27,10 +27,11 @@ export function keepToken(token) {
 }
 
 export class ApiError extends Error {
-  constructor(status, detail) {
+  constructor(status, detail, errors = null) {
     super(detail);
     this.status = status;
     this.detail = detail;
+    this.errors = errors; // a 422's every invalid field: [{ field, message }]
   }
 }
 
@@ -46,13 +47,13 @@ export function currentToken() {
   return token;
 }
 
-async function detailOf(response) {
+async function errorOf(response) {
   try {
     const body = await response.json();
-    if (typeof body.detail === "string") return body.detail;
-    return JSON.stringify(body.detail ?? body);
+    const detail = typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail ?? body);
+    return new ApiError(response.status, detail, Array.isArray(body.errors) ? body.errors : null);
   } catch {
-    return `${response.status} ${response.statusText}`;
+    return new ApiError(response.status, `${response.status} ${response.statusText}`);
   }
 }
 
@@ -72,7 +73,7 @@ export async function api(method, path, body) {
     throw new ApiError(0, "the server cannot be reached (is `exoworlds serve` running?)");
   }
   if (!response.ok) {
-    const error = new ApiError(response.status, await detailOf(response));
+    const error = await errorOf(response);
     if (response.status === 401) onUnauthorised(error);
     throw error;
   }
@@ -84,19 +85,25 @@ export async function api(method, path, body) {
 // -- messages ---------------------------------------------------------------------------
 
 const MESSAGE_MS = { error: 15000, warn: 12000, info: 6000 };
-const MAX_MESSAGES = 3;
 
-/** Show `text` in the message area; errors stay longer. Returns the element. */
+/** Show `text` in the message area; errors stay longer. Returns the element.
+ * One notice per kind: a new one replaces the last of its kind, and the same text again
+ * counts up ("×3") instead of stacking over the 3D view. */
 export function showMessage(text, kind = "error") {
   const area = document.getElementById("messages");
   if (!area) return null;
+  const previous = area.querySelector(`.message.${kind}`);
+  const repeats = previous && previous.dataset.text === text ? Number(previous.dataset.count) + 1 : 1;
+  previous?.remove();
   // Errors interrupt a screen reader; routine notices wait their turn.
-  const box = el("div", { class: `message ${kind}`, role: kind === "error" ? "alert" : "status" }, el("p", {}, text));
+  const box = el("div", { class: `message ${kind}`, role: kind === "error" ? "alert" : "status" },
+    el("p", {}, text, repeats > 1 ? el("span", { class: "count" }, ` ×${repeats}`) : null));
+  box.dataset.text = text;
+  box.dataset.count = String(repeats);
   const close = el("button", { type: "button", "aria-label": "Dismiss message" }, "×");
   close.addEventListener("click", () => box.remove());
   box.append(close);
   area.prepend(box);
-  while (area.children.length > MAX_MESSAGES) area.lastElementChild.remove();
   setTimeout(() => box.remove(), MESSAGE_MS[kind] ?? MESSAGE_MS.error);
   return box;
 }
@@ -153,11 +160,17 @@ export function clock(iso) {
 
 // -- forms ------------------------------------------------------------------------------
 
+const LOCALE_DECIMAL = new Intl.NumberFormat().formatToParts(1.5).find((p) => p.type === "decimal")?.value ?? ".";
+
 /** A typed value as the API should judge it: a number when it reads as one, else the
- * text itself (so the API's own message explains what is wrong), or undefined if empty. */
+ * text itself (so the API's own message explains what is wrong), or undefined if empty.
+ * A decimal comma ("72,5") reads as a number: where the locale writes one, and anywhere
+ * it cannot be a thousands separator (not followed by exactly three digits). */
 export function numberOrText(text) {
-  const trimmed = text.trim();
+  let trimmed = text.trim();
   if (trimmed === "") return undefined;
+  const comma = /^[+-]?\d+,\d+$/.test(trimmed);
+  if (comma && (LOCALE_DECIMAL === "," || !/,\d{3}$/.test(trimmed))) trimmed = trimmed.replace(",", ".");
   const number = Number(trimmed);
   return Number.isFinite(number) ? number : trimmed;
 }
@@ -174,19 +187,25 @@ export function showFormErrors(form, error, what) {
   const general = form.querySelector(".form-error");
   const detail = error instanceof ApiError ? error.detail : String(error);
   const invalid = error instanceof ApiError && error.status === 422;
+  // Every invalid field of the request, as the API lists them (one 422 names them all).
+  const items = invalid && error.errors
+    ? error.errors
+    : (invalid ? detail.split("; ") : [detail]).map((part) => {
+      const colon = part.indexOf(":");
+      return colon < 0 ? { field: "", message: part } : { field: part.slice(0, colon).trim(), message: part.slice(colon + 1).trim() };
+    });
   const leftover = [];
   let placed = 0;
-  for (const part of invalid ? detail.split("; ") : [detail]) {
-    const colon = part.indexOf(":");
-    const name = colon < 0 ? "" : part.slice(0, colon).trim().split(".").pop();
+  for (const { field, message } of items) {
+    const name = field.split(".").pop();
     const input = name && form.querySelector(`[name="${CSS.escape(name)}"]`);
     const span = input && document.getElementById(`${input.id}-err`);
     if (invalid && span) {
       input.setAttribute("aria-invalid", "true");
-      span.textContent = part.slice(colon + 1).trim();
+      span.textContent = span.textContent ? `${span.textContent}; ${message}` : message;
       placed += 1;
     } else {
-      leftover.push(part);
+      leftover.push(field ? `${field}: ${message}` : message);
     }
   }
   if (leftover.length && general) general.textContent = leftover.join("; ");

@@ -1,6 +1,8 @@
 // The subject's display: where the ankle should be (green) and where it is (red), from
 // the telemetry WebSocket, as in the paper's visual feedback. It shows nothing about
 // the world: frames may carry its name outside blinded trials, and it is never read.
+// When the walk stops (a stop, an e-stop, a fault) the target freezes where it was and
+// the display says so plainly: a target that kept cycling would invite the next step.
 
 import { takeToken } from "/lib.js";
 
@@ -18,6 +20,17 @@ const full = document.getElementById("full");
 const context = canvas.getContext("2d");
 const trail = [];
 let latest = null;
+let halt = null; // null while walking, else { title, detail } of the stop shown
+
+/** Whether the subject should be stepping, from the frame's own state. */
+function haltOf(frame) {
+  if (!frame.rig_alive || frame.safety_state === "fault") {
+    return { title: "Pause", detail: "Stand still. The therapist is checking the robot." };
+  }
+  if (frame.safety_state === "estop") return { title: "Stop", detail: "Stand still. The robot is stopped." };
+  if (!frame.walking) return { title: "Stop", detail: "Stand still until the target moves again." };
+  return null;
+}
 
 function resize() {
   const ratio = window.devicePixelRatio || 1;
@@ -75,8 +88,18 @@ function draw() {
     context.globalAlpha = 1;
     const target = latest.ankle_target_m;
     const actual = latest.ankle_actual_m;
-    if (!target.includes(null)) dot(at(target), 1.6 * unit, GREEN, true);
+    if (!target.includes(null)) dot(at(target), 1.6 * unit, halt ? "#8a939e" : GREEN, true);
     if (!actual.includes(null)) dot(at(actual), 0.9 * unit, RED, false);
+  }
+  if (halt) {
+    const size = Math.min(canvas.width, h) / 7;
+    context.textAlign = "center";
+    context.fillStyle = "#ffbf47";
+    context.font = `700 ${size}px system-ui, sans-serif`;
+    context.fillText(halt.title, canvas.width / 2, h * 0.22);
+    context.fillStyle = "#cfd6df";
+    context.font = `500 ${size / 3.2}px system-ui, sans-serif`;
+    context.fillText(halt.detail, canvas.width / 2, h * 0.22 + size * 0.7);
   }
 }
 
@@ -91,8 +114,13 @@ function connect(token) {
   });
   socket.addEventListener("message", (event) => {
     const frame = JSON.parse(event.data);
-    latest = { ankle_target_m: frame.ankle_target_m, ankle_actual_m: frame.ankle_actual_m };
-    if (!frame.ankle_target_m.includes(null)) trail.push(frame.ankle_target_m);
+    halt = haltOf(frame);
+    document.body.dataset.state = halt ? halt.title.toLowerCase() : "walking";
+    // Stopped, the target stays where it was; only the subject's own ankle moves.
+    const target = halt && latest ? latest.ankle_target_m : frame.ankle_target_m;
+    latest = { ankle_target_m: target, ankle_actual_m: frame.ankle_actual_m };
+    if (!halt && !target.includes(null)) trail.push(target);
+    if (halt) trail.length = 0;
     while (trail.length > TRAIL_S * RATE_HZ) trail.shift();
     dirty = true;
   });

@@ -163,7 +163,11 @@ def open_console(page: Page, server: Server) -> Page:
 
 
 def safety_chip(page: Page):
+    """The status bar's state chip (app/static/state.js words it)."""
     return page.locator("#st-safety")
+
+
+IDLE, WALKING, FAULT, ESTOP = "Idle (drives off)", "Walking", "Fault", "E-stop"
 
 
 def reset_until_idle(page: Page, timeout_s: float = 15.0) -> None:
@@ -173,7 +177,7 @@ def reset_until_idle(page: Page, timeout_s: float = 15.0) -> None:
     while True:
         page.click("#reset")
         try:
-            expect(safety_chip(page)).to_have_text("idle", timeout=1500)
+            expect(safety_chip(page)).to_have_text(IDLE, timeout=1500)
             return
         except AssertionError:
             if time.monotonic() > deadline:
@@ -183,8 +187,7 @@ def reset_until_idle(page: Page, timeout_s: float = 15.0) -> None:
 def start_walking(page: Page, server: Server) -> None:
     """Start walking from the console; the chip must turn active."""
     page.click("#walk-start")
-    expect(safety_chip(page)).to_have_text("active")
-    expect(page.locator("#st-walking")).to_have_text("walking")
+    expect(safety_chip(page)).to_have_text(WALKING)
 
 
 def viewer_nodes(server: Server) -> dict[str, dict]:

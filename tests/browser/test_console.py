@@ -12,6 +12,8 @@ from exo_core.model.environments import PRESETS
 from exo_core.rig.feasibility import predict
 from exo_core.rig.rig import RigConfig
 from tests.browser.support import (
+    ESTOP,
+    FAULT,
     TOKEN,
     dismiss_software_webgl_notice,
     open_console,
@@ -141,12 +143,15 @@ def test_estop_by_button_and_by_escape_then_reset(server, pages):
     page = open_console(pages(), server)
     start_walking(page, server)
     page.click("#estop")
-    expect(safety_chip(page)).to_have_text("estop")
-    expect(page.locator("#st-extra")).to_contain_text("E-stop: operator: console e-stop button")
-
-    # While stopped, an action the server refuses is explained in its own words.
-    page.click("#walk-start")
-    expect(page.locator(".message").first).to_contain_text("failed (HTTP 409): activate refused")
+    expect(safety_chip(page)).to_have_text(ESTOP)
+    expect(page.locator("#st-extra")).to_contain_text(
+        "E-stop: the e-stop was pressed (console e-stop button). When the subject is safe, "
+        "press Reset"
+    )
+    # While stopped, what cannot act is disabled and says why on hover.
+    expect(page.locator("#walk-start")).to_be_disabled()
+    expect(page.locator("#walk-start")).to_have_attribute("title", re.compile("^Not now: e-stop"))
+    expect(page.locator("#walk-stop")).to_be_disabled()
     expect(page.locator("#reset")).to_have_class(re.compile("attention"))
     screenshot(page, "console-estop")
     reset_until_idle(page)
@@ -154,7 +159,7 @@ def test_estop_by_button_and_by_escape_then_reset(server, pages):
     start_walking(page, server)
     page.focus("#set-speed")  # Escape works while typing, too
     page.keyboard.press("Escape")
-    expect(safety_chip(page)).to_have_text("estop")
+    expect(safety_chip(page)).to_have_text(ESTOP)
     causes = [event["cause"] for event in server.get("/api/safety-events")]
     assert "operator: Escape key" in causes
     reset_until_idle(page)
@@ -162,7 +167,7 @@ def test_estop_by_button_and_by_escape_then_reset(server, pages):
     # An open drop-down list swallows the key press; its release alone still stops.
     start_walking(page, server)
     page.evaluate("document.dispatchEvent(new KeyboardEvent('keyup', {key: 'Escape'}))")
-    expect(safety_chip(page)).to_have_text("estop")
+    expect(safety_chip(page)).to_have_text(ESTOP)
     reset_until_idle(page)
 
 
@@ -175,10 +180,10 @@ def test_a_dead_rig_process_is_announced_and_reset_brings_a_fresh_one(server, pa
     expect(banner).to_be_visible()
     expect(banner).to_contain_text("The rig process has stopped (killed by SIGKILL)")
     expect(page.locator("#st-rate")).to_have_text("stopped")
-    expect(safety_chip(page)).to_have_text("fault")
+    expect(safety_chip(page)).to_have_text("Rig stopped")
     screenshot(page, "console-rig-stopped")
-    page.click("#walk-start")  # refused in words: no rig to walk with
-    expect(page.locator(".message").first).to_contain_text("HTTP 503")
+    expect(page.locator("#walk-start")).to_be_disabled()  # no rig to walk with
+    expect(page.locator("#walk-start")).to_have_attribute("title", re.compile("Reset to start"))
     reset_until_idle(page)
     expect(banner).to_be_hidden()
     expect(page.locator("#st-rate")).to_have_text(re.compile(r"^\d+ Hz$"))
@@ -225,8 +230,14 @@ def test_injected_fault_shows_in_the_safety_panel_and_the_status_bar(server, pag
     start_walking(page, server)
     injected = server.api.post("/api/sim/faults", json={"type": "encoder_frozen", "joint": "knee"})
     assert injected.status_code == 200, injected.text
-    expect(safety_chip(page)).to_have_text("fault")
-    expect(page.locator("#st-extra")).to_contain_text("Fault:")
+    expect(safety_chip(page)).to_have_text(FAULT)
+    # The latest cause in plain words, with what to do next.
+    expect(page.locator("#st-extra")).to_contain_text(
+        re.compile(
+            r"Fault: (the joint encoders stopped sending new readings \(frozen\)"
+            r"|a simulated fault \(encoder frozen\) injected from the console)\. Check the subject"
+        )
+    )
     expect(page.locator("#safety-badge")).to_be_visible()
 
     page.click("#tab-safety")

@@ -1,0 +1,112 @@
+// One truth for the console's state. Every status word, panel, button and the subject
+// display derive what they show from `deriveState(health, session)`, computed once per
+// poll, so two parts of the page can never disagree (a "walking" beside a FAULT, a
+// "Run trial" live in an e-stop).
+
+const JOINTS = { 1: "hip", 2: "knee" };
+const SENSORS = {
+  theta: "angle encoder",
+  omega: "velocity reading",
+  tau_int: "interaction-torque sensor (load cell)",
+  tau: "drive command",
+};
+
+/** The supervisor's cause in plain words: what happened, on which joint. */
+export function plainCause(cause) {
+  if (!cause) return "";
+  let m = cause.match(/^non-finite (theta|omega|tau_int|tau)([12])/);
+  if (m) return `the ${JOINTS[m[2]]} ${SENSORS[m[1]]} gave no valid number`;
+  m = cause.match(/^implausible (theta|omega|tau_int|tau)([12]) = (.*)$/);
+  if (m) return `the ${JOINTS[m[2]]} ${SENSORS[m[1]]} read an impossible value (${m[3]})`;
+  m = cause.match(/^frozen (encoder|loadcell)_seq/);
+  if (m) return `the ${m[1] === "encoder" ? "joint encoders" : "load cells"} stopped sending new readings (frozen)`;
+  m = cause.match(/^(non-finite|implausible) grf_n(.*)$/);
+  if (m) return `the insole's ground-force reading was ${m[1] === "non-finite" ? "not a number" : `impossible${m[2]}`}`;
+  m = cause.match(/^tick overrun: (.*)$/);
+  if (m) return `the control loop ran late (${m[1]})`;
+  m = cause.match(/^(hip|knee) drive does not follow its command/);
+  if (m) return `the ${m[1]} drive did not follow its command, so the drives were powered off`;
+  m = cause.match(/^injected by the operator: (\w+)/);
+  if (m) return `a simulated fault (${m[1].replaceAll("_", " ")}) injected from the console`;
+  m = cause.match(/^operator(?:: (.*))?$/);
+  if (m) return `the e-stop was pressed${m[1] ? ` (${m[1]})` : ""}`;
+  return cause;
+}
+
+const NEXT_STEP = {
+  fault: "Check the subject, clear the cause (the Safety tab has the log), then press Reset.",
+  estop: "When the subject is safe, press Reset, then Start walking.",
+  rig_down: "Press Reset to start a fresh rig.",
+};
+
+/**
+ * The console's state from the latest /api/health and /api/session.
+ *
+ * key: offline | rig_down | estop | fault | stopping | walking | standing | idle
+ * trial: null | "presenting" | "awaiting" (a blinded trial's phase)
+ * why: for each action, null when it can act, else the reason it cannot (shown on hover).
+ */
+export function deriveState(health, session, offline = false) {
+  if (offline || !health || !session) {
+    const reason = "the server cannot be reached";
+    return {
+      key: "offline", words: "Offline", tone: "bad", cause: "", next: "",
+      trial: null, answersIn: null,
+      why: { start: reason, stop: reason, reset: reason, next: reason, answer: reason, settings: reason, worlds: reason },
+    };
+  }
+  const safety = health.safety;
+  const ramping = Boolean(safety.ramping);
+  let key;
+  if (!health.rig.alive) key = "rig_down";
+  else if (safety.state === "estop") key = "estop";
+  else if (safety.state === "fault") key = "fault";
+  else if (ramping) key = "stopping";
+  else if (safety.state === "active") key = session.walking ? "walking" : "standing";
+  else key = "idle";
+  const words = {
+    rig_down: "Rig stopped", estop: "E-stop", fault: "Fault", stopping: "Stopping",
+    walking: "Walking", standing: "Standing (drives on)", idle: "Idle (drives off)",
+  }[key];
+  const tone = { rig_down: "bad", estop: "bad", fault: "bad", stopping: "warn", walking: "ok", standing: "ok", idle: "idle" }[key];
+  // The latest fault, not the first: a new fault after an old overrun names itself.
+  const last = safety.last_event;
+  const latest = (key === "fault" && last?.kind === "fault" && last.cause) ? last.cause : safety.cause;
+  const cause = key === "rig_down" ? `the rig process has stopped (${health.rig.exit ?? "unknown"})` : plainCause(latest);
+  const stopped = ["estop", "fault", "rig_down"].includes(key);
+
+  const blind = session.blind;
+  let trial = null;
+  let answersIn = null;
+  if (blind && blind.trial_n !== null) {
+    trial = blind.trial_ends_in_s !== null && blind.trial_ends_in_s > 0 ? "presenting" : "awaiting";
+    answersIn = trial === "presenting" ? blind.answers_unlock_in_s : 0;
+  }
+  const now = words.toLowerCase();
+  const why = {
+    start: stopped ? `${now}: ${NEXT_STEP[key]}`
+      : key === "walking" ? "the subject is already walking"
+      : key === "stopping" ? "the stop is still under way: the torque ramps to zero"
+      : null,
+    stop: key === "walking" ? null : "the subject is not walking",
+    reset: !stopped ? "nothing to reset: there is no fault or e-stop"
+      : ramping ? "the torque is still ramping to zero; reset once it is done"
+      : null,
+    next: trial !== null ? `trial ${blind.trial_n + 1} is still on`
+      : key !== "walking" ? `the subject must be walking to feel a trial (now: ${now})`
+      : null,
+    answer: trial === null ? "no trial is waiting for an answer"
+      : answersIn > 0 ? `answers unlock in ${Math.ceil(answersIn)} s, ${blind.answers_unlock_in_s < blind.trial_ends_in_s ? "after the minimum exposure" : "when the presentation ends"}`
+      : null,
+    settings: session.blind ? "a blind session fixed the speed and the support until it ends" : null,
+    worlds: session.blinded ? "a blind session hides the world until it ends" : null,
+  };
+  return { key, words, tone, cause, next: NEXT_STEP[key] ?? "", trial, answersIn, why };
+}
+
+/** Enable `button` if `reason` is null; else disable it and say why on hover. */
+export function gate(button, reason) {
+  button.disabled = reason !== null;
+  if (reason === null) button.removeAttribute("title");
+  else button.title = `Not now: ${reason}`;
+}
