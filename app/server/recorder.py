@@ -78,6 +78,7 @@ _COLUMNS: tuple[tuple[str, str], ...] = (
 _POSITIONS = ("ankle_target_m", "ankle_actual_m")
 SEALED = "sealed"  # the last column: what was sealed in the row (a level below)
 NOT_SEALED, WORLD_SEALED, OPERATOR_SEALED = 0, 1, 2
+STOPPED_STATES = ("FAULT", "ESTOP")  # the rig's names of a stop's states
 HIDDEN = "hidden (blinded trial)"  # a header's world and intensity while they are sealed
 
 
@@ -254,6 +255,9 @@ class Recorder:
         self._blinded = blinded
         self._first_tick = 0
         self.lost_samples = 0
+        # Samples taken with the drives stopped (fault or e-stop): a recording made
+        # entirely in a stop holds no walk, and its listing says so.
+        self.stopped_samples = 0
         self._lock = threading.Lock()
         self._queue: deque[Any] | None = None
         self._every = 1
@@ -290,6 +294,8 @@ class Recorder:
                 self.lost_samples += 1  # the disk has refused samples for too long
                 return
             queue.append((snapshot, self._blinded()))
+            if snapshot.safety_state in STOPPED_STATES:
+                self.stopped_samples += 1
 
     def lose(self, ticks: int) -> None:
         """``ticks`` ticks were gone from the ring before they were read."""
@@ -329,6 +335,7 @@ class Recorder:
                 raise
             self._rows = 0
             self.lost_samples = 0
+            self.stopped_samples = 0
             self._failing = None
             self._first_tick = self._head()
             self._every = every
@@ -354,8 +361,8 @@ class Recorder:
                     assert self._queue is not None
                     self.lost_samples += len(self._queue)  # the disk never took them
                 self._close()
-            record, rows, lost = self._unfinished  # type: ignore[misc]
-            finished = self._store.finish_recording(record.id, rows, lost)
+            record, rows, lost, stopped = self._unfinished  # type: ignore[misc]
+            finished = self._store.finish_recording(record.id, rows, lost, stopped)
             self._unfinished = None
             return finished
 
@@ -364,7 +371,7 @@ class Recorder:
         self._file.close()
         if self._sealed_file is not None:
             self._sealed_file.close()
-        self._unfinished = (self._record, self._rows, self.lost_samples)
+        self._unfinished = (self._record, self._rows, self.lost_samples, self.stopped_samples)
         self._file = self._sealed_file = None
         self._queue = None
         self._record = None

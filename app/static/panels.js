@@ -1,7 +1,7 @@
 // The console's panels for worlds, subjects, recordings and safety. Each renders from
 // the API's answers; none keeps state the server does not have.
 
-import { api, clearFormErrors, clock, el, failed, fmt, numberOrText, showFormErrors, showMessage, sig } from "/lib.js";
+import { api, clearFormErrors, clock, currentToken, el, failed, fmt, numberOrText, showFormErrors, showMessage, sig } from "/lib.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -296,10 +296,18 @@ export class Panels {
       failed("Loading the subjects", error);
       return;
     }
+    // The subject's page (edit, history, reports) opens in its own tab; the token travels
+    // in the fragment, which no server sees.
+    const page = (s) => `/subjects/${s.id}#token=${encodeURIComponent(currentToken())}`;
     const rows = this.subjects.map((s) =>
-      el("tr", {}, el("td", {}, s.code), el("td", { class: "num" }, fmt(s.body_mass_kg, 1)),
+      el("tr", {}, el("td", {}, el("a", { href: page(s), target: "_blank", rel: "noopener", title: `${s.code}'s page: edit, sessions, reports` }, s.code)),
+        el("td", { class: "num" }, fmt(s.body_mass_kg, 1)),
         el("td", { class: "num" }, fmt(s.height_m, 2)), el("td", {}, s.notes), el("td", {}, clock(s.created_at))));
     $("subjects-table").tBodies[0].replaceChildren(...(rows.length ? rows : [emptyRow(5, "No subjects yet.")]));
+    const chosen = $("r-subject").value;
+    $("r-subject").replaceChildren(el("option", { value: "" }, "none"),
+      ...this.subjects.map((s) => el("option", { value: s.id }, s.code)));
+    $("r-subject").value = this.subjects.some((s) => String(s.id) === chosen) ? chosen : "";
     for (const listener of this.subjectListeners) listener(this.subjects);
   }
 
@@ -341,11 +349,17 @@ export class Panels {
       );
       download.addEventListener("click", () => this.download(r));
       const samples = running ? "running" : String(r.n_samples);
-      return el("tr", {}, el("td", {}, String(r.id)), el("td", {}, r.label),
+      // A recording made in a stop holds no walk: it says so, not only its numbers.
+      const stopped = r.all_stopped
+        ? el("span", { class: "chip state-fault", title: "every sample was taken in a fault or an e-stop: nothing was rendered" }, "all in a stop")
+        : r.stopped_samples ? el("span", { class: "hint", title: "samples taken in a fault or an e-stop" }, ` (${r.stopped_samples} in a stop)`) : null;
+      const world = r.world_hidden ? "hidden" : (r.world ? `${this.worldName(r.world)} · ${r.intensity === null ? "–" : `${Math.round(100 * r.intensity)} %`}` : "–");
+      return el("tr", {}, el("td", {}, String(r.id)), el("td", {}, r.label), el("td", {}, r.subject_code ?? "–"),
+        el("td", {}, world),
         el("td", { class: "num" }, `${fmt(r.sample_rate_hz, 0)} Hz`), el("td", {}, clock(r.started_at)),
-        el("td", { class: "num" }, samples), el("td", {}, download));
+        el("td", { class: "num" }, samples, stopped), el("td", {}, download));
     });
-    $("rec-table").tBodies[0].replaceChildren(...(rows.length ? rows : [emptyRow(6, "No recordings yet.")]));
+    $("rec-table").tBodies[0].replaceChildren(...(rows.length ? rows : [emptyRow(8, "No recordings yet.")]));
   }
 
   async startRecording(event) {
@@ -355,6 +369,7 @@ export class Panels {
     const body = { label: form.elements.label.value.trim() };
     const rate = numberOrText(form.elements.sample_rate_hz.value);
     if (rate !== undefined) body.sample_rate_hz = rate;
+    if (form.elements.subject_id.value) body.subject_id = Number(form.elements.subject_id.value);
     try {
       const rec = await api("POST", "/api/recordings/start", body);
       showMessage(`Recording #${rec.id} started at ${fmt(rec.sample_rate_hz, 0)} Hz.`, "info");
@@ -400,10 +415,25 @@ export class Panels {
       failed("Loading the safety log", error);
       return;
     }
-    const rows = events.map((e) =>
-      el("tr", { class: `ev-${e.kind}` }, el("td", {}, clock(e.wall_time)), el("td", { class: "num" }, fmt(e.t_s, 3)),
+    // A fault that repeats (newest first) is one row with a count and its time span.
+    const runs = [];
+    for (const e of events) {
+      const last = runs.at(-1);
+      const same = last && last.e.kind === e.kind && last.e.cause === e.cause && last.e.joint === e.joint
+        && last.e.from_state === e.from_state && last.e.to_state === e.to_state;
+      if (same) {
+        last.count += 1;
+        last.first = e;
+      } else {
+        runs.push({ e, first: e, count: 1 });
+      }
+    }
+    const rows = runs.map(({ e, first, count }) =>
+      el("tr", { class: `ev-${e.kind}` },
+        el("td", {}, count > 1 ? `${clock(first.wall_time)}–${clock(e.wall_time)}` : clock(e.wall_time)),
+        el("td", { class: "num" }, fmt(e.t_s, 3)),
         el("td", {}, e.joint ?? "–"), el("td", {}, e.from_state === e.to_state ? e.kind : `${e.from_state} → ${e.to_state}`),
-        el("td", {}, e.cause)));
+        el("td", {}, e.cause, count > 1 ? el("strong", { class: "repeat" }, ` ×${count}`) : null)));
     $("events-table").tBodies[0].replaceChildren(...(rows.length ? rows : [emptyRow(5, "No safety events.")]));
   }
 

@@ -198,3 +198,25 @@ def test_a_sealed_header_withholds_world_and_intensity():
     # A recording made before setups were kept says so rather than guess.
     before = metadata_header(record, RecordingSetup(), hidden=False)
     assert "# world: unknown\r\n" in before and "# subject: unknown\r\n" in before
+
+
+def test_a_recording_made_in_a_stop_says_it_holds_no_walk(client):
+    start_walking(client)
+    walked = client.post("/api/recordings/start", json={"label": "walk"})
+    assert walked.status_code == 201, walked.text
+    t0 = client.get("/api/state").json()["t_s"]
+    wait_for(lambda: client.get("/api/state").json()["t_s"] > t0 + 0.3)
+    client.post("/api/estop", json={"cause": "test"})
+    wait_for(lambda: client.get("/api/state").json()["safety_state"] == "estop")
+    t0 = client.get("/api/state").json()["t_s"]
+    wait_for(lambda: client.get("/api/state").json()["t_s"] > t0 + 0.2)
+    first = client.post("/api/recordings/stop").json()
+    assert first["id"] == walked.json()["id"] and 0 < first["stopped_samples"] < first["n_samples"]
+    assert not first["all_stopped"]
+
+    assert client.post("/api/recordings/start", json={"label": "stopped"}).status_code == 201
+    wait_for(lambda: client.get("/api/recordings").json()[0]["stopped_samples"] >= 20)
+    stopped = client.post("/api/recordings/stop").json()
+    assert stopped["all_stopped"] and stopped["stopped_samples"] == stopped["n_samples"] > 0
+    listed = client.get("/api/recordings").json()
+    assert [r["all_stopped"] for r in listed] == [True, False]

@@ -46,6 +46,12 @@ class RecordingOut(BaseModel):
         "a complete recording"
     )
     incomplete: bool = Field(description="true if any sample was lost")
+    stopped_samples: int = Field(
+        description="samples taken in a fault or an e-stop, where nothing was rendered"
+    )
+    all_stopped: bool = Field(
+        description="every sample was taken in a fault or an e-stop: the recording holds no walk"
+    )
     write_error: str | None = Field(
         description="why samples wait in memory now (e.g. a full disk); null when written"
     )
@@ -90,6 +96,8 @@ def recording_out(
         n_samples=record.n_samples,
         lost_samples=record.lost_samples,
         incomplete=record.lost_samples > 0,
+        stopped_samples=record.stopped_samples,
+        all_stopped=bool(record.n_samples) and record.stopped_samples >= record.n_samples,
         write_error=write_error,
         csv_url=f"/api/recordings/{record.id}.csv",
         subject_id=setup.subject_id,
@@ -110,7 +118,11 @@ def listed_recordings(runtime: Runtime, subject_id: int | None = None) -> list[R
     listed = []
     for record, setup in runtime.store.list_recordings_with_setups(subject_id):
         if current is not None and record.id == current.id:
-            record = dataclasses.replace(record, lost_samples=recorder.lost_samples)
+            record = dataclasses.replace(
+                record,
+                lost_samples=recorder.lost_samples,
+                stopped_samples=recorder.stopped_samples,
+            )
             listed.append(recording_out(record, setup, runtime.redactor, recorder.write_error))
         else:
             listed.append(recording_out(record, setup, runtime.redactor))

@@ -125,6 +125,13 @@ class StoreBase:
         Base.metadata.create_all(self._engine)
         with self._engine.begin() as connection:
             columns = {c["name"] for c in inspect(connection).get_columns("recordings")}
+            if "stopped_samples" not in columns:
+                connection.execute(
+                    text(
+                        "ALTER TABLE recordings ADD COLUMN stopped_samples INTEGER NOT NULL "
+                        "DEFAULT 0"
+                    )
+                )
             if "lost_samples" not in columns:
                 connection.execute(
                     text(

@@ -40,15 +40,16 @@ class LogsMixin(StoreBase):
         return _recording_record(row)
 
     def finish_recording(
-        self, recording_id: int, n_samples: int, lost_samples: int = 0
+        self, recording_id: int, n_samples: int, lost_samples: int = 0, stopped_samples: int = 0
     ) -> RecordingRecord:
-        """Mark the recording stopped now with ``n_samples`` rows written and
-        ``lost_samples`` missing.
+        """Mark the recording stopped now with ``n_samples`` rows written,
+        ``lost_samples`` missing and ``stopped_samples`` taken in a fault or e-stop.
 
         NotFoundError for an unknown id; ConflictError if it was already finished.
         """
         n_samples = check_int("n_samples", n_samples, 0, 2**63 - 1)
         lost_samples = check_int("lost_samples", lost_samples, 0, 2**63 - 1)
+        stopped_samples = check_int("stopped_samples", stopped_samples, 0, 2**63 - 1)
         with self._writing() as db:
             row = db.scalar(select(Recording).where(Recording.id == recording_id).with_for_update())
             if row is None:
@@ -58,6 +59,7 @@ class LogsMixin(StoreBase):
             row.stopped_at = utc_now()
             row.n_samples = n_samples
             row.lost_samples = lost_samples
+            row.stopped_samples = stopped_samples
             return _recording_record(row)
 
     def get_recording(self, recording_id: int) -> RecordingRecord | None:
@@ -113,6 +115,7 @@ def _recording_record(row: Recording) -> RecordingRecord:
         row.stopped_at,
         row.n_samples,
         row.lost_samples,
+        row.stopped_samples,
     )
 
 

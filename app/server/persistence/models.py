@@ -204,6 +204,8 @@ class Recording(Base):
     n_samples: Mapped[int | None]
     # Samples gone from the rig's ring before the server read them (0: complete).
     lost_samples: Mapped[int] = mapped_column(default=0, server_default="0")
+    # Samples taken in a fault or an e-stop (no walk was rendered in them).
+    stopped_samples: Mapped[int] = mapped_column(default=0, server_default="0")
     # How it began (null in recordings made before these were kept): the subject and its
     # code then (codes can be edited later), the world and intensity rendered, the speed
     # and support. ``world_sealed``: it began in a blinded trial, so world and intensity

@@ -197,6 +197,7 @@ class RecordingRecord:
     stopped_at: datetime | None
     n_samples: int | None
     lost_samples: int = 0
+    stopped_samples: int = 0  # taken in a fault or an e-stop
 
     @property
     def csv_path(self) -> str:
