@@ -96,7 +96,7 @@ export function deriveState(health, session, offline = false) {
       : key !== "walking" ? `the subject must be walking to feel a trial (now: ${now})`
       : null,
     answer: trial === null ? "no trial is waiting for an answer"
-      : answersIn > 0 ? `answers unlock in ${Math.ceil(answersIn)} s, ${blind.answers_unlock_in_s < blind.trial_ends_in_s ? "after the minimum exposure" : "when the presentation ends"}`
+      : answersIn > 0 ? `answers unlock in ${Math.ceil(answersIn)} s, ${blind.answers_unlock_in_s < blind.trial_ends_in_s - 0.1 ? "after the minimum exposure" : "when the presentation ends"}`
       : null,
     settings: session.blind ? "a blind session fixed the speed and the support until it ends" : null,
     worlds: session.blinded ? "a blind session hides the world until it ends" : null,
