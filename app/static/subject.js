@@ -119,6 +119,7 @@ function connect(token) {
     // Stopped, the target stays where it was; only the subject's own ankle moves.
     const target = halt && latest ? latest.ankle_target_m : frame.ankle_target_m;
     latest = { ankle_target_m: target, ankle_actual_m: frame.ankle_actual_m };
+    canvas.dataset.target = target.join(","); // the target drawn, in metres (read by tests)
     if (!halt && !target.includes(null)) trail.push(target);
     if (halt) trail.length = 0;
     while (trail.length > TRAIL_S * RATE_HZ) trail.shift();

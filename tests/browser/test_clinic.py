@@ -182,10 +182,12 @@ def test_the_subject_display_freezes_the_target_and_says_stop(server, pages):
     expect(display.locator("body")).to_have_attribute("data-state", "walking")
     assert server.api.post("/api/estop", json={"cause": "test"}).json()["applied"]
     expect(display.locator("body")).to_have_attribute("data-state", "stop")
-    # The target stays where it was (drawn grey), the trail is gone.
-    first = wait_for(lambda: display.evaluate(TARGET_RING), what="the frozen target")
+    # The target stays where it was, drawn grey; the trail is gone.
+    view = display.locator("#view")
+    first = view.get_attribute("data-target")
     display.wait_for_timeout(1000)
-    assert abs(display.evaluate(TARGET_RING) - first) < 1.0
+    assert view.get_attribute("data-target") == first
+    assert display.evaluate(TARGET_RING) is not None  # the grey ring is drawn
     assert display.evaluate(MARKER_PIXELS)["green"] == 0
     screenshot(display, "subject-display-stop")
     server.make_idle()

@@ -280,7 +280,7 @@ def test_subjects_and_recordings(server, pages):
     page.click("#rec-stop")
     expect(page.locator("#rec-state")).to_have_text("Not recording.")
     row = page.locator("#rec-table tbody tr", has_text="walk in earth")
-    samples = row.locator("td").nth(4)
+    samples = row.locator("td").nth(6)
     expect(samples).to_have_text(re.compile(r"^\d+$"))  # a count, no longer "running"
     assert int(samples.text_content()) > 10
     with page.expect_download() as download:
