@@ -20,6 +20,7 @@ const app = {
   health: null,
   polling: null,
   offline: false,
+  operatorBlind: false,
 };
 
 // -- sign-in ----------------------------------------------------------------------------
@@ -161,7 +162,7 @@ function applyOperatorBlind(on) {
   app.operatorBlind = on;
   document.body.classList.toggle("operator-blind", on);
   for (const id of ["world-cards", "intensity-form", "custom-world"]) $(id).hidden = on;
-  $("viewer-toggle").disabled = on || !viewer.url;
+  if (viewer.url) $("viewer-toggle").disabled = on; // without a viewer it stays off
   if (on) {
     $("viewer").hidden = true;
     $("viewer").removeAttribute("src");

@@ -33,6 +33,11 @@ export function plainCause(cause) {
   return cause;
 }
 
+const STOPPED = {
+  fault: "the rig is in a fault",
+  estop: "the e-stop is engaged",
+  rig_down: "the rig process has stopped",
+};
 const NEXT_STEP = {
   fault: "Check the subject, clear the cause (the Safety tab has the log), then press Reset.",
   estop: "When the subject is safe, press Reset, then Start walking.",
@@ -84,7 +89,7 @@ export function deriveState(health, session, offline = false) {
   }
   const now = words.toLowerCase();
   const why = {
-    start: stopped ? `${now}: ${NEXT_STEP[key]}`
+    start: stopped ? `${STOPPED[key]}: ${NEXT_STEP[key][0].toLowerCase()}${NEXT_STEP[key].slice(1)}`
       : key === "walking" ? "the subject is already walking"
       : key === "stopping" ? "the stop is still under way: the torque ramps to zero"
       : null,

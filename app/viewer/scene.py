@@ -23,8 +23,8 @@ from exo_core.model.body import LegModel
 BAR_M_PER_NM = 0.01
 BAR_MAX_M = 0.25  # 25 Nm; the label still gives the true value beyond
 BAR_ZERO_X = -0.8
-BAR_ROW_M = 0.055  # seven rows a joint fit between the hip's and the knee's heights
-BAR_THICKNESS_M = 0.04
+BAR_ROW_M = 0.045  # seven rows a joint, with the knee's title clear of the hip's rows
+BAR_THICKNESS_M = 0.034
 # Every term of the torque the robot applies (tau_ref, Eq. 6), so the rows add up to the
 # total: the world's loads rendered against the leg (-G, -B, -D), the leg's own weight
 # and air drag cancelled (+W), the ground reaction cancelled (-GRF), and what the soft
@@ -242,7 +242,7 @@ class Scene:
                 f"/bars/{joint}/title",
                 f"{joint} torque (Nm)",
                 anchor="bottom-center",
-                position=(BAR_ZERO_X, 0.0, rows[0] + 0.05),
+                position=(BAR_ZERO_X, 0.0, rows[0] + 0.04),
             )
             scene.add_box(
                 f"/bars/{joint}/zero",

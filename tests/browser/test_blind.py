@@ -183,8 +183,14 @@ def test_an_operator_blind_session_hides_torques_and_angles_but_not_the_subject_
     page.click("#blind-form button[type=submit]")
     expect(page.locator("#blind-title")).to_contain_text("S08 · pending · operator blind")
     start_walking(page, server)
+    expect(page.locator("#viewer-toggle")).to_be_enabled()
     page.click("#blind-next")
     expect(page.locator("#st-world")).to_have_text("hidden · operator blind")
+    # The 3D view and the worlds' panel are gone for the whole session.
+    expect(page.locator("#viewer-toggle")).to_be_disabled()
+    expect(page.locator("#viewer")).to_be_hidden()
+    expect(page.locator("#viewer-note")).to_contain_text("Operator blind")
+    expect(page.locator("#world-cards")).to_be_hidden()
 
     # The viewer: no torque bars, the status says why; the API: angles and torques null.
     wait_for(
@@ -206,4 +212,6 @@ def test_an_operator_blind_session_hides_torques_and_angles_but_not_the_subject_
     page.once("dialog", lambda dialog: dialog.accept())
     page.click("#blind-abort")
     expect(page.locator("#st-world")).not_to_have_text(re.compile("hidden"))
+    expect(page.locator("#viewer-toggle")).to_be_enabled()
+    wait_for(lambda: not page.locator("#world-cards").evaluate("node => node.hidden"))
     server.api.post("/api/session/stop")

@@ -150,7 +150,9 @@ def test_estop_by_button_and_by_escape_then_reset(server, pages):
     )
     # While stopped, what cannot act is disabled and says why on hover.
     expect(page.locator("#walk-start")).to_be_disabled()
-    expect(page.locator("#walk-start")).to_have_attribute("title", re.compile("^Not now: e-stop"))
+    expect(page.locator("#walk-start")).to_have_attribute(
+        "title", re.compile("^Not now: the e-stop is engaged: when the subject is safe")
+    )
     expect(page.locator("#walk-stop")).to_be_disabled()
     expect(page.locator("#reset")).to_have_class(re.compile("attention"))
     screenshot(page, "console-estop")
