@@ -11,7 +11,7 @@ WORLDS = ["water", "moon"]
 
 def _session(client, subject, **fields):
     body = {"subject_id": subject, "environments": WORLDS, "seed": 7, "reproducible": True}
-    body |= {"trial_duration_s": 30.0, **fields}
+    body |= {"trial_duration_s": 3.0, **fields}
     response = client.post("/api/blind-sessions", json=body)
     assert response.status_code == 201, response.text
     return response.json()
@@ -36,7 +36,7 @@ def test_a_stop_mid_trial_interrupts_it_and_queues_its_world_again(client, stop)
 
     wait_for(lambda: _trials(client, sid)[0]["status"] == "interrupted", what="interrupted")
     trials = _trials(client, sid)
-    assert trials[0]["exposure_s"] is not None and trials[0]["exposure_s"] < 30.0
+    assert trials[0]["exposure_s"] is not None and trials[0]["exposure_s"] < 3.0
     assert trials[0]["world"] is None and trials[0]["events"] is None  # still hidden
     assert [t["status"] for t in trials] == ["interrupted", "pending", "pending"]
     assert trials[2]["requeued_from"] == 0
@@ -60,7 +60,7 @@ def test_a_stop_mid_trial_interrupts_it_and_queues_its_world_again(client, stop)
             what="the next trial to start once the blend back is over",
         )
         order.append(trial["n"])
-        presented(client, sid, trial["n"], timeout_s=40.0)
+        presented(client, sid, trial["n"])
         answer(client, sid, trial["n"], truth[0] if trial["n"] == 2 else truth[1])
     assert order == [1, 2]
 

@@ -118,8 +118,12 @@ def _read_everything(client, ids) -> list[str]:
     for path in _get_routes(client, ids):
         response = client.get(path)
         assert response.status_code in (200, 409), (path, response.text)
-        if path.endswith(".csv"):
-            assert response.status_code == 409  # recordings name the world
+        if path.endswith((".csv", ".html", ".pdf")):
+            # Recordings name the world, a running session's report and files its
+            # trials': each waits for the end. The pooled results are of finished
+            # sessions only, the same numbers as /api/blind-results, read below.
+            assert response.status_code == 409 or path.startswith("/api/blind-results"), path
+            continue
         document = response.json()
         if path.startswith("/api/environments/"):
             # The client named this world itself; only its parameters could leak.

@@ -41,7 +41,16 @@ class CSVResponse(Response):
 
 
 def _document(kind: str, description: str) -> dict:
-    return {200: {"content": {kind: {}}, "description": description}, **errors(404, 409)}
+    """The file as 200, and the errors as the JSON they are: FastAPI would file an error's
+    model under the route's own media type (text/html, ...), which the errors are not."""
+    failures = {
+        code: {
+            "description": spec["description"],
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorOut"}}},
+        }
+        for code, spec in errors(404, 409).items()
+    }
+    return {200: {"content": {kind: {}}, "description": description}, **failures}
 
 
 def _finished(store: Store, session_id: int) -> BlindSessionRecord:
