@@ -237,7 +237,7 @@ def trial_out(session: BlindSessionRecord, n: int, redactor: Redactor) -> TrialO
     return TrialOut(session_id=session.id, **redactor.trial(session, session.trials[n]))
 
 
-def _results(store: Store, sessions: list[BlindSessionRecord]) -> ResultsOut:
+def blind_results_of(store: Store, sessions: list[BlindSessionRecord]) -> ResultsOut:
     ids = sorted(s.id for s in sessions)
     offered = {slug for s in sessions for slug in s.worlds}
     # Presets in the paper's order, then custom worlds alphabetically: a stable layout
@@ -400,7 +400,7 @@ def session_results(session_id: RecordId, store: StoreDep) -> ResultsOut:
             f"session {session_id} is {session.status}; results are given once it is "
             "complete (or aborted)"
         )
-    return _results(store, [session])
+    return blind_results_of(store, [session])
 
 
 @router.get("/api/blind-results", response_model=ResultsOut, responses=errors(404, 422))
@@ -411,4 +411,4 @@ def blind_results(
     if subject_id is not None and store.get_subject(subject_id) is None:
         raise NotFoundError(f"no subject has id {subject_id}")
     sessions = [s for s in store.list_blind_sessions(subject_id) if s.status in SESSION_FINISHED]
-    return _results(store, sessions)
+    return blind_results_of(store, sessions)

@@ -14,7 +14,7 @@ from fastapi import APIRouter, Query
 from fastapi.responses import HTMLResponse, Response
 
 # The scores exactly as the results routes give them, so a report never disagrees.
-from app.server.api.blind import _results
+from app.server.api.blind import blind_results_of
 from app.server.api.schemas import ID_MAX, RecordId, errors
 from app.server.deps import RuntimeDep, StoreDep
 from app.server.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
@@ -91,7 +91,7 @@ def _report(runtime: Runtime, session: BlindSessionRecord, safety: bool = True) 
     return gather(
         store,
         session,
-        _results(store, [session]).model_dump(),
+        blind_results_of(store, [session]).model_dump(),
         shown,
         log_limit_reached=len(events) >= SAFETY_EVENTS_READ,
     )
@@ -149,7 +149,7 @@ def trials(session_id: RecordId, runtime: RuntimeDep) -> CSVResponse:
 def session_results_csv(session_id: RecordId, store: StoreDep) -> CSVResponse:
     """The session's results as ``GET /api/blind-sessions/{id}/results`` gives them."""
     session = _finished(store, session_id)
-    results = Results.of(_results(store, [session]).model_dump())
+    results = Results.of(blind_results_of(store, [session]).model_dump())
     names = world_names(store, results.labels)
     subject = store.get_subject(session.subject_id)
     code = subject.code if subject is not None else ""
@@ -175,7 +175,7 @@ def pooled_results_csv(
         if subject is None:
             raise NotFoundError(f"no subject has id {subject_id}")
     sessions = [s for s in store.list_blind_sessions(subject_id) if s.status in SESSION_FINISHED]
-    results = Results.of(_results(store, sessions).model_dump())
+    results = Results.of(blind_results_of(store, sessions).model_dump())
     names = world_names(store, results.labels)
     scope = "all-subjects" if subject is None else f"subject-{_safe(subject.code)}"
     return CSVResponse(

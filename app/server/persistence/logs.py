@@ -37,7 +37,7 @@ class LogsMixin(StoreBase):
         (self._data_dir / RECORDINGS_DIR).mkdir(parents=True, exist_ok=True)
         with self._writing() as db:
             db.add(row)
-        return _recording_record(row)
+        return recording_record(row)
 
     def finish_recording(
         self, recording_id: int, n_samples: int, lost_samples: int = 0, stopped_samples: int = 0
@@ -60,19 +60,19 @@ class LogsMixin(StoreBase):
             row.n_samples = n_samples
             row.lost_samples = lost_samples
             row.stopped_samples = stopped_samples
-            return _recording_record(row)
+            return recording_record(row)
 
     def get_recording(self, recording_id: int) -> RecordingRecord | None:
         """The recording's metadata, or None."""
         with self._reading() as db:
             row = db.get(Recording, recording_id)
-            return None if row is None else _recording_record(row)
+            return None if row is None else recording_record(row)
 
     def list_recordings(self) -> list[RecordingRecord]:
         """All recordings, newest first."""
         with self._reading() as db:
             rows = db.scalars(select(Recording).order_by(Recording.id.desc()))
-            return [_recording_record(row) for row in rows]
+            return [recording_record(row) for row in rows]
 
     def recording_path(self, recording_id: int) -> Path:
         """Absolute path of the recording's CSV file (``data_dir / record.csv_path``)."""
@@ -106,7 +106,7 @@ class LogsMixin(StoreBase):
             return [_safety_record(row) for row in db.scalars(query)]
 
 
-def _recording_record(row: Recording) -> RecordingRecord:
+def recording_record(row: Recording) -> RecordingRecord:
     return RecordingRecord(
         row.id,
         row.label,

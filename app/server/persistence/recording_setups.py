@@ -8,8 +8,7 @@ from sqlalchemy import select
 
 from app.server.persistence import validation as check
 from app.server.persistence.base import RECORDINGS_DIR, StoreBase, utc_now
-from app.server.persistence.logs import SAMPLE_RATE_MAX_HZ
-from app.server.persistence.logs import _recording_record as recording_record
+from app.server.persistence.logs import SAMPLE_RATE_MAX_HZ, recording_record
 from app.server.persistence.models import (
     RECORDING_LABEL_MAX_LEN,
     VERSION_MAX_LEN,
