@@ -49,6 +49,10 @@ class Collector:
         except ParameterError as error:
             self.errors.append(error)
 
+    def add(self, field: str, message: str) -> None:
+        """Keep a finding of the caller's own (a check that is not a function)."""
+        self.errors.append(ParameterError(field, message))
+
     def done(self) -> None:
         if len(self.errors) == 1:
             raise self.errors[0]

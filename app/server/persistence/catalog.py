@@ -25,7 +25,7 @@ from app.server.persistence.records import (
     SubjectRecord,
     WorldRecord,
 )
-from exo_core.errors import Collector, ParameterError, check_number
+from exo_core.errors import Collector, check_number
 from exo_core.model.environments import PRESETS, Environment
 
 BODY_MASS_RANGE_KG = (20.0, 250.0)
@@ -132,9 +132,7 @@ class CatalogMixin(StoreBase):
         with errors.check():
             reason = check_reason(reason)
         if not given:
-            errors.errors.append(
-                ParameterError("fields", f"give at least one of {list(SUBJECT_FIELDS)} to change")
-            )
+            errors.add("fields", f"give at least one of {list(SUBJECT_FIELDS)} to change")
         errors.done()
         now = utc_now()
         try:

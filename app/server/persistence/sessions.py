@@ -98,13 +98,9 @@ class BlindSessionsMixin(StoreBase):
                     "and at the latest when the presentation ends",
                 )
         if isinstance(seed, int) and not isinstance(seed, bool) and seed > SEED_MAX:
-            errors.errors.append(
-                ParameterError("seed", f"must be an integer from 0 to {SEED_MAX}, got {seed}")
-            )
+            errors.add("seed", f"must be an integer from 0 to {SEED_MAX}, got {seed}")
         if isinstance(subject_id, bool) or not isinstance(subject_id, int):
-            errors.errors.append(
-                ParameterError("subject_id", f"must be an integer id, got {subject_id!r}")
-            )
+            errors.add("subject_id", f"must be an integer id, got {subject_id!r}")
         # make_schedule rejects a bare string with a clear message; tuple() would split it.
         offered = worlds if isinstance(worlds, str | bytes) else tuple(worlds)
         with errors.check():
