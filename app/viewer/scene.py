@@ -19,12 +19,14 @@ from exo_core.model import kinematics
 from exo_core.model.body import LegModel
 
 # Torque bars: horizontal, one row per part, in a fixed panel behind the leg (x < 0)
-# where its swing never reaches; the hip's rows at hip height, the knee's at knee height.
+# where its swing never reaches; the hip's rows at hip height, the knee's below them.
 BAR_M_PER_NM = 0.01
 BAR_MAX_M = 0.25  # 25 Nm; the label still gives the true value beyond
 BAR_ZERO_X = -0.8
-BAR_ROW_M = 0.045  # seven rows a joint, with the knee's title clear of the hip's rows
-BAR_THICKNESS_M = 0.034
+BAR_ROW_M = 0.065
+BAR_THICKNESS_M = 0.045
+BAR_LABEL_M = 0.05  # a row label's height, under the row's: labels never overlap
+BAR_GROUP_GAP_M = 0.09  # between the hip's last row and the knee's title
 # Every term of the torque the robot applies (tau_ref, Eq. 6), so the rows add up to the
 # total: the world's loads rendered against the leg (-G, -B, -D), the leg's own weight
 # and air drag cancelled (+W), the ground reaction cancelled (-GRF), and what the soft
@@ -96,12 +98,16 @@ class Scene:
         self._updates = 0
         l1, l2 = leg.thigh_length_m, leg.shank_length_m
         self.hip_z = l1 + l2 + FOOT[2] + 0.04
+        # The hip's rows centred at the hip; the knee's below them, near the knee but
+        # clear of the hip's (seven rows a joint are taller than the thigh is long).
+        span = len(BAR_COMPONENTS) * BAR_ROW_M
+        knee_z = self.hip_z - max(l1, span + BAR_GROUP_GAP_M)
         self._bar_rows = {
             joint: [
                 centre + ((len(BAR_COMPONENTS) - 1) / 2 - i) * BAR_ROW_M
                 for i in range(len(BAR_COMPONENTS))
             ]
-            for joint, centre in (("hip", self.hip_z), ("knee", self.hip_z - l1))
+            for joint, centre in (("hip", self.hip_z), ("knee", knee_z))
         }
         self._camera()
         self._add_world()
@@ -242,7 +248,9 @@ class Scene:
                 f"/bars/{joint}/title",
                 f"{joint} torque (Nm)",
                 anchor="bottom-center",
-                position=(BAR_ZERO_X, 0.0, rows[0] + 0.04),
+                position=(BAR_ZERO_X, 0.0, rows[0] + 0.03),
+                font_size_mode="scene",
+                font_scene_height=BAR_LABEL_M,
             )
             scene.add_box(
                 f"/bars/{joint}/zero",
@@ -256,6 +264,10 @@ class Scene:
                     short,
                     anchor="center-right",
                     position=(label_x, 0.0, z),
+                    # Sized in the scene, like the rows: seven a joint never overlap,
+                    # however far the camera is.
+                    font_size_mode="scene",
+                    font_scene_height=BAR_LABEL_M,
                 )
         parts = [(j, k) for j in self._bar_rows for k, _, _ in BAR_COMPONENTS if k != "total"]
         totals = [(j, "total") for j in self._bar_rows]
