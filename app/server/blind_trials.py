@@ -19,6 +19,7 @@ runtime's own world and settings changes take too, so a blind decision and an op
 change never interleave.
 """
 
+import dataclasses
 import logging
 import threading
 import time
@@ -301,6 +302,11 @@ class BlindTrials:
             if requeued is None:
                 self._refresh_scope(clock.session_id)
                 return
+            # No trial is on any more (the console must not invite its answer), but the
+            # scope stays raised while the hidden world blends out.
+            scope = self.redactor.scope
+            if scope is not None:
+                self.redactor.set_scope(dataclasses.replace(scope, trial_n=None))
             log.warning(
                 "session %d trial %d interrupted (%s); its world comes again as trial %d",
                 clock.session_id,

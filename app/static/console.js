@@ -117,6 +117,9 @@ function renderStatus() {
   gate($("walk-stop"), state.why.stop);
   gate($("reset"), state.why.reset);
   gate($("settings-apply"), state.why.settings);
+  // Signing out hides the console (the e-stop stays, above the sign-in): only at rest.
+  gate($("sign-out"), ["idle", "offline", "rig_down"].includes(state.key) ? null
+    : "stop the walk first (the drives are on); the e-stop stays in reach");
   $("reset").classList.toggle("attention", state.why.reset === null);
   $("walk-start").classList.toggle("primary", state.why.start === null);
   if (session) {
@@ -221,14 +224,16 @@ $("estop").addEventListener("click", () => estop("operator: console e-stop butto
 // drop-down list swallows the key press and lets only its release through, so a release
 // that followed no press stops too.
 let escapePressed = false;
+// It works whenever the page holds a token, signed in or not: signing out never takes
+// the stop away.
 document.addEventListener("keydown", (event) => {
-  if (event.key !== "Escape" || !app.polling) return;
+  if (event.key !== "Escape" || !currentToken()) return;
   event.preventDefault();
   if (!event.repeat) estop("operator: Escape key");
   escapePressed = true;
 });
 document.addEventListener("keyup", (event) => {
-  if (event.key !== "Escape" || !app.polling) return;
+  if (event.key !== "Escape" || !currentToken()) return;
   if (!escapePressed) estop("operator: Escape key");
   escapePressed = false;
 });

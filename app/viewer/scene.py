@@ -396,7 +396,16 @@ class Scene:
         self._show_bars(values, relabel=self._updates % LABEL_EVERY_N_UPDATES == 0)
         self._updates += 1
         world = "hidden (blinded trial)" if view["blinded"] else self._label.text
-        activity = "walking" if view["walking"] else "standing"
+        # Out of ACTIVE the drives apply nothing, whatever the subject's legs do.
+        activity = (
+            "rig stopped"
+            if not view["rig_alive"]
+            else "drives off"
+            if view["safety_state"] != "active"
+            else "walking"
+            if view["walking"]
+            else "standing"
+        )
         status = f"**World:** {world}  \n**Safety:** {view['safety_state']} &middot; {activity}"
         if view["operator_blind"]:
             status += "  \n**Operator blind:** torques and angles withheld"
@@ -459,7 +468,12 @@ class Scene:
 
 def _bar_values(joint: str, j: int, view: dict[str, Any]) -> dict[tuple[str, str], float]:
     """Joint ``j``'s bar values from a view: each term with the sign it enters tau_ref
-    with; none of the parts where the view withholds them (a blinded trial)."""
+    with; none of the parts where the view withholds them (a blinded trial). Out of
+    ACTIVE the drives pass no controller torque: the total is what they still apply (the
+    stop's ramp), and no term is shown."""
+    if view["safety_state"] != "active":
+        motor = view["tau_motor"][j]
+        return {} if motor is None else {(joint, "total"): motor}
     total = view["tau_ref"][j]
     out = {} if total is None else {(joint, "total"): total}
     parts = [view[key] for key in ("gravity", "buoyancy", "drag", "air", "grf")]

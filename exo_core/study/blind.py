@@ -150,11 +150,15 @@ class BlindScore:
     accuracy : float or None
         Fraction of answered trials named correctly; ``None`` if there are none.
     chance : float
-        Accuracy of a subject guessing uniformly at random, ``1 / len(labels)``.
+        Accuracy of a subject guessing uniformly at random, ``1 / len(labels)``; over
+        trials offered different numbers of worlds (sessions pooled), the mean of each
+        answered trial's ``1 / choices``.
     p_value : float
         Exact one-sided binomial test against guessing: ``P(X >= k)`` for
-        ``X ~ Binomial(n_trials, chance)`` and ``k`` correct answers. It is 1.0 when
-        there are no answered trials, since they carry no evidence against chance.
+        ``X ~ Binomial(n_trials, chance)`` and ``k`` correct answers; with differing
+        choices, ``X`` is the sum of each trial's Bernoulli(``1 / choices``) (a
+        Poisson binomial). It is 1.0 when there are no answered trials, since they
+        carry no evidence against chance.
     kappa : float or None
         Cohen's kappa, agreement between true and named worlds beyond what the two
         marginal frequencies would give by chance. ``None`` when it is undefined: with
@@ -209,6 +213,19 @@ def _binomial_upper_tail(k: int, n: int, n_labels: int) -> float:
     return numerator / n_labels**n
 
 
+def _poisson_binomial_upper_tail(k: int, chances: Sequence[float]) -> float:
+    """``P(X >= k)`` for ``X`` the number of successes of independent trials with the
+    given success probabilities (exact recursion over trials, in floating point)."""
+    distribution = [1.0]  # P(X = i) over the trials so far
+    for p in chances:
+        grown = [0.0] * (len(distribution) + 1)
+        for i, mass in enumerate(distribution):
+            grown[i] += mass * (1.0 - p)
+            grown[i + 1] += mass * p
+        distribution = grown
+    return min(1.0, sum(distribution[k:]))
+
+
 def _cohen_kappa(confusion: Sequence[Sequence[int]], n: int) -> float | None:
     """Cohen's kappa of a square confusion matrix holding ``n`` trials, or ``None``.
 
@@ -227,7 +244,11 @@ def _cohen_kappa(confusion: Sequence[Sequence[int]], n: int) -> float | None:
     return (n * agreement - expected) / denominator
 
 
-def score(trials: Iterable[tuple[str, str | None]], labels: Sequence[str]) -> BlindScore:
+def score(
+    trials: Iterable[tuple[str, str | None]],
+    labels: Sequence[str],
+    choices: Sequence[int] | None = None,
+) -> BlindScore:
     """Score blinded trials against the worlds the subject could choose from.
 
     Parameters
@@ -241,6 +262,10 @@ def score(trials: Iterable[tuple[str, str | None]], labels: Sequence[str]) -> Bl
     labels : sequence of str
         The worlds offered to the subject, at least two and all distinct. Their order
         fixes the rows and columns of the confusion matrix.
+    choices : sequence of int, optional
+        Per trial, how many worlds its session offered, when sessions that offered
+        different numbers are pooled: chance and the p-value then follow each trial's
+        own odds. By default every trial had ``len(labels)``.
 
     Returns
     -------
@@ -259,6 +284,10 @@ def score(trials: Iterable[tuple[str, str | None]], labels: Sequence[str]) -> Bl
     allowed = f"one of {list(labels)}"
     counts = [[0] * len(labels) for _ in labels]
     n_unanswered = 0
+    trials = list(trials)
+    if choices is not None and len(choices) != len(trials):
+        raise ParameterError("choices", f"needs one count per trial: {len(trials)}")
+    odds: list[float] = []  # each answered trial's chance of a right guess
     for position, trial in enumerate(trials):
         if isinstance(trial, str | bytes) or not isinstance(trial, Sequence) or len(trial) != 2:
             raise ParameterError(
@@ -281,8 +310,14 @@ def score(trials: Iterable[tuple[str, str | None]], labels: Sequence[str]) -> Bl
                 "trials", f"trial {position}: guess {guess!r} must be {allowed} or None"
             )
         counts[index[true]][index[guess]] += 1
+        offered = len(labels) if choices is None else choices[position]
+        if isinstance(offered, bool) or not isinstance(offered, int) or offered < 2:
+            raise ParameterError("choices", f"trial {position}: {offered!r} is not 2 or more")
+        odds.append(1.0 / offered)
 
     confusion = tuple(tuple(row) for row in counts)
+    # Every trial offered all the labels: the exact integer tail; else each trial's odds.
+    uniform = choices is None or all(1.0 / len(labels) == p for p in odds)
     n_trials = sum(map(sum, confusion))
     n_correct = sum(confusion[i][i] for i in range(len(labels)))
     success_rate = {
@@ -296,7 +331,9 @@ def score(trials: Iterable[tuple[str, str | None]], labels: Sequence[str]) -> Bl
         confusion=confusion,
         success_rate=MappingProxyType(success_rate),
         accuracy=n_correct / n_trials if n_trials else None,
-        chance=1 / len(labels),
-        p_value=_binomial_upper_tail(n_correct, n_trials, len(labels)),
+        chance=sum(odds) / len(odds) if uniform is False and odds else 1 / len(labels),
+        p_value=_binomial_upper_tail(n_correct, n_trials, len(labels))
+        if uniform
+        else _poisson_binomial_upper_tail(n_correct, odds),
         kappa=_cohen_kappa(confusion, n_trials),
     )

@@ -623,9 +623,9 @@ def test_recovery_interrupts_only_the_running_trial(store, subject):
 
         scoring = restarted.session_trials_for_scoring([session.id])
         assert scoring == [  # the interrupted trial is not scored
-            (before.trials[0].world, "water"),
-            (before.trials[1].world, "honey"),
-            (before.trials[3].world, None),  # running now, not yet answered
+            (before.trials[0].world, "water", 8),
+            (before.trials[1].world, "honey", 8),
+            (before.trials[3].world, None, 8),  # running now, not yet answered
         ]
     finally:
         restarted.close()
@@ -668,7 +668,7 @@ def test_an_interrupted_world_comes_again_at_the_end_of_its_block(store, subject
     # Block 0's other trials, then the re-queued one, then block 1.
     assert order == [1, 2, 6, 3, 4, 5]
     scored = store.session_trials_for_scoring([session.id])
-    assert len(scored) == 6 and all(guess == "water" for _, guess in scored)
+    assert len(scored) == 6 and all(guess == "water" for _, guess, _ in scored)
 
 
 def test_answers_unlock_after_the_minimum_exposure(store, subject):
@@ -751,7 +751,7 @@ def test_trials_for_scoring_feed_blind_score(store, subject):
     _run(store, session)
     schedule = make_schedule(DEFAULT_WORLDS, 2, 21)
 
-    trials = store.session_trials_for_scoring([session.id])
+    trials = [(w, g) for w, g, _ in store.session_trials_for_scoring([session.id])]
     assert trials == [(world, _answer(world)) for world in schedule]
 
     result = score(trials, DEFAULT_WORLDS)
@@ -776,7 +776,7 @@ def test_trials_for_scoring_by_subject(store, subject):
     elsewhere = new_session(store, other.id, seed=3)
     _run(store, elsewhere)
 
-    mine = store.session_trials_for_scoring(subject_id=subject.id)
+    mine = [(w, g) for w, g, _ in store.session_trials_for_scoring(subject_id=subject.id)]
     assert len(mine) == 9
     assert mine[-1] == (make_schedule(DEFAULT_WORLDS, 1, 4)[0], None)
     result = score(mine, DEFAULT_WORLDS)

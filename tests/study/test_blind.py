@@ -325,3 +325,19 @@ def test_guess_error_lists_the_allowed_worlds():
     with pytest.raises(ParameterError) as raised:
         score([("water", "mud")], ["water", "honey"])
     assert "one of ['water', 'honey'] or None" in str(raised.value)
+
+
+def test_pooled_sessions_offering_different_numbers_of_worlds_keep_each_trial_s_odds():
+    # An 8-world trial and three 2-world trials, all named right.
+    trials = [("water", "water"), ("moon", "moon"), ("moon", "moon"), ("honey", "honey")]
+    choices = [8, 2, 2, 2]
+    pooled = score(trials, DEFAULT_WORLDS, choices)
+    assert pooled.chance == (1 / 8 + 3 / 2) / 4
+    # P(all four right) = 1/8 * (1/2)^3, not (1/8)^4 as one chance level would say.
+    assert pooled.p_value == pytest.approx(1 / 8 / 8, rel=1e-12)
+    assert score(trials, DEFAULT_WORLDS).p_value == pytest.approx(8.0**-4, rel=1e-12)
+    # One number of choices throughout: the exact binomial, as without choices.
+    same = score(trials, DEFAULT_WORLDS, [8] * 4)
+    assert (same.p_value, same.chance) == (score(trials, DEFAULT_WORLDS).p_value, 1 / 8)
+    with pytest.raises(ParameterError, match="one count per trial"):
+        score(trials, DEFAULT_WORLDS, [8])

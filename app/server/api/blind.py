@@ -246,7 +246,11 @@ def blind_results_of(store: Store, sessions: list[BlindSessionRecord]) -> Result
     labels += sorted(offered - set(PRESET_ORDER))
     if len(labels) < 2:
         labels = list(DEFAULT_WORLDS)
-    trials = store.session_trials_for_scoring(ids) if ids else []
+    # Each trial with the number of worlds its own session offered: pooled sessions that
+    # offered 8, 3 and 2 worlds have three chance levels, not 1/8.
+    scored = store.session_trials_for_scoring(ids) if ids else []
+    trials = [(world, guess) for world, guess, _ in scored]
+    choices = [offered for _, _, offered in scored]
     reproducible = sorted(s.id for s in sessions if s.reproducible)
     rendered: dict[str, set[float]] = {}
     for s in sessions:
@@ -257,7 +261,7 @@ def blind_results_of(store: Store, sessions: list[BlindSessionRecord]) -> Result
         session_ids=ids,
         reproducible_sessions=reproducible,
         intensities={slug: sorted(rendered[slug]) for slug in labels if slug in rendered},
-        **score(trials, labels).to_dict(),
+        **score(trials, labels, choices).to_dict(),
     )
 
 

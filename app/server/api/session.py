@@ -140,7 +140,10 @@ def session_view(runtime: Runtime, notice: str | None = None) -> SessionOut:
         safety_state=runtime.safety_state()[0],
         recording_id=None if recording is None else recording.id,
         # Only the thickest world reaches the limit: while blinded the flag would name it.
-        render_limited=None if scope is not None else runtime.render_limited,
+        # A stop's reference torque reaches no actuator: only an active rig can be capped.
+        render_limited=None
+        if scope is not None
+        else runtime.render_limited and runtime.safety_state()[0] == "active",
         dose=LiveDoseOut(**dataclasses.asdict(runtime.dose())),
         tracking_error_deg=[None, None]
         if redactor.operator_blind

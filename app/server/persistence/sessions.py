@@ -371,8 +371,9 @@ class BlindSessionsMixin(StoreBase):
 
     def session_trials_for_scoring(
         self, session_ids: Iterable[int] | None = None, *, subject_id: int | None = None
-    ) -> list[tuple[str, str | None]]:
-        """``(true_world, guess or None)`` per presented trial, for exo_core.study.blind.score.
+    ) -> list[tuple[str, str | None, int]]:
+        """``(true_world, guess or None, worlds offered)`` per presented trial, for
+        exo_core.study.blind.score (its trials, and its choices when sessions pool).
 
         Selects the given sessions, those of ``subject_id``, both filters together, or
         every session when neither is given; in session then trial order. Trials never
@@ -382,7 +383,7 @@ class BlindSessionsMixin(StoreBase):
         session id does not exist, since silently scoring fewer sessions would mislead.
         """
         query = (
-            select(Trial.session_id, Trial.world, Trial.guess)
+            select(Trial.session_id, Trial.world, Trial.guess, BlindSession.worlds_json)
             .join(BlindSession, BlindSession.id == Trial.session_id)
             .where(Trial.status.not_in((TRIAL_PENDING, TRIAL_INTERRUPTED)))
             .order_by(Trial.session_id, Trial.n)
@@ -398,7 +399,10 @@ class BlindSessionsMixin(StoreBase):
                 known = set(db.scalars(select(BlindSession.id).where(BlindSession.id.in_(wanted))))
                 if missing := sorted(wanted - known):
                     raise NotFoundError(f"no blind sessions with ids {missing}")
-            return [(world, guess) for _, world, guess in db.execute(query)]
+            return [
+                (world, guess, len(json.loads(worlds)))
+                for _, world, guess, worlds in db.execute(query)
+            ]
 
 
 def _lock_session(db: Session, session_id: int) -> BlindSession:
