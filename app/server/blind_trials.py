@@ -148,9 +148,9 @@ class BlindTrials:
                 abs(a - b) > SETTINGS_TOLERANCE for a, b in zip(fixed_for, now, strict=True)
             ):
                 raise ConflictError(
-                    f"session {session_id}'s intensities were fixed at {fixed_for[0]!r} m/s "
-                    f"and {fixed_for[1]!r} support; the rig is at {now[0]!r} m/s and "
-                    f"{now[1]!r}: set those back (PUT /api/session/settings) to run it"
+                    f"session {session_id}'s worlds were set for {fixed_for[0]:.2f} m/s and "
+                    f"{100 * fixed_for[1]:.0f} % support, and the rig is now at {now[0]:.2f} "
+                    f"m/s and {100 * now[1]:.0f} %: set the speed and support back to run it"
                 )
             absent = self._rig.presenting()
             if absent is not None:

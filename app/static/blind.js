@@ -10,6 +10,7 @@ const $ = (id) => document.getElementById(id);
 const FINISHED = new Set(["complete", "aborted"]);
 const ACTIVE = new Set(["running", "awaiting_guess"]);
 const SESSION_POLL_MS = 1000;
+const SEED_LOCKED = "tick “Reproducible” to choose the seed (the server draws it otherwise)";
 
 export class BlindPanel {
   constructor(panels) {
@@ -24,7 +25,7 @@ export class BlindPanel {
     $("blind-form").addEventListener("submit", (event) => this.create(event));
     // The seed is the caller's only in a reproducible session; otherwise the server draws it.
     $("b-reproducible").addEventListener("change", (event) => {
-      $("b-seed").disabled = !event.target.checked;
+      gate($("b-seed"), event.target.checked ? null : SEED_LOCKED);
       if (!event.target.checked) $("b-seed").value = "";
     });
     $("blind-next").addEventListener("click", () => this.next());

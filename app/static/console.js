@@ -85,7 +85,7 @@ function renderWalk(session) {
   const [hip, knee] = session.tracking_error_deg;
   $("ws-tracking").textContent = hip === null ? (session.operator_blind ? "withheld (operator blind)" : "–")
     : `${hip.toFixed(1)}° / ${knee.toFixed(1)}°`;
-  $("st-walking").textContent = `${clockTime(dose.walking_time_s)} · ${dose.strides} strides`;
+  $("st-walking").textContent = `${clockTime(dose.walking_time_s)} · ${dose.strides} ${dose.strides === 1 ? "stride" : "strides"}`;
 }
 
 function renderStatus() {
@@ -166,7 +166,9 @@ function applyOperatorBlind(on) {
   document.body.classList.toggle("operator-blind", on);
   for (const id of ["world-cards", "intensity-form", "custom-world"]) $(id).hidden = on;
   if (viewer.url) $("viewer-toggle").disabled = on; // without a viewer it stays off
+  $("viewer-toggle").title = on ? "Not now: an operator-blind session hides the 3D view until it ends" : "";
   if (on) {
+    $("viewer-toggle").textContent = "Show 3D view";
     $("viewer").hidden = true;
     $("viewer").removeAttribute("src");
     $("viewer-note").hidden = false;
@@ -247,12 +249,12 @@ $("reset").addEventListener("click", async () => {
     const [health, session] = await Promise.all([api("GET", "/api/health"), api("GET", "/api/session")]);
     const state = deriveState(health, session);
     if (state.key === "idle") {
-      showMessage("Reset done: the drives are off and the robot is ready. Start walking when the subject is.", "info");
+      showMessage("Reset done: the drives are off and the robot is ready. Start walking when the subject is.", "info", "reset");
     } else {
-      showMessage(`Reset, but the robot is in ${state.words} again: ${state.cause}. ${state.next}`, "error");
+      showMessage(`Reset, but the robot is in ${state.words} again: ${state.cause}. ${state.next}`, "error", "reset");
     }
   } catch (error) {
-    failed("Reset", error);
+    failed("Reset", error, "", "reset");
   }
   poll();
 });

@@ -89,16 +89,19 @@ const MESSAGE_MS = { error: 15000, warn: 12000, info: 6000 };
 /** Show `text` in the message area; errors stay longer. Returns the element.
  * One notice per kind: a new one replaces the last of its kind, and the same text again
  * counts up ("×3") instead of stacking over the 3D view. */
-export function showMessage(text, kind = "error") {
+export function showMessage(text, kind = "error", topic = kind) {
   const area = document.getElementById("messages");
   if (!area) return null;
-  const previous = area.querySelector(`.message.${kind}`);
+  // A topic (an action's outcome) replaces its last word whatever its kind: "Reset
+  // done" never stands beside the "Reset failed" it followed.
+  const previous = area.querySelector(`.message[data-topic="${CSS.escape(topic)}"]`);
   const repeats = previous && previous.dataset.text === text ? Number(previous.dataset.count) + 1 : 1;
   previous?.remove();
   // Errors interrupt a screen reader; routine notices wait their turn.
   const box = el("div", { class: `message ${kind}`, role: kind === "error" ? "alert" : "status" },
     el("p", {}, text, repeats > 1 ? el("span", { class: "count" }, ` ×${repeats}`) : null));
   box.dataset.text = text;
+  box.dataset.topic = topic;
   box.dataset.count = String(repeats);
   const close = el("button", { type: "button", "aria-label": "Dismiss message" }, "×");
   close.addEventListener("click", () => box.remove());
@@ -109,10 +112,10 @@ export function showMessage(text, kind = "error") {
 }
 
 /** "Switching the world failed: <the server's detail>", then what to do, if known. */
-export function failed(what, error, hint = "") {
+export function failed(what, error, hint = "", topic = "error") {
   const detail = error instanceof ApiError ? error.detail : String(error);
   const code = error instanceof ApiError && error.status ? ` (HTTP ${error.status})` : "";
-  return showMessage(`${what} failed${code}: ${detail}${hint ? `. ${hint}` : ""}`);
+  return showMessage(`${what} failed${code}: ${detail}${hint ? `. ${hint}` : ""}`, "error", topic);
 }
 
 // -- DOM --------------------------------------------------------------------------------

@@ -1,8 +1,10 @@
 // The console's panels for worlds, subjects, recordings and safety. Each renders from
 // the API's answers; none keeps state the server does not have.
 
+import { gate, plainCause } from "/state.js";
 import { api, clearFormErrors, clock, currentToken, el, failed, fmt, numberOrText, showFormErrors, showMessage, sig } from "/lib.js";
 
+const BLINDED = "a blind session hides the world until it ends";
 const $ = (id) => document.getElementById(id);
 
 // The swatch on top of each card: the same colour family the 3D viewer uses.
@@ -80,13 +82,14 @@ export class Panels {
     this.showIntensity(session);
     const rec = session.recording_id;
     $("rec-state").textContent = rec === null ? "Not recording." : `Recording #${rec} is running.`;
-    $("rec-start").disabled = rec !== null;
-    $("rec-stop").disabled = rec === null;
+    gate($("rec-start"), rec !== null ? `recording #${rec} is running; stop it first` : null);
+    gate($("rec-stop"), rec === null ? "no recording is running" : null);
     const { state, cause, last_event: last } = health.safety;
     const chip = $("safety-state");
     chip.textContent = state;
     chip.className = `chip state-${state}`;
-    $("safety-cause").textContent = cause || "";
+    $("safety-cause").textContent = plainCause(cause);
+    $("safety-cause").title = cause || "";
     const badge = $("safety-badge");
     badge.hidden = state !== "fault" && state !== "estop";
     badge.textContent = "!";
@@ -148,7 +151,7 @@ export class Panels {
     const input = $("intensity");
     const form = $("intensity-form");
     const off = session.blinded || !session.environment;
-    for (const control of form.elements) control.disabled = off;
+    for (const control of form.elements) gate(control, off ? BLINDED : null);
     if (off) {
       input.value = "";
       $("intensity-hint").textContent = session.blinded ? "hidden during the blind session" : "";
@@ -223,7 +226,7 @@ export class Panels {
     const wrap = el("div", { class: "custom-card" }, card);
     const remove = el(
       "button",
-      { type: "button", class: "btn small del", disabled: this.blinded },
+      { type: "button", class: "btn small del", disabled: this.blinded, title: this.blinded ? `Not now: ${BLINDED}` : undefined },
       `Delete ${env.name}`,
     );
     remove.addEventListener("click", () => this.deleteWorld(env));
@@ -237,7 +240,7 @@ export class Panels {
       const on = card.dataset.slug === current;
       card.setAttribute("aria-pressed", String(on));
       card.querySelector(".on").hidden = !on;
-      card.disabled = session.blinded;
+      gate(card, session.blinded ? BLINDED : null);
     }
   }
 

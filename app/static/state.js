@@ -77,7 +77,9 @@ export function deriveState(health, session, offline = false) {
   // The latest fault, not the first: a new fault after an old overrun names itself.
   const last = safety.last_event;
   const latest = (key === "fault" && last?.kind === "fault" && last.cause) ? last.cause : safety.cause;
-  const cause = key === "rig_down" ? `the rig process has stopped (${health.rig.exit ?? "unknown"})` : plainCause(latest);
+  // The first cause is the root of a cascade (a late tick, then a drive cut): both show.
+  const root = safety.cause && latest !== safety.cause ? `; it began with: ${plainCause(safety.cause)}` : "";
+  const cause = key === "rig_down" ? `the rig process has stopped (${health.rig.exit ?? "unknown"})` : `${plainCause(latest)}${root}`;
   const stopped = ["estop", "fault", "rig_down"].includes(key);
 
   const blind = session.blind;

@@ -115,6 +115,10 @@ function connect(token) {
   socket.addEventListener("message", (event) => {
     const frame = JSON.parse(event.data);
     halt = haltOf(frame);
+    if (!halt && note.dataset.stale) {
+      note.textContent = ""; // the stop this display asked for is over
+      delete note.dataset.stale;
+    }
     document.body.dataset.state = halt ? halt.title.toLowerCase() : "walking";
     // Stopped, the target stays where it was; only the subject's own ankle moves.
     const target = halt && latest ? latest.ankle_target_m : frame.ankle_target_m;
@@ -155,6 +159,7 @@ async function estop() {
       body: JSON.stringify({ cause: "operator: Escape key on the subject display" }),
     });
     note.textContent = response.ok ? "Stopped: the torque ramps to zero." : "E-STOP NOT CONFIRMED: use the hardware stop now";
+    if (response.ok) note.dataset.stale = "1";
   } catch {
     note.textContent = "E-STOP NOT CONFIRMED: use the hardware stop now";
   }

@@ -189,7 +189,9 @@ def test_a_session_runs_only_at_the_settings_its_intensities_were_fixed_for(clie
     session = _blind(client).json()
     client.put("/api/session/settings", json={"walking_speed_m_s": 1.0})
     refused = client.post(f"/api/blind-sessions/{session['id']}/next")
-    assert refused.status_code == 409 and "set those back" in refused.json()["detail"]
+    assert (
+        refused.status_code == 409 and "set the speed and support back" in refused.json()["detail"]
+    )
     # Set back as the console shows it, to two decimals, it is the session's speed again.
     client.put("/api/session/settings", json={"walking_speed_m_s": 0.56})
     assert client.post(f"/api/blind-sessions/{session['id']}/next").status_code == 200
