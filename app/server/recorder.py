@@ -41,8 +41,10 @@ from app.server.persistence import (
     RecordingSetup,
     Store,
 )
+from app.server.persistence.models import RECORDING_LABEL_MAX_LEN
+from app.server.persistence.validation import check_text
 from app.server.redaction import OPERATOR_WITHHELD, SNAPSHOT_WITHHELD
-from exo_core.errors import check_number
+from exo_core.errors import Collector, check_number
 
 log = logging.getLogger("exoworlds")
 
@@ -311,7 +313,12 @@ class Recorder:
         if a trial is blinded now, as the first samples will be, or if the caller read it
         while one was.
         """
-        every = decimation(sample_rate_hz)
+        found = Collector()  # both fields of the form, not the first wrong one
+        with found.check():
+            check_text("label", label, RECORDING_LABEL_MAX_LEN, min_len=1)
+        with found.check():
+            every = decimation(sample_rate_hz)
+        found.done()
         setup = setup or RecordingSetup()
         setup = dataclasses.replace(
             setup,

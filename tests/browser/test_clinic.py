@@ -137,6 +137,7 @@ def test_a_fault_mid_trial_is_interrupted_re_queued_and_left_out_of_the_report(s
 
 def test_every_invalid_field_of_a_form_is_flagged_at_once(server, pages):
     server.make_idle()
+    server.api.post("/api/subjects", json={"code": "F01", "body_mass_kg": 60.0, "height_m": 1.6})
     page = open_console(pages(), server)
     page.fill("#set-speed", "2")
     page.fill("#set-bws", "0.5")

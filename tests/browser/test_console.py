@@ -202,9 +202,10 @@ def test_custom_world_form_shows_the_apis_validation_messages(server, pages):
     form.locator("#w-rho").fill("1400")
     form.locator("#w-mu").fill("thick")
     form.locator("button[type=submit]").click()
-    # Types are checked first: the viscosity is not a number.
-    expect(page.locator("#w-mu-err")).to_contain_text("valid number")
+    # Both wrong fields at once: a text for the viscosity, a gravity out of range.
+    expect(page.locator("#w-mu-err")).to_contain_text("must be a finite number")
     expect(page.locator("#w-mu")).to_have_attribute("aria-invalid", "true")
+    expect(page.locator("#w-g")).to_have_attribute("aria-invalid", "true")
 
     form.locator("#w-mu").fill("2")
     form.locator("button[type=submit]").click()

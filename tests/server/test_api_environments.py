@@ -47,7 +47,10 @@ def test_custom_world_errors_name_the_field_and_range(client):
             "mu: must be a finite number in [1e-06, 100000] Pa s",
         ),
         ({"name": "", "g": 9.81, "rho": 1, "mu": 1}, "name: must be 1 to 60 characters"),
-        ({"name": "X", "g": "heavy", "rho": 1, "mu": 1}, "g: Input should be a valid number"),
+        (
+            {"name": "X", "g": "heavy", "rho": 1, "mu": 1},
+            "g: must be a finite number in [0, 50] m/s^2, got 'heavy'",
+        ),
         ({"g": 1, "rho": 1, "mu": 1}, "name: is required"),
         ({"name": "X", "g": 1, "rho": 1, "mu": 1, "colour": "red"}, "colour: Extra inputs"),
     ]

@@ -75,7 +75,7 @@ def test_settings_are_checked_by_the_core(client):
     assert fast.status_code == 422
     assert (
         fast.json()["detail"]
-        == "walking_speed_m_s: must be a finite number in [0.3, 1.5] m/s, got 3.0"
+        == "walking_speed_m_s: must be a finite number in [0.3, 1.5] m/s, got 3"
     )
     heavy = client.put(
         "/api/session/settings", json={"body_weight_support": 2, "walking_speed_m_s": 0.8}

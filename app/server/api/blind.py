@@ -14,6 +14,8 @@ from pydantic import BaseModel, BeforeValidator, Field
 from app.server.api.schemas import (
     ID_MAX,
     BodyId,
+    CheckedInteger,
+    CheckedNumber,
     Model,
     RecordId,
     Text,
@@ -76,7 +78,7 @@ class BlindSessionIn(Model):
         max_length=MAX_WORLDS,
         description=f"world slugs offered (2 to {MAX_WORLDS}, distinct)",
     )
-    repeats: int = Field(1, description="blocks of permuted worlds, 1 to 50")
+    repeats: CheckedInteger = Field(1, description="blocks of permuted worlds, 1 to 50")
     seed: Annotated[int | str | None, BeforeValidator(_seed)] = Field(
         None,
         description="schedule seed, only with reproducible: true: a whole number from 0 to "
@@ -96,8 +98,8 @@ class BlindSessionIn(Model):
         "the session is marked not blind, in its record and in the results",
     )
     reveal: Literal["at_end", "after_each"] = "at_end"
-    trial_duration_s: float = Field(30.0, description="presentation per trial, 1 to 600 s")
-    min_exposure_s: float | None = Field(
+    trial_duration_s: CheckedNumber = Field(30.0, description="presentation per trial, 1 to 600 s")
+    min_exposure_s: CheckedNumber | None = Field(
         None,
         description="answers unlock this long into a presentation (an answer then ends it): "
         "from 1.5 s (the world's blend) to trial_duration_s; null (default): only when the "

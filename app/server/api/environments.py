@@ -5,7 +5,16 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query, Response, status
 from pydantic import BaseModel, Field
 
-from app.server.api.schemas import PAGE_MAX, EnvironmentOut, Limit, Model, Offset, Text, errors
+from app.server.api.schemas import (
+    PAGE_MAX,
+    CheckedNumber,
+    EnvironmentOut,
+    Limit,
+    Model,
+    Offset,
+    Text,
+    errors,
+)
 from app.server.deps import RedactorDep, RuntimeDep, StoreDep
 from app.server.persistence import ConflictError, NotFoundError
 from exo_core.model.environments import PRESETS
@@ -19,9 +28,9 @@ class EnvironmentIn(Model):
     """A custom world; the ranges are checked by the core (g 0-50, rho 0-3000, mu > 0)."""
 
     name: Text = Field(description="display name, 1-60 characters; the slug derives from it")
-    g: float = Field(description="gravitational acceleration, m/s^2, 0 to 50")
-    rho: float = Field(description="fluid density, kg/m^3, 0 to 3000")
-    mu: float = Field(description="dynamic viscosity, 1e-6 to 1e5 Pa s")
+    g: CheckedNumber = Field(description="gravitational acceleration, m/s^2, 0 to 50")
+    rho: CheckedNumber = Field(description="fluid density, kg/m^3, 0 to 3000")
+    mu: CheckedNumber = Field(description="dynamic viscosity, 1e-6 to 1e5 Pa s")
     slug: Text | None = Field(None, description="a-z, 0-9 and _; default derived from name")
 
 

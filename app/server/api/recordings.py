@@ -13,7 +13,7 @@ from fastapi import APIRouter, Query, status
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
 
-from app.server.api.schemas import ID_MAX, BodyId, Model, RecordId, Text, errors
+from app.server.api.schemas import ID_MAX, BodyId, CheckedNumber, Model, RecordId, Text, errors
 from app.server.deps import RuntimeDep
 from app.server.persistence import ConflictError, NotFoundError, RecordingRecord, RecordingSetup
 from app.server.recorder import DEFAULT_SAMPLE_RATE_HZ, merged_rows, metadata_header
@@ -25,7 +25,7 @@ router = APIRouter(tags=["recordings"])
 
 class RecordingIn(Model):
     label: Text = Field(description="what is recorded, 1-100 characters")
-    sample_rate_hz: float = Field(
+    sample_rate_hz: CheckedNumber = Field(
         DEFAULT_SAMPLE_RATE_HZ, description="200 to 1000 Hz; rounded to divide the 1 kHz loop"
     )
     subject_id: BodyId | None = Field(

@@ -4,7 +4,7 @@ from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import Path, Query
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
 
 ID_MAX = 2**63 - 1  # the largest id a signed 64-bit column holds; larger cannot exist
 
@@ -33,6 +33,12 @@ def intensity_value(value: Any) -> Any:
     shown = repr(value) if len(repr(value)) <= 40 else f"{repr(value)[:40]}..."
     raise ValueError(f'must be a number from 0 to 1 or "auto", got {shown}')
 
+
+# A number the core or the store range-checks itself: taken as sent, so a text where a
+# number belongs is reported beside every other wrong field of the form (check_number:
+# "must be a finite number in [0, 50] m/s^2, got 'abc'"), not alone before them.
+CheckedNumber = Annotated[Any, WithJsonSchema({"type": "number"})]
+CheckedInteger = Annotated[Any, WithJsonSchema({"type": "integer"})]
 
 Intensity = Annotated[float | str, BeforeValidator(intensity_value)]
 """0 (the transparent robot) to 1 (the world as declared), or "auto"."""

@@ -12,6 +12,7 @@ from pydantic import BaseModel, Field
 
 from app.server.api.health import safety_view
 from app.server.api.schemas import (
+    CheckedNumber,
     EnvironmentOut,
     Intensity,
     Model,
@@ -94,8 +95,8 @@ class EnvironmentChoiceIn(Model):
 
 
 class SettingsIn(Model):
-    walking_speed_m_s: float | None = Field(None, description="0.3 to 1.5 m/s")
-    body_weight_support: float | None = Field(
+    walking_speed_m_s: CheckedNumber | None = Field(None, description="0.3 to 1.5 m/s")
+    body_weight_support: CheckedNumber | None = Field(
         None,
         description="fraction carried, 0.85 to 1 (with less, the ground reaction's torque "
         "alone nears the render limit)",

@@ -188,9 +188,18 @@ class CatalogMixin(StoreBase):
         confused with a preset, or the slug is taken, also by a deleted world that past
         sessions used.
         """
-        name = check.check_text("name", name, WORLD_NAME_MAX_LEN, min_len=1)
-        slug = check.slug_from_name(name) if slug is None else check.check_slug(slug)
-        env = Environment(slug, name, g_m_s2, rho_kg_m3, mu_pa_s)
+        found = Collector()  # the name and the three parameters, each reported
+        with found.check():
+            name = check.check_text("name", name, WORLD_NAME_MAX_LEN, min_len=1)
+            slug = check.slug_from_name(name) if slug is None else check.check_slug(slug)
+        with found.check():
+            # Checked under a stand-in name when the given one is wrong: its parameters
+            # are still judged.
+            named = not found.errors
+            env = Environment(
+                slug if named else "world", name if named else "world", g_m_s2, rho_kg_m3, mu_pa_s
+            )
+        found.done()
         preset_names = {preset.name.casefold(): preset.slug for preset in PRESETS.values()}
         if slug in PRESETS or name.casefold() in preset_names:
             clash = slug if slug in PRESETS else preset_names[name.casefold()]
