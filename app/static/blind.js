@@ -22,6 +22,7 @@ export class BlindPanel {
     this.resultsFor = null;
     this.correcting = null; // the trial whose answer the next choice corrects
     panels.onSubjects((subjects) => this.fillSubjects(subjects));
+    panels.onWorlds((envs) => this.fillWorlds(envs));
     $("blind-form").addEventListener("submit", (event) => this.create(event));
     // The seed is the caller's only in a reproducible session; otherwise the server draws it.
     $("b-reproducible").addEventListener("change", (event) => {
@@ -74,6 +75,18 @@ export class BlindPanel {
     if (chosen && subjects.some((s) => String(s.id) === chosen)) select.value = chosen;
   }
 
+  /** The worlds a new session may offer: every preset and custom world, the presets
+   * ticked at first; what the operator ticked stays through a reload of the list. */
+  fillWorlds(envs) {
+    const box = $("b-worlds");
+    const ticked = new Set([...box.querySelectorAll("input:checked")].map((input) => input.value));
+    const first = box.children.length === 0;
+    const items = envs.map((env) => el("label", { class: "check" },
+      el("input", { type: "checkbox", value: env.slug, checked: first ? env.preset : ticked.has(env.slug) }),
+      ` ${env.name}`));
+    box.replaceChildren(...items);
+  }
+
   async loadPast() {
     let sessions = [];
     try {
@@ -98,6 +111,7 @@ export class BlindPanel {
       reveal: form.elements.reveal.value,
       reproducible,
       operator_blind: form.elements.operator_blind.checked,
+      environments: [...$("b-worlds").querySelectorAll("input:checked")].map((input) => input.value),
     };
     for (const name of ["subject_id", "repeats", "trial_duration_s", "min_exposure_s"]) {
       const value = numberOrText(form.elements[name].value);

@@ -101,7 +101,7 @@ function renderStatus() {
     banner.hidden = !["rig_down", "fault", "estop"].includes(state.key);
     banner.textContent = rigDown
       ? `The rig process has stopped (${health.rig.exit}). Its drives are off: no torque reaches the leg. Press “Reset” to start a fresh rig.`
-      : `${state.words}: ${state.cause}. The torque ramps to zero. ${state.next}`;
+      : `${state.words}: ${state.cause}. ${health.safety.ramping ? "The torque ramps to zero. " : "No torque reaches the leg. "}${state.next}`;
     rate.textContent = rigDown ? "stopped" : `${health.loop.rate_hz.toFixed(0)} Hz`;
     rate.classList.toggle("bad", rigDown || health.loop.rate_hz < 0.98 * health.loop.target_rate_hz);
     lag.textContent = `${health.loop.sim_lag_ms.toFixed(1)} ms`;
@@ -214,7 +214,7 @@ function stopPolling() {
 async function estop(cause) {
   try {
     await api("POST", "/api/estop", { cause });
-    showMessage("E-stop engaged: the torque ramps to zero. Reset when the subject is safe.", "info");
+    showMessage("E-stop engaged: the torque ramps to zero. Reset when the subject is safe.", "warn");
   } catch (error) {
     failed("The e-stop request", error, "E-STOP NOT CONFIRMED: use the hardware stop now");
   }

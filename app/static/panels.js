@@ -40,6 +40,7 @@ export class Panels {
     this.blinded = null;
     this.lastEvent = undefined;
     this.subjectListeners = [];
+    this.worldListeners = [];
     $("world-form").addEventListener("submit", (event) => this.addWorld(event));
     $("intensity-form").addEventListener("submit", (event) => this.setIntensity(event));
     $("intensity").addEventListener("input", () => {
@@ -107,6 +108,10 @@ export class Panels {
 
   onSubjects(listener) {
     this.subjectListeners.push(listener);
+  }
+
+  onWorlds(listener) {
+    this.worldListeners.push(listener);
   }
 
   // -- worlds ---------------------------------------------------------------------------
@@ -192,6 +197,7 @@ export class Panels {
     const cards = $("world-cards");
     cards.replaceChildren(...this.envs.map((env) => this.worldCard(env)));
     $("worlds-locked").hidden = !this.blinded;
+    for (const listener of this.worldListeners) listener(this.envs);
   }
 
   worldCard(env) {

@@ -167,6 +167,20 @@ def test_every_invalid_field_of_a_form_is_flagged_at_once(server, pages):
         expect(page.locator(field)).not_to_be_empty()
     expect(page.locator("#b-duration-err")).to_contain_text("got 0.5")
     screenshot(page, "console-blind-form-every-error")
+
+    # The worlds offered are chosen on the form: two of them, then a valid session.
+    for box in page.locator("#b-worlds input").all():
+        if box.get_attribute("value") not in ("water", "moon"):
+            box.uncheck()
+    page.fill("#b-repeats", "1")
+    page.fill("#b-duration", "3")
+    page.fill("#b-exposure", "")
+    page.click("#blind-form button[type=submit]")
+    expect(page.locator("#blind-title")).to_contain_text("pending")
+    session = server.get("/api/blind-sessions")[0]
+    assert session["worlds"] == ["water", "moon"] and len(session["trials"]) == 2
+    expect(page.locator("#guess-buttons button")).to_have_count(2)
+    server.api.post(f"/api/blind-sessions/{session['id']}/abort")
     server.api.put(
         "/api/session/settings", json={"walking_speed_m_s": 0.5556, "body_weight_support": 0.9}
     )
