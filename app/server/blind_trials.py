@@ -120,6 +120,13 @@ class BlindTrials:
         return None if clock is None else time.monotonic() - clock.started_at
 
     @property
+    def blending_out_s(self) -> float | None:
+        """Seconds until an interrupted trial's world has blended out (the next trial
+        waits for it), or None."""
+        settling = self._settling
+        return None if settling is None else max(0.0, settling[1] - time.monotonic())
+
+    @property
     def answers_unlock_in_s(self) -> float | None:
         """Seconds until the running trial takes answers (0: now), or None."""
         clock = self._clock

@@ -101,6 +101,7 @@ export function deriveState(health, session, offline = false) {
       : null,
     next: trial !== null ? `trial ${blind.trial_n + 1} is still on`
       : key !== "walking" ? `the subject must be walking to feel a trial (now: ${now})`
+      : blind?.blending_out_s ? "the interrupted trial's world is still blending out (a second or two)"
       : null,
     answer: trial === null ? "no trial is waiting for an answer"
       : answersIn > 0 ? `answers unlock in ${Math.ceil(answersIn)} s, ${blind.answers_unlock_in_s < blind.trial_ends_in_s - 0.1 ? "after the minimum exposure" : "when the presentation ends"}`

@@ -137,6 +137,9 @@ def test_a_fault_mid_trial_is_interrupted_re_queued_and_left_out_of_the_report(s
 
 def test_every_invalid_field_of_a_form_is_flagged_at_once(server, pages):
     server.make_idle()
+    for session in server.get("/api/blind-sessions"):  # no session left locks the settings
+        if session["status"] in ("pending", "running"):
+            server.api.post(f"/api/blind-sessions/{session['id']}/abort")
     server.api.post("/api/subjects", json={"code": "F01", "body_mass_kg": 60.0, "height_m": 1.6})
     page = open_console(pages(), server)
     page.fill("#set-speed", "2")

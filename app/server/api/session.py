@@ -38,6 +38,10 @@ class BlindStatusOut(BaseModel):
     trial_n: int | None = Field(description="the trial running or awaiting its guess")
     trial_ends_in_s: float | None = Field(description="time left in the presentation")
     presented_s: float | None = Field(description="how long the running trial has run, s")
+    blending_out_s: float | None = Field(
+        description="time until an interrupted trial's world has blended out; the next "
+        "trial waits for it"
+    )
     answers_unlock_in_s: float | None = Field(
         description="time until the running trial takes answers (0: it does now); null "
         "when no trial is being presented (one awaiting its guess takes them)"
@@ -126,6 +130,7 @@ def session_view(runtime: Runtime, notice: str | None = None) -> SessionOut:
             trial_ends_in_s=runtime.blind.trial_ends_in_s,
             presented_s=runtime.blind.trial_elapsed_s,
             answers_unlock_in_s=runtime.blind.answers_unlock_in_s,
+            blending_out_s=runtime.blind.blending_out_s,
         )
     recording = runtime.recorder.current
     return SessionOut(
