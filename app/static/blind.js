@@ -37,7 +37,10 @@ export class BlindPanel {
     // Keys 1-8 answer (in the order of the buttons) while the blind tab is open and no
     // field has the focus; Escape stays the e-stop.
     document.addEventListener("keydown", (event) => this.key(event));
-    wireReports({ sessionId: () => (this.session && FINISHED.has(this.session.status) ? this.session.id : null) });
+    wireReports({
+      sessionId: () => (this.session && FINISHED.has(this.session.status) ? this.session.id : null),
+      subjectId: () => this.session?.subject_id ?? null,
+    });
   }
 
   key(event) {
@@ -369,7 +372,7 @@ export class BlindPanel {
     $("results-summary").textContent =
       `${sessions}, ${r.n_trials} answered trials${r.n_unanswered ? ` (${r.n_unanswered} unanswered)` : ""}: ` +
       `accuracy ${pct(r.accuracy)} (${correct} of ${r.n_trials}; chance ${pct(r.chance, 1)}), ` +
-      `p = ${r.p_value < 1e-4 ? r.p_value.toExponential(1) : r.p_value.toFixed(4)} (exact binomial), ` +
+      `p = ${r.p_value < 1e-4 ? r.p_value.toExponential(1) : r.p_value.toFixed(4)} (exact test against chance), ` +
       `Cohen's κ = ${r.kappa === null ? "–" : r.kappa.toFixed(2)}.` +
       (r.reproducible_sessions.length
         ? ` Not blind: session${r.reproducible_sessions.length > 1 ? "s" : ""} ` +

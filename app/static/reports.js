@@ -52,7 +52,18 @@ export async function download(path, fallback) {
   setTimeout(() => URL.revokeObjectURL(url), REVOKE_AFTER_MS);
 }
 
-export function wireReports({ sessionId }) {
+/** Where a button's file is: the session's own, except the results CSV, which follows
+ * the results' scope selector (this session, this subject's sessions, everyone's). */
+function pathOf(what, id, subjectId) {
+  const scope = document.getElementById("results-scope")?.value ?? "session";
+  if (what === "results.csv" && scope === "subject" && subjectId !== null) {
+    return `/api/blind-results.csv?subject_id=${subjectId}`;
+  }
+  if (what === "results.csv" && scope === "all") return "/api/blind-results.csv";
+  return `/api/blind-sessions/${id}/${what}`;
+}
+
+export function wireReports({ sessionId, subjectId = () => null }) {
   const buttons = Object.keys(DOWNLOADS)
     .map((id) => document.getElementById(id))
     .filter(Boolean);
@@ -75,7 +86,7 @@ export function wireReports({ sessionId }) {
       button.setAttribute("aria-busy", "true");
       refresh();
       try {
-        await download(`/api/blind-sessions/${id}/${what}`, `exoworlds-session-${id}-${what}`);
+        await download(pathOf(what, id, subjectId()), `exoworlds-session-${id}-${what}`);
       } catch (error) {
         failed(`Downloading ${label}`, error);
       } finally {

@@ -7,6 +7,7 @@
 import {
   api, clearFormErrors, currentToken, el, failed, keepToken, numberOrText, setToken, showFormErrors, showMessage, takeToken,
 } from "/lib.js";
+import { filenameOf } from "/reports.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -203,8 +204,8 @@ function renderResults(r) {
   const correct = r.confusion.matrix.reduce((sum, row, i) => sum + row[i], 0);
   $("results-summary").textContent =
     `${sessions}, ${r.n_trials} answered trials${r.n_unanswered ? ` (${r.n_unanswered} unanswered)` : ""}: ` +
-    `accuracy ${percent(r.accuracy)} (${correct} of ${r.n_trials}; chance ${percent(r.chance)}), ` +
-    `p = ${r.p_value < 1e-4 ? r.p_value.toExponential(1) : r.p_value.toFixed(4)} (exact binomial), ` +
+    `accuracy ${percent(r.accuracy)} (${correct} of ${r.n_trials}; chance ${(100 * r.chance).toFixed(1)}\u00a0%), ` +
+    `p = ${r.p_value < 1e-4 ? r.p_value.toExponential(1) : r.p_value.toFixed(4)} (exact test against chance), ` +
     `Cohen's κ = ${r.kappa === null ? "–" : r.kappa.toFixed(2)}.` +
     (r.reproducible_sessions.length
       ? ` Not blind: ${r.reproducible_sessions.map((id) => `#${id}`).join(", ")} used a chosen seed.`
@@ -270,7 +271,8 @@ async function download(path, filename, what) {
   try {
     const response = await api("GET", path);
     const url = URL.createObjectURL(await response.blob());
-    const link = el("a", { href: url, download: filename });
+    // The server's own file name (with the subject's code), else the one given.
+    const link = el("a", { href: url, download: filenameOf(response, filename) });
     document.body.append(link);
     link.click();
     link.remove();

@@ -116,6 +116,12 @@ def test_a_fault_mid_trial_is_interrupted_re_queued_and_left_out_of_the_report(s
     expect(page.locator("#results-summary")).to_contain_text("accuracy 100 %")
     screenshot(page, "console-results-after-an-interruption")
 
+    # The results CSV follows the scope shown: this subject's sessions pooled.
+    page.select_option("#results-scope", "subject")
+    with page.expect_download() as pooled:
+        page.click("#results-csv")
+    assert pooled.value.suggested_filename == "exoworlds-blind-results-subject-C01.csv"
+    page.select_option("#results-scope", "session")
     with page.expect_download() as download:
         page.click("#report-pdf")
     pdf_path = SCREENSHOTS.parent / "session-report.pdf"
