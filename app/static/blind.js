@@ -2,7 +2,7 @@
 // answers, and at the end show the success rates (Table III) and the confusion matrix.
 // The true worlds come from the API only once its reveal policy allows.
 
-import { api, clearFormErrors, el, failed, fmt, numberOrText, showFormErrors, showMessage } from "/lib.js";
+import { api, clearFormErrors, el, failed, fmt, numberOrText, renderHeatMap, showFormErrors, showMessage } from "/lib.js";
 import { wireReports } from "/reports.js";
 import { gate } from "/state.js";
 
@@ -385,26 +385,6 @@ export class BlindPanel {
         el("td", { class: "num" }, n ? `${r.confusion.matrix[i][i]} of ${n}` : "none"));
     });
     $("results-table").tBodies[0].replaceChildren(...rows);
-    this.renderHeatMap(r, name);
-  }
-
-  renderHeatMap(r, name) {
-    const matrix = r.confusion.matrix;
-    const max = Math.max(1, ...matrix.flat());
-    const table = $("confusion");
-    table.tHead.replaceChildren(
-      el("tr", {}, el("td", {}), ...r.labels.map((slug) => el("th", { scope: "col" }, el("span", {}, name(slug))))),
-    );
-    const rows = r.labels.map((truth, i) =>
-      el("tr", {}, el("th", { scope: "row" }, name(truth)), ...matrix[i].map((count, j) => {
-        const heat = count / max;
-        return el("td", {
-          class: i === j ? "diag" : undefined,
-          style: { "--heat": heat.toFixed(3), "--heat-text": heat > 0.55 ? "#fff" : "#1b2330" },
-          title: `true ${name(truth)}, answered ${name(r.labels[j])}: ${count}`,
-          "aria-label": `true ${name(truth)}, answered ${name(r.labels[j])}: ${count}`,
-        }, count ? String(count) : "");
-      })));
-    table.tBodies[0].replaceChildren(...rows);
+    renderHeatMap($("confusion"), r, name);
   }
 }

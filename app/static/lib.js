@@ -161,6 +161,29 @@ export function clock(iso) {
   return date.toLocaleTimeString(undefined, { hour: "2-digit", minute: "2-digit", second: "2-digit", hourCycle: "h23" });
 }
 
+/** Draw a confusion matrix (rows: true world, columns: the answer) into `table` as a
+ * heat map: darker cells hold more trials, the diagonal is outlined; `name` gives a
+ * world's display name. The console's results and the subject page share it. */
+export function renderHeatMap(table, r, name) {
+  const matrix = r.confusion.matrix;
+  const max = Math.max(1, ...matrix.flat());
+  table.tHead.replaceChildren(
+    el("tr", {}, el("td", {}), ...r.labels.map((slug) => el("th", { scope: "col" }, el("span", {}, name(slug))))),
+  );
+  const rows = r.labels.map((truth, i) =>
+    el("tr", {}, el("th", { scope: "row" }, name(truth)), ...matrix[i].map((count, j) => {
+      const heat = count / max;
+      const label = `true ${name(truth)}, answered ${name(r.labels[j])}: ${count}`;
+      return el("td", {
+        class: i === j ? "diag" : undefined,
+        style: { "--heat": heat.toFixed(3), "--heat-text": heat > 0.55 ? "#fff" : "#1b2330" },
+        title: label,
+        "aria-label": label,
+      }, count ? String(count) : "");
+    })));
+  table.tBodies[0].replaceChildren(...rows);
+}
+
 // -- forms ------------------------------------------------------------------------------
 
 const LOCALE_DECIMAL = new Intl.NumberFormat().formatToParts(1.5).find((p) => p.type === "decimal")?.value ?? ".";

@@ -5,7 +5,7 @@
 // link (#token=) or typed in.
 
 import {
-  api, clearFormErrors, currentToken, el, failed, keepToken, numberOrText, setToken, showFormErrors, showMessage, takeToken,
+  api, clearFormErrors, currentToken, el, failed, keepToken, numberOrText, renderHeatMap, setToken, showFormErrors, showMessage, takeToken,
 } from "/lib.js";
 import { filenameOf } from "/reports.js";
 
@@ -217,28 +217,7 @@ function renderResults(r) {
       el("td", { class: "num" }, n ? `${r.confusion.matrix[i][i]} of ${n}` : "none"));
   });
   $("results-table").tBodies[0].replaceChildren(...rows);
-  renderHeatMap(r);
-}
-
-function renderHeatMap(r) {
-  const matrix = r.confusion.matrix;
-  const max = Math.max(1, ...matrix.flat());
-  const table = $("confusion");
-  table.tHead.replaceChildren(
-    el("tr", {}, el("td", {}), ...r.labels.map((slug) => el("th", { scope: "col" }, el("span", {}, worldName(slug))))),
-  );
-  const rows = r.labels.map((truth, i) =>
-    el("tr", {}, el("th", { scope: "row" }, worldName(truth)), ...matrix[i].map((count, j) => {
-      const heat = count / max;
-      const label = `true ${worldName(truth)}, answered ${worldName(r.labels[j])}: ${count}`;
-      return el("td", {
-        class: i === j ? "diag" : undefined,
-        style: { "--heat": heat.toFixed(3), "--heat-text": heat > 0.55 ? "#fff" : "#1b2330" },
-        title: label,
-        "aria-label": label,
-      }, count ? String(count) : "");
-    })));
-  table.tBodies[0].replaceChildren(...rows);
+  renderHeatMap($("confusion"), r, worldName);
 }
 
 function recordedWorld(r) {

@@ -398,15 +398,21 @@ def abort(session_id: RecordId, runtime: RuntimeDep) -> BlindSessionOut:
     responses=errors(404, 409),
 )
 def session_results(session_id: RecordId, store: StoreDep) -> ResultsOut:
+    return blind_results_of(store, [finished_session(store, session_id, "results are given")])
+
+
+def finished_session(store: Store, session_id: int, what: str, why: str = "") -> BlindSessionRecord:
+    """The session if it has ended (404 unknown, 409 still open): its results, reports
+    and exports name the worlds, so none is given while one could still be hidden."""
     session = store.get_blind_session(session_id)
     if session is None:
         raise NotFoundError(f"no blind session has id {session_id}")
     if session.status not in SESSION_FINISHED:
         raise ConflictError(
-            f"session {session_id} is {session.status}; results are given once it is "
-            "complete (or aborted)"
+            f"session {session_id} is {session.status}; {what} once it is complete (or "
+            f"aborted){why}"
         )
-    return blind_results_of(store, [session])
+    return session
 
 
 @router.get("/api/blind-results", response_model=ResultsOut, responses=errors(404, 422))

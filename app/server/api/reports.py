@@ -14,10 +14,10 @@ from fastapi import APIRouter, Query
 from fastapi.responses import HTMLResponse, Response
 
 # The scores exactly as the results routes give them, so a report never disagrees.
-from app.server.api.blind import blind_results_of
+from app.server.api.blind import blind_results_of, finished_session
 from app.server.api.schemas import ID_MAX, RecordId, errors
 from app.server.deps import RuntimeDep, StoreDep
-from app.server.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
+from app.server.persistence import BlindSessionRecord, NotFoundError, Store
 from app.server.persistence.records import SESSION_FINISHED
 from app.server.reports.content import Results, SessionReport, gather, table_iii, world_names
 from app.server.reports.csv import results_csv, trials_csv
@@ -54,16 +54,12 @@ def _document(kind: str, description: str) -> dict:
 
 
 def _finished(store: Store, session_id: int) -> BlindSessionRecord:
-    session = store.get_blind_session(session_id)
-    if session is None:
-        raise NotFoundError(f"no blind session has id {session_id}")
-    if session.status not in SESSION_FINISHED:
-        raise ConflictError(
-            f"session {session_id} is {session.status}; its report and exports are made once "
-            "it is complete (or aborted), since they name every trial's world and would "
-            "reveal the ones still hidden"
-        )
-    return session
+    return finished_session(
+        store,
+        session_id,
+        "its report and exports are made",
+        ", since they name every trial's world and would reveal the ones still hidden",
+    )
 
 
 def _safe(text: str) -> str:

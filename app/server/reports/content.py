@@ -4,9 +4,6 @@ Everything here is in SI units and UTC datetimes, unformatted: :mod:`.text` writ
 people, :mod:`.csv` for spreadsheets. The scores are not recomputed: the caller passes
 what the results route answers (``ResultsOut``'s fields), so a report can never disagree
 with ``GET /api/blind-sessions/{id}/results``.
-
-Trial records are gaining fields (exposure, events, a corrected first guess, blocks,
-requeued trials); they are read with ``getattr`` so a report works before and after.
 """
 
 from collections import Counter
@@ -15,7 +12,7 @@ from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from typing import Any
 
-from app.server.persistence import BlindSessionRecord, Store
+from app.server.persistence import BlindSessionRecord, Store, TrialRecord
 from app.server.persistence.records import TRIAL_GUESSED, TRIAL_INTERRUPTED, TRIAL_PENDING
 from exo_core.model.environments import PRESETS
 
@@ -80,20 +77,8 @@ class Trial:
         return self.first_guess is not None and self.first_guess != self.guess
 
 
-OPTIONAL_TRIAL_FIELDS = (
-    "exposure_s",
-    "events",
-    "first_guess",
-    "corrected_at",
-    "block",
-    "requeued_from",
-)
-
-
-def trial_of(record: Any) -> Trial:
-    """A :class:`Trial` from a store's trial record, with or without the newer fields."""
-    extra = {name: getattr(record, name, None) for name in OPTIONAL_TRIAL_FIELDS}
-    extra["events"] = tuple(str(e) for e in (extra["events"] or ()))
+def trial_of(record: TrialRecord) -> Trial:
+    """A :class:`Trial` from a store's trial record."""
     return Trial(
         n=record.n,
         status=record.status,
@@ -103,7 +88,12 @@ def trial_of(record: Any) -> Trial:
         started_at=record.started_at,
         ended_at=record.ended_at,
         guessed_at=record.guessed_at,
-        **extra,
+        exposure_s=record.exposure_s,
+        events=record.events,
+        first_guess=record.first_guess,
+        corrected_at=record.corrected_at,
+        block=record.block,
+        requeued_from=record.requeued_from,
     )
 
 
@@ -258,7 +248,7 @@ def safety_summary(
     """Summarise the events (``SafetyEventRecord``-like, any order) whose ``wall_time``
     falls in ``[start, end]``; ``log_limit_reached`` says ``events`` is only the latest
     part of the log."""
-    listed = sorted(events, key=lambda e: (_utc(e.wall_time), getattr(e, "id", 0)))
+    listed = sorted(events, key=lambda e: (_utc(e.wall_time), e.id))
     if start is None or end is None:
         return SafetySummary(start, end, 0, (), (), incomplete=False)
     start, end = _utc(start), _utc(end)
@@ -335,7 +325,7 @@ def gather(
     if not isinstance(results, Results):
         results = Results.of(results)
     if dose is None:
-        dose = Dose.of(getattr(session, "dose", None))
+        dose = Dose.of(session.dose)
     subject = store.get_subject(session.subject_id)
     # A requeued trial has a later n but is presented at the end of its own block.
     trials = tuple(sorted((trial_of(t) for t in session.trials), key=lambda t: (t.block or 0, t.n)))
@@ -357,7 +347,7 @@ def gather(
         repeats=session.repeats,
         reveal=session.reveal,
         trial_duration_s=session.trial_duration_s,
-        min_exposure_s=getattr(session, "min_exposure_s", None),
+        min_exposure_s=session.min_exposure_s,
         intensities=dict(session.intensities),
         walking_speed_m_s=session.walking_speed_m_s,
         body_weight_support=session.body_weight_support,
