@@ -105,6 +105,8 @@ def test_a_fault_mid_trial_is_interrupted_re_queued_and_left_out_of_the_report(s
         )
         order.append(n)
         world = truth[0] if n == 2 else truth[n]  # trial 2 presents trial 0's world again
+        # The keys answer once the console has unlocked the answers (its next poll).
+        expect(page.locator("#guess-buttons button").first).to_be_enabled()
         page.locator("#blind-state").focus()
         page.keyboard.press(str(WORLDS.index(world) + 1))  # keys 1-8 answer
         expect(page.locator("#blind-progress-text")).to_contain_text(f"{len(order)} of 3 answered")
