@@ -80,6 +80,26 @@ def _parser() -> argparse.ArgumentParser:
     simulate.add_argument("--json", action="store_true")
     simulate.add_argument("--plot", metavar="FILE.png", help="muscle vs Eq. 2 torque per world")
 
+    cal = sub.add_parser(
+        "calibrate", help="calibrate simulated subjects: identify each leg on the robot"
+    )
+    who = cal.add_mutually_exclusive_group(required=True)
+    who.add_argument(
+        "--subject-seed",
+        type=int,
+        metavar="S",
+        help="one simulated subject: its identified leg against the anthropometric and the true",
+    )
+    who.add_argument(
+        "--population",
+        metavar="A-B",
+        help="subjects A to B (e.g. 0-19): mass-moment errors, and every world's felt error "
+        "with the anthropometric and the calibrated estimate",
+    )
+    cal.add_argument("--strides", type=int, default=10, metavar="N", help="per world (population)")
+    cal.add_argument("--workers", type=int, default=2, metavar="N", help="processes (population)")
+    cal.add_argument("--json", action="store_true")
+
     camp = sub.add_parser("campaign", help="simulated blind test and EMG over virtual subjects")
     camp.add_argument("--subjects", type=int, default=8)
     camp.add_argument("--repeats", type=int, default=1)
@@ -118,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         from app.cli import campaign as command
     elif args.command == "simulate":
         from app.cli import simulate as command
+    elif args.command == "calibrate":
+        from app.cli import calibrate as command
     elif args.command == "serve":
         from app.cli import serve as command
     elif args.which == "server":

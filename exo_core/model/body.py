@@ -9,7 +9,9 @@ foot lumped in at the ankle. Following the paper (Eqs. 7-9), the model holds
 - ``j1``: the thigh's inertia about the hip plus the lower leg's mass at the knee,
   m2*L1^2 (kg m^2); ``j2``: the lower leg's inertia about the knee;
 - ``r1, r2``: radii of the cylinders of the same volume, at body density rho_H = 1041
-  kg/m^3 (buoyancy and drag, Eqs. 10-18).
+  kg/m^3 (buoyancy and drag, Eqs. 10-18);
+- ``passive``: the relaxed leg's passive joint moments (:mod:`exo_core.model.passive`);
+  none for the paper's model leg, a person's own for a simulated subject.
 
 Anthropometry: de Leva P. (1996), "Adjustments to Zatsiorsky-Seluyanov's segment inertia
 parameters", J. Biomech. 29(9):1223-1230, Table 4 (adult males): segment mass fractions,
@@ -22,6 +24,7 @@ from dataclasses import dataclass
 
 from exo_core.errors import ParameterError, check_number
 from exo_core.model.environments import HUMAN_DENSITY_KG_M3
+from exo_core.model.passive import NONE, PassiveMoments
 
 # de Leva (1996), males: mass fraction of body mass, length as a fraction of stature
 # (reference stature 1741 mm), centre of mass from the proximal joint and sagittal radius
@@ -61,6 +64,7 @@ class LegModel:
     r1: float
     r2: float
     body_mass_kg: float
+    passive: PassiveMoments = NONE
 
     def __post_init__(self) -> None:
         _positive("thigh_length_m", self.thigh_length_m, 1.0)
@@ -86,14 +90,27 @@ class LegModel:
             )
 
     @classmethod
-    def from_anthropometry(cls, mass_kg: float, height_m: float, name: str = "") -> "LegModel":
-        """A leg scaled from body mass (kg) and height (m) with de Leva's (1996) table."""
+    def from_anthropometry(
+        cls,
+        mass_kg: float,
+        height_m: float,
+        name: str = "",
+        segment_lengths_m: tuple[float, float] | None = None,
+    ) -> "LegModel":
+        """A leg scaled from body mass (kg) and height (m) with de Leva's (1996) table.
+
+        ``segment_lengths_m``: the thigh's and shank's lengths where they are measured
+        (an exoskeleton's links are set to them when it is fitted); else from stature.
+        """
         check_number("mass_kg", mass_kg, *BODY_MASS_RANGE_KG, "kg")
         check_number("height_m", height_m, *HEIGHT_RANGE_M, "m")
 
         scale = height_m * 1000.0 / _DE_LEVA_STATURE_MM
         l1 = _THIGH["length_mm"] * scale / 1000.0
         l2 = _SHANK["length_mm"] * scale / 1000.0
+        if segment_lengths_m is not None:
+            l1 = check_number("thigh_length_m", segment_lengths_m[0], 0.2, 0.7, "m")
+            l2 = check_number("shank_length_m", segment_lengths_m[1], 0.2, 0.7, "m")
         foot_length = _FOOT["length_mm"] * scale / 1000.0
         m_thigh = _THIGH["mass"] * mass_kg
         m_shank = _SHANK["mass"] * mass_kg
@@ -153,7 +170,7 @@ PAPER_SUBJECT = LegModel.from_anthropometry(
 )
 
 # paper_subject with x1, x2, r1, r2 fitted to the paper's Table II (paper drag, built-in
-# gait at 2 km/h); exo_core.study.calibration.fit_paper_leg reproduces these, residual <= 0.31 %
+# gait at 2 km/h); exo_core.study.paper_fit.fit_paper_leg reproduces these, residual <= 0.31 %
 # per cell. The thigh radius comes out at 3.5 mm: Eq. 18's hip entry, tau_D1 - tau_D2, is
 # nearly all shank term in the paper's numbers, so little is left for the thigh.
 PAPER_FIT = LegModel(

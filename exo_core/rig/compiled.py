@@ -22,7 +22,7 @@ import numba
 import numpy as np
 from numba.core import caching
 
-from exo_core.model import dynamics, grf
+from exo_core.model import dynamics, grf, passive
 
 _PACKAGE = Path(__file__).resolve().parent.parent  # exo_core
 
@@ -52,25 +52,21 @@ if not os.environ.get("NUMBA_CACHE_LOCATOR_CLASSES"):
     numba.config.CACHE_LOCATOR_CLASSES = f"{__name__}.PackageStampLocator"
 
 # A leg as the compiled functions read it: a numpy record with LegModel's field names
-# (a LinkInertia fills the ones it has).
-LEG_DTYPE = np.dtype(
-    [
-        (name, np.float64)
-        for name in (
-            "thigh_length_m",
-            "shank_length_m",
-            "x1",
-            "y1",
-            "x2",
-            "y2",
-            "j1",
-            "j2",
-            "r1",
-            "r2",
-            "body_mass_kg",
-        )
-    ]
+# (a LinkInertia fills the ones it has) and its passive moments' factors.
+_LEG_FIELDS = (
+    "thigh_length_m",
+    "shank_length_m",
+    "x1",
+    "y1",
+    "x2",
+    "y2",
+    "j1",
+    "j2",
+    "r1",
+    "r2",
+    "body_mass_kg",
 )
+LEG_DTYPE = np.dtype([(name, np.float64) for name in (*_LEG_FIELDS, *passive.RECORD_FIELDS)])
 
 JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 stage = numba.njit(inline="always", **JIT)
@@ -85,8 +81,10 @@ def leaf_calling(function, **compiled):
 
 
 def leg_record(leg) -> tuple:
-    """A LegModel or LinkInertia as a LEG_DTYPE record's values (absent fields: 0)."""
-    return tuple(float(getattr(leg, name, 0.0)) for name in LEG_DTYPE.names)
+    """A LegModel or LinkInertia as a LEG_DTYPE record's values (absent fields: 0, so a
+    frame or a leg without passive moments has none)."""
+    moments = getattr(leg, "passive", passive.NONE).record_values()
+    return (*(float(getattr(leg, name, 0.0)) for name in _LEG_FIELDS), *moments.values())
 
 
 gravity = leaf(dynamics.gravity_scalar)
@@ -95,3 +93,4 @@ passive_drag = leaf_calling(dynamics.passive_drag_scalar, strip_integrals=strip_
 paper_drag = leaf(dynamics.paper_drag_scalar)
 stance_fraction = leaf(grf.vertical_grf_fraction)
 grf_torques = leaf(grf.grf_joint_torques)
+passive_torques = leaf(passive.passive_torques)

@@ -16,6 +16,9 @@ Every tick, from the measured kinematics only (it never sees the simulation's tr
   and friction (Eq. 5), tau_ref with a lead that cancels the actuator lag, and a PD loop
   on tau_ref - tau_int (Fig. 3).
 
+For a calibration the controller holds postures instead (:func:`posture_reference`),
+through the same torque loop; the supervisor checks everything alike.
+
 The estimated parameters (``leg``, ``links``) may differ from the truth; that mismatch
 is how a real identification error shows up.
 
@@ -25,6 +28,7 @@ The tick is :func:`controller_stage`, compiled, over the rig's state
 simulator: the frame slots are written by whatever robot the rig drives.
 """
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -65,8 +69,11 @@ class ControllerParameters:
     # The insole is noisy, and its torque goes straight to tau_ref and, through the PD
     # loop, 1 + kp times into the command: two first-order stages at twice this cutoff
     # (the delay of one at it) take its tick-to-tick steps down by half, so the noise
-    # alone no longer reaches the supervisor's rate limit.
-    grf_filter_hz: float = 30.0
+    # alone no longer reaches the supervisor's rate limit. The filter's lag at heel strike
+    # and toe-off is felt: at 30 Hz it was a third of a simulated subject's knee error in
+    # water (9.9 %; 6.6 % unfiltered, 9.3 % at 35 Hz), but from 40 Hz on the noise it lets
+    # through takes the torque loop's error in Mars past 5 %.
+    grf_filter_hz: float = 35.0
     # Cuff stiffness estimates: the encoders sit on the frame, and the leg is off it by
     # the cuff's deflection, tau_int / K. (Correcting the velocity by d(tau_int)/dt / K
     # too would close a loop through the drag torque that destabilises thick fluids.)
@@ -80,6 +87,13 @@ class ControllerParameters:
     # would answer faster than the supervisor lets through (from 1.2 m/s, in every world),
     # which made the safety layer shape the command and log it, a dozen times a minute.
     command_rate_max_nm_s: float = 3600.0
+    # Posture control (a calibration): the spring-damper to the target pose (Nm/rad,
+    # Nm s/rad). With the leg's weight rendered from its estimate, what the spring
+    # carries is the estimate's error and the passive moments, a few Nm: a degree or so.
+    posture_kp_hip: float = 300.0
+    posture_kp_knee: float = 150.0
+    posture_kd_hip: float = 20.0
+    posture_kd_knee: float = 8.0
 
     def __post_init__(self) -> None:
         if self.blend_time_s < 1.0:
@@ -96,6 +110,24 @@ class ControllerParameters:
         ):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ParameterError(name, "must be finite and >= 0")
+
+
+@dataclass(frozen=True, slots=True)
+class FrictionEstimate:
+    """The frame's joint friction as the controller compensates it (Eq. 5), per joint
+    (hip, knee): Coulomb (Nm) and viscous (Nm s/rad)."""
+
+    coulomb_nm: tuple[float, float]
+    viscous_nm_s_rad: tuple[float, float]
+
+    def applied_to(self, params: ControllerParameters) -> ControllerParameters:
+        return dataclasses.replace(
+            params,
+            coulomb_hip_nm=self.coulomb_nm[0],
+            coulomb_knee_nm=self.coulomb_nm[1],
+            viscous_hip_nm_s_rad=self.viscous_nm_s_rad[0],
+            viscous_knee_nm_s_rad=self.viscous_nm_s_rad[1],
+        )
 
 
 def smoothstep(s: float) -> float:
@@ -190,6 +222,10 @@ def controller_constants(k: np.ndarray, p: ControllerParameters, dt_s: float) ->
         K.AIR_WEIGHT: AIR.g_m_s2 * (1.0 - AIR.buoyancy_ratio),
         K.AIR_DRAG: AIR.drag_factor,
         K.DRAG_MODEL: float(p.drag_model == "paper"),  # else passive
+        K.POSE_KP1: p.posture_kp_hip,
+        K.POSE_KP2: p.posture_kp_knee,
+        K.POSE_KD1: p.posture_kd_hip,
+        K.POSE_KD2: p.posture_kd_knee,
     }
     fill(k, values)
 
@@ -206,17 +242,10 @@ def clear_filters(s):
 
 
 @stage
-def controller_stage(s, k, legs):
-    """Eqs. 5-6 and the torque loop on the sensor frame in ``s``; returns the command
-    (Nm). A broken reading or a non-finite result returns NaN (the supervisor faults on
-    it) and clears the filters, or the command would stay broken after a repair."""
-    dt = k[K.DT]
+def world_reference(s, k, legs):
+    """Eq. 6: the reference interaction torque that renders the world (Nm)."""
     ti1, ti2 = s[S.F_TI1], s[S.F_TI2]
     om1, om2 = s[S.F_OM1], s[S.F_OM2]
-    total = s[S.F_TH1] + s[S.F_TH2] + om1 + om2 + ti1 + ti2 + s[S.F_GRF]
-    if total - total != 0.0:
-        clear_filters(s)
-        return math.nan, math.nan
     # The leg's posture, from the frame's and the cuff's: what the world acts on.
     th1 = s[S.F_TH1] - ti1 / k[K.EST_K1]
     th2 = s[S.F_TH2] - ti2 / k[K.EST_K2]
@@ -252,6 +281,35 @@ def controller_stage(s, k, legs):
     s[S.AIR1], s[S.AIR2], s[S.GRFT1], s[S.GRFT2] = ag1 + ad1, ag2 + ad2, f1, f2
     raw1 = ag1 + ad1 - (g1 + b1 + d1) - f1
     raw2 = ag2 + ad2 - (g2 + b2 + d2) - f2
+    return raw1, raw2
+
+
+@stage
+def posture_reference(s, k, legs):
+    """For a calibration, the reference interaction torque that holds the leg at its
+    target pose (Nm): the leg's estimated weight, and a spring-damper to the target
+    (the posture gains), rendered by the same torque loop as a world, so the frame's own
+    compensation and the loop's stability are those of rendering. No world is rendered."""
+    ti1, ti2 = s[S.F_TI1], s[S.F_TI2]
+    th1 = s[S.F_TH1] - ti1 / k[K.EST_K1]
+    th2 = s[S.F_TH2] - ti2 / k[K.EST_K2]
+    air = k[K.AIR_WEIGHT]
+    w1, w2 = _gravity(legs[EST_LEG], th1, th2, air)
+    s[S.GRAV1] = s[S.GRAV2] = s[S.BUOY1] = s[S.BUOY2] = s[S.DRAG1] = s[S.DRAG2] = 0.0
+    s[S.AIR1], s[S.AIR2], s[S.GRFT1], s[S.GRFT2] = w1, w2, 0.0, 0.0
+    hold1 = k[K.POSE_KP1] * (s[S.POSE1] - th1) + k[K.POSE_KD1] * (s[S.POSE_VEL1] - s[S.F_OM1])
+    hold2 = k[K.POSE_KP2] * (s[S.POSE2] - th2) + k[K.POSE_KD2] * (s[S.POSE_VEL2] - s[S.F_OM2])
+    return w1 + hold1, w2 + hold2
+
+
+@stage
+def torque_loop(s, k, legs, raw1, raw2, inertia_compensation):
+    """The reference, within the render limits, through the torque loop of Fig. 3 with
+    the frame's compensation (Eq. 5, its inertia's by the fraction given): the motor
+    command (Nm)."""
+    dt = k[K.DT]
+    ti1, ti2 = s[S.F_TI1], s[S.F_TI2]
+    om1, om2 = s[S.F_OM1], s[S.F_OM2]
     ref1 = _soft_limit(raw1, k[K.RENDER1])
     ref2 = _soft_limit(raw2, k[K.RENDER2])
     limited = ref1 != raw1 or ref2 != raw2
@@ -279,8 +337,8 @@ def controller_stage(s, k, legs):
         th2,
         om1,
         om2,
-        k[K.INERTIA_COMP] * s[S.ACC1],
-        k[K.INERTIA_COMP] * s[S.ACC2],
+        inertia_compensation * s[S.ACC1],
+        inertia_compensation * s[S.ACC2],
         (k[K.EST_COUL1], k[K.EST_COUL2]),
         (k[K.EST_VISC1], k[K.EST_VISC2]),
     )
@@ -293,6 +351,29 @@ def controller_stage(s, k, legs):
     tc = k[K.LEAD_TC]
     u1 = comp1 + ref1 + tc * s[S.LEAD1] + k[K.KP] * e1 + k[K.KD] * s[S.ERR_RATE1]
     u2 = comp2 + ref2 + tc * s[S.LEAD2] + k[K.KP] * e2 + k[K.KD] * s[S.ERR_RATE2]
+    return u1, u2
+
+
+@stage
+def controller_stage(s, k, legs):
+    """Eqs. 5-6 and the torque loop on the sensor frame in ``s``; returns the command
+    (Nm). A broken reading or a non-finite result returns NaN (the supervisor faults on
+    it) and clears the filters, or the command would stay broken after a repair."""
+    ti1, ti2 = s[S.F_TI1], s[S.F_TI2]
+    om1, om2 = s[S.F_OM1], s[S.F_OM2]
+    total = s[S.F_TH1] + s[S.F_TH2] + om1 + om2 + ti1 + ti2 + s[S.F_GRF]
+    if total - total != 0.0:
+        clear_filters(s)
+        return math.nan, math.nan
+    if s[S.POSTURE] != 0.0:
+        # Slow moves and holds need no inertia compensation, and near a straight knee
+        # the frame's coupled inertia takes that loop past its stability limit (the
+        # load cells chattered tick to tick in holds there).
+        raw1, raw2 = posture_reference(s, k, legs)
+        u1, u2 = torque_loop(s, k, legs, raw1, raw2, 0.0)
+    else:
+        raw1, raw2 = world_reference(s, k, legs)
+        u1, u2 = torque_loop(s, k, legs, raw1, raw2, k[K.INERTIA_COMP])
     if not math.isnan(s[S.ENGAGE_START]):
         fade = _smoothstep((s[S.F_T] - s[S.ENGAGE_START]) / k[K.ENGAGE_TIME])
         if fade >= 1.0:

@@ -4,7 +4,8 @@ Behind :class:`exo_core.rig.robot.RobotInterface`, so the controller cannot tell
 hardware. Inside, two two-link chains share the hip and knee axes:
 
 - the human leg (:class:`exo_core.model.body.LegModel`), moved by the virtual subject's
-  muscles, Earth's gravity and air, the ground reaction force and the cuffs;
+  muscles and its passive joint moments, Earth's gravity and air, the ground reaction
+  force and the cuffs;
 - the exoskeleton's links, moved by the actuators, joint friction and the cuffs.
 
 The cuffs are torsional spring-dampers between the two chains; their torque is what the
@@ -34,6 +35,7 @@ from exo_core.model.grf import grf_joint_torques
 from exo_core.rig.compiled import gravity as _gravity
 from exo_core.rig.compiled import grf_torques, leaf, leaf_calling, stage
 from exo_core.rig.compiled import passive_drag as _drag
+from exo_core.rig.compiled import passive_torques as _passive
 from exo_core.rig.compiled import stance_fraction as _stance
 from exo_core.rig.layout import TRUE_LEG, TRUE_LINKS, K, S, Slot, fill
 from exo_core.rig.robot import SensorFrame
@@ -80,7 +82,10 @@ class ExoParameters:
     loadcell_bias_hip_nm: float = 0.05
     loadcell_bias_knee_nm: float = -0.04
     insole_noise_n: float = 2.0
-    substeps: int = 1
+    # Two integration steps a tick: with one, the frame's lightest mode (near a straight
+    # knee, the two links turning against each other on the cuffs) is at the explicit
+    # step's stability limit, and a relaxed leg held there chattered tick to tick.
+    substeps: int = 2
     # Servo drives disable their torque when no fresh command arrives for this long (a
     # communication timeout), so a stalled control loop cannot hold torque on a leg.
     command_timeout_s: float = 0.020
@@ -252,7 +257,11 @@ def plant_stage(s, k, legs, noise):
     leg, links = legs[TRUE_LEG], legs[TRUE_LINKS]
     tau_m1, tau_m2 = subject_stage(s, k, legs)
     force = _stance(s[S.PHASE]) * leg.body_mass_kg * EARTH_G_M_S2 * (1.0 - s[S.SUPPORT])
+    if s[S.RELAX] != 0.0:
+        force = 0.0  # relaxed for a calibration, the foot is off the ground
     d1, d2 = _drag(leg, s[S.TH2], s[S.OM1], s[S.OM2], k[K.REAL_AIR_DRAG])
+    # The leg's own tissues (a person's passive moments) act with the muscles.
+    p1, p2 = _passive(leg, s[S.TH1], s[S.TH2])
     active = s[S.DRIVES_ON] != 0.0
     cmd1 = cmd2 = 0.0
     if active:
@@ -281,7 +290,7 @@ def plant_stage(s, k, legs, noise):
             cuff1 = k[K.CK1] * (q1 - th1) + k[K.CC1] * (w1 - om1)
             cuff2 = k[K.CK2] * (q2 - th2) + k[K.CC2] * (w2 - om2)
         a1, a2 = _leg_accelerations(
-            leg, th1, th2, om1, om2, tau_m1 + cuff1, tau_m2 + cuff2, force, buoy, d1, d2
+            leg, th1, th2, om1, om2, tau_m1 + p1 + cuff1, tau_m2 + p2 + cuff2, force, buoy, d1, d2
         )
         om1 += a1 * h
         om2 += a2 * h

@@ -21,13 +21,15 @@ from exo_core.model import kinematics
 from exo_core.model.body import PAPER_SUBJECT, LegModel, LinkInertia
 from exo_core.model.environments import PRESETS, World
 from exo_core.model.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
+from exo_core.model.population import anthropometric_estimate
 from exo_core.rig.compiled import LEG_DTYPE, leg_record
-from exo_core.rig.controller import ControllerParameters, WorldController
+from exo_core.rig.controller import ControllerParameters, FrictionEstimate, WorldController
 from exo_core.rig.layout import (
     EST_LEG,
     EST_LINKS,
     TRUE_LEG,
     TRUE_LINKS,
+    K,
     S,
     Slot,
     new_constants,
@@ -104,26 +106,25 @@ BODY_WEIGHT_SUPPORT_RANGE = (0.85, 1.0)
 class RigConfig:
     """Everything that defines a simulated session; the defaults are the console's.
 
-    ``parameter_mismatch`` is the controller's identification error: its estimates of
-    the leg's and the frame's mass moments and inertias are off by this fraction, with
-    alternating signs so that no error cancels another.
+    ``leg`` is the subject's true leg; ``estimate`` the controller's belief of it: by
+    default the anthropometric one (de Leva's table at the leg's body mass, stature and
+    segment lengths, :func:`exo_core.model.population.anthropometric_estimate`), the
+    estimate a calibration replaces. The frame's links are known (its design).
     """
 
     seed: int = 0
     dt_s: float = 0.001
     leg: LegModel = PAPER_SUBJECT
+    estimate: LegModel | None = None
     world: str = "earth"
     walking_speed_m_s: float = 2.0 / 3.6
     body_weight_support: float = 0.9
-    parameter_mismatch: float = 0.03
     exo: ExoParameters = field(default_factory=ExoParameters)
     subject: SubjectParameters = field(default_factory=SubjectParameters)
     controller: ControllerParameters = field(default_factory=ControllerParameters)
     limits: SafetyLimits = field(default_factory=SafetyLimits)
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.parameter_mismatch <= 0.5:
-            raise ParameterError("parameter_mismatch", "must be in [0, 0.5]")
         if self.world not in PRESETS:
             raise ParameterError("world", f"unknown preset {self.world!r}")
         check_support(self.body_weight_support)
@@ -213,35 +214,22 @@ def ideal_config(**overrides) -> RigConfig:
         cuff_stiffness_hip_nm_rad=math.inf,
         cuff_stiffness_knee_nm_rad=math.inf,
     )
-    return dataclasses.replace(
-        RigConfig(exo=exo, controller=controller, parameter_mismatch=0.0, dt_s=0.0005),
-        **overrides,
+    config = dataclasses.replace(
+        RigConfig(exo=exo, controller=controller, dt_s=0.0005), **overrides
     )
-
-
-def _mismatched(leg: LegModel, fraction: float) -> LegModel:
-    up, down = 1.0 + fraction, 1.0 - fraction
-    return dataclasses.replace(
-        leg,
-        name=f"{leg.name} (estimate)",
-        x1=leg.x1 * up,
-        x2=leg.x2 * down,
-        j1=leg.j1 * up,
-        j2=leg.j2 * down,
-        r1=leg.r1 * up,
-        r2=leg.r2 * down,
-    )
+    if "estimate" not in overrides:
+        config = dataclasses.replace(config, estimate=config.leg)
+    return config
 
 
 def controller_estimates(config: RigConfig) -> tuple[LegModel, LinkInertia]:
-    """The controller's estimates of the leg and of the frame's links: the truth off by
-    ``parameter_mismatch``, as an identification would leave them."""
-    links = config.exo.links(config.leg.thigh_length_m, config.leg.shank_length_m)
-    return _mismatched(config.leg, config.parameter_mismatch), dataclasses.replace(
-        links,
-        x1=links.x1 * (1 - config.parameter_mismatch),
-        x2=links.x2 * (1 + config.parameter_mismatch),
+    """The controller's estimates of the leg (``config.estimate``, by default the
+    anthropometric one) and of the frame's links (its design's, exact)."""
+    leg = config.leg
+    estimate = config.estimate or anthropometric_estimate(
+        leg.body_mass_kg, leg.stature_m, (leg.thigh_length_m, leg.shank_length_m)
     )
+    return estimate, config.exo.links(leg.thigh_length_m, leg.shank_length_m)
 
 
 class Rig:
@@ -419,6 +407,55 @@ class Rig:
 
     def inject_fault(self, kind: str, joint: str, value: float | None = None) -> None:
         self._robot.inject_fault(kind, joint, value)
+
+    # -- calibration -------------------------------------------------------------------
+
+    def hold_postures(self) -> None:
+        """Enter posture control for a calibration (see :mod:`exo_core.calibration`):
+        the drives are enabled, the torque fades in and the robot holds the leg where
+        it is until :meth:`set_pose` moves it; relaxing the subject is the routine's
+        next step. Refused from FAULT or ESTOP, and while the subject walks or has not
+        come to a stop."""
+        if self.walking or self._robot.subject.cadence > 0.0:
+            raise SafetyTransitionError("posture control needs the subject standing still")
+        s = self._s
+        s[S.POSE1] = s[S.F_TH1] - s[S.F_TI1] / self._k[K.EST_K1]
+        s[S.POSE2] = s[S.F_TH2] - s[S.F_TI2] / self._k[K.EST_K2]
+        s[S.POSE_VEL1] = s[S.POSE_VEL2] = 0.0
+        if self._safety.state is not SafetyState.ACTIVE:  # standing with the drives on: on
+            self._safety.activate(self.t_s)
+        self._robot.activate()
+        self._controller.engage(self.t_s)
+        s[S.POSTURE] = 1.0
+
+    def set_pose(self, pose: tuple[float, float], velocity: tuple[float, float]) -> None:
+        """The leg's target pose (rad) and velocity (rad/s) under posture control."""
+        s = self._s
+        s[S.POSE1], s[S.POSE2] = pose
+        s[S.POSE_VEL1], s[S.POSE_VEL2] = velocity
+
+    def release_postures(self) -> None:
+        """Leave posture control: the subject takes its leg back (stands), the torque
+        ramps to zero, and the next start renders the world again."""
+        self._robot.subject.relaxed = False
+        if self._safety.state is SafetyState.ACTIVE:
+            self._safety.deactivate(self.t_s)
+        self._s[S.POSTURE] = 0.0
+
+    @property
+    def holding_postures(self) -> bool:
+        return bool(self._s[S.POSTURE])
+
+    def use_estimate(self, leg: LegModel, friction: FrictionEstimate | None = None) -> None:
+        """Render with ``leg`` as the controller's estimate of the subject's leg (and,
+        given, the frame's friction): what a calibration identified. Between ticks."""
+        self.estimated_leg = leg
+        self.legs[EST_LEG] = leg_record(leg)
+        self.legs[EST_LEG]["shank_length_m"] = leg.shank_length_m
+        if friction is not None:
+            k = self._k
+            k[K.EST_COUL1], k[K.EST_COUL2] = friction.coulomb_nm
+            k[K.EST_VISC1], k[K.EST_VISC2] = friction.viscous_nm_s_rad
 
     def clear_faults(self) -> None:
         self._robot.clear_faults()

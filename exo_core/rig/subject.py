@@ -34,7 +34,9 @@ from exo_core.model import dynamics
 from exo_core.model.body import LegModel
 from exo_core.model.environments import PRESETS, Environment
 from exo_core.model.gait import FourierGait
+from exo_core.model.passive import passive_torques
 from exo_core.rig.compiled import gravity as _gravity
+from exo_core.rig.compiled import passive_torques as _passive
 from exo_core.rig.compiled import stage
 from exo_core.rig.layout import (
     FB_COUNT,
@@ -54,6 +56,9 @@ from exo_core.rig.layout import (
 __all__ = ["PHASE_BINS", "SubjectParameters", "VirtualSubject"]
 
 LEARNING_LEAD_S = 0.12
+# A subject asked to relax who does not: a slow voluntary push (Hz), hip and knee out of
+# phase, the way a tense person keeps adjusting.
+PUSH_HZ = 0.35
 # The learning filter's half-width (ILC's Q-filter, a circular moving average of 11 bins).
 # With 7 bins the learning diverged slowly from 0.8 m/s up (in Earth at 1 m/s the knee
 # drifted 36 degrees past straight after 60 strides, over a hundred safety events in
@@ -250,17 +255,23 @@ def subject_stage(s, k, legs):
     ff2 = s[m + 1] + f * (s[m + 3] - s[m + 1]) + s[lr + 1] + f * (s[lr + 3] - s[lr + 1])
     cadence = s[S.CADENCE]
     if cadence < 1.0:
-        # Standing, only the static part of the model (gravity) is needed; the dynamic
-        # part fades with cadence like the motion itself.
+        # Standing, only the static part of the model (gravity less the leg's passive
+        # moments) is needed; the dynamic part fades with cadence like the motion itself.
         g1, g2 = _gravity(legs[TRUE_LEG], ref[0], ref[1], s[S.EXPECT_G])
+        p1, p2 = _passive(legs[TRUE_LEG], ref[0], ref[1])
         ratio = 1.0 - s[S.EXPECT_RATIO]
         c = cadence * cadence
-        ff1 = ratio * g1 + c * (ff1 - ratio * g1)
-        ff2 = ratio * g2 + c * (ff2 - ratio * g2)
+        ff1 = ratio * g1 - p1 + c * (ff1 - ratio * g1 + p1)
+        ff2 = ratio * g2 - p2 + c * (ff2 - ratio * g2 + p2)
     if cadence >= 1.0:
         s[FB_SUM + 2 * i] += fb1
         s[FB_SUM + 2 * i + 1] += fb2
         s[FB_COUNT + i] += 1.0
+    if s[S.RELAX] != 0.0:
+        # Relaxed for a calibration, the muscles do nothing but what the subject pushes
+        # with despite being asked not to (0 for a relaxed subject).
+        wave = 2.0 * math.pi * PUSH_HZ * s[S.T]
+        return s[S.PUSH1] * math.sin(wave), s[S.PUSH2] * math.cos(wave)
     s1, s2 = k[K.STRENGTH1], k[K.STRENGTH2]
     return max(-s1, min(s1, ff1 + fb1)), max(-s2, min(s2, ff2 + fb2))
 
@@ -295,6 +306,18 @@ class VirtualSubject:
     # -- configuration --------------------------------------------------------------
 
     walking = Slot(S.WALKING, bool, settable=True, doc="Whether the subject walks (or stands).")
+    relaxed = Slot(
+        S.RELAX,
+        bool,
+        settable=True,
+        doc="Relaxed, foot off the ground, for a calibration: the muscles do nothing but "
+        "the push below.",
+    )
+
+    def push(self, hip_nm: float, knee_nm: float) -> None:
+        """Make a relaxed subject keep pushing (amplitudes of a slow wave, Nm): one who
+        does not relax when asked. 0, 0: relaxed."""
+        self._s[S.PUSH1], self._s[S.PUSH2] = float(hip_nm), float(knee_nm)
 
     stride_time_s = Slot(S.STRIDE_T, doc="The stride time walked at (s).")
 
@@ -316,7 +339,9 @@ class VirtualSubject:
         tau = dynamics.inverse_dynamics(
             self.leg, theta, omega / t, alpha / (t * t), self.expected_world
         )
-        self._s[MODEL:HISTORY] = np.ravel(tau)
+        # The subject knows its own body: its passive moments help or hinder the muscles.
+        passive = passive_torques(self.leg.passive.factors(), theta[:, 0], theta[:, 1])
+        self._s[MODEL:HISTORY] = np.ravel(tau - np.stack(passive, axis=-1))
 
     # -- what the tick moved on ------------------------------------------------------
 

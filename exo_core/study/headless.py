@@ -4,9 +4,10 @@ For each world, a fresh rig walks ``strides`` strides; the first ``WARMUP_STRIDE
 left out (the subject is still adapting) and over the rest it reports:
 
 - rendering error: RMS(tau_int - tau_ref) / RMS(tau_ref) per joint (the torque loop);
-- felt-world error: the subject's muscle torque against the inverse dynamics of Eq. 2
-  for its own motion in that world, as normalised RMS and Pearson r per joint (what
-  the subject feels, whatever the controller believed);
+- felt-world error: the subject's muscle torque against what its muscles would supply
+  for its own motion in that world (the inverse dynamics of Eq. 2 less its own passive
+  joint moments, which it has in any world), as normalised RMS and Pearson r per joint
+  (what the subject feels, whatever the controller believed);
 - ankle tracking error against the target the subject follows (cm, RMS and peak);
 - the peak motor command over the gait cycle (of the steady strides' mean profile),
   beside the one :mod:`exo_core.rig.feasibility` predicted, and the safety events of the
@@ -132,9 +133,9 @@ def evaluate(env: World, trace: Trace, rig: Rig, feasibility: Feasibility | None
     """The report of one run (the keys of ``exoworlds simulate --json``); with the
     world's ``feasibility``, its a_max and predicted peak beside the measured one."""
     steady = trace.stride >= WARMUP_STRIDES
-    felt = dynamics.inverse_dynamics(
-        rig.config.leg, trace.theta[steady], trace.omega[steady], trace.alpha[steady], env
-    )
+    leg, theta = rig.config.leg, trace.theta[steady]
+    felt = dynamics.inverse_dynamics(leg, theta, trace.omega[steady], trace.alpha[steady], env)
+    felt -= np.stack(leg.passive.torques(theta[:, 0], theta[:, 1]), axis=-1)
     muscle = trace.tau_muscle[steady]
     ankle_error_cm = 100.0 * np.hypot(
         *(trace.ankle_actual_m[steady] - trace.ankle_target_m[steady]).T

@@ -10,7 +10,7 @@ from exo_core.model.environments import FLUIDS, HUMAN_DENSITY_KG_M3, PLANETS, PR
 from exo_core.model.gait import normal_gait
 from exo_core.model.opensim import load_motion, to_gait
 from exo_core.study import analysis, paper
-from exo_core.study.calibration import FITTED_FIELDS, fit_paper_leg
+from exo_core.study.paper_fit import FITTED_FIELDS, fit_paper_leg
 from tests.conftest import SHARED
 
 GAIT = normal_gait(paper.WALKING_SPEED_M_S)
