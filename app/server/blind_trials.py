@@ -24,7 +24,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 from app.server.dose import Dose
 from app.server.persistence import (
@@ -63,6 +63,8 @@ class Rendering(Protocol):
     def resolve_world(self, slug: str) -> Environment: ...
     def present(self, env: World) -> None: ...  # blend to ``env``, as requested
     def read_ring(self) -> None: ...  # the ticks so far, under the scope they had
+    @property
+    def on_rig(self) -> Any: ...  # the subject on the rig and its calibration
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,6 +161,16 @@ class BlindTrials:
                     f"{100 * fixed_for[1]:.0f} % support, and the rig is now at {now[0]:.2f} "
                     f"m/s and {100 * now[1]:.0f} %: set the speed and support back to run it"
                 )
+            on_rig = self._rig.on_rig
+            if on_rig.subject_id != session.subject_id:
+                there = (
+                    "no subject" if on_rig.subject_id is None else f"subject {on_rig.subject_id}"
+                )
+                raise ConflictError(
+                    f"session {session_id} is subject {session.subject_id}'s, and {there} is "
+                    f"on the rig: put subject {session.subject_id} on the rig first "
+                    "(PUT /api/rig/subject, with the subject standing)"
+                )
             absent = self._rig.presenting()
             if absent is not None:
                 raise ConflictError(
@@ -191,7 +203,7 @@ class BlindTrials:
                 )
             )
             try:
-                trial = self.store.start_trial(session_id)
+                trial = self.store.start_trial(session_id, on_rig.calibration_id)
             except (ConflictError, NotFoundError):
                 self.redactor.set_scope(previous)
                 self._refresh_scope(session_id)

@@ -18,6 +18,7 @@ from fastapi.staticfiles import StaticFiles
 from app.server.api import (
     analysis,
     blind,
+    calibration,
     environments,
     health,
     recordings,
@@ -124,7 +125,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # A page a browser navigates to carries no token header: its script sends one.
     app.include_router(subjects.page_router)
     guarded = [Depends(require_token)]
-    for module in (environments, session, safety, subjects, blind, reports, recordings, analysis):
+    for module in (
+        environments,
+        session,
+        safety,
+        subjects,
+        calibration,
+        blind,
+        reports,
+        recordings,
+        analysis,
+    ):
         app.include_router(module.router, dependencies=guarded)
     app.include_router(viewer_router, dependencies=guarded)
     _mount_console(app)

@@ -253,6 +253,7 @@ class Redactor:
             "events": list(trial.events) if visible else None,
             "first_guess": trial.first_guess,
             "corrected_at": trial.corrected_at,
+            "calibration_id": trial.calibration_id,
         }
 
     def log_filter(self) -> logging.Filter:

@@ -25,18 +25,21 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from typing import Any
 
 from app.server.blind_trials import BlindTrials
+from app.server.calibration import Calibrations
 from app.server.dose import Dose, DoseCounter
 from app.server.persistence import (
     STORAGE_ERRORS,
+    CalibrationRecord,
     ConflictError,
     NotFoundError,
     SafetyEventRecord,
     Store,
+    SubjectRecord,
 )
 from app.server.persistence.validation import SLUG_PATTERN, safety_event_values
 from app.server.recorder import (
@@ -51,8 +54,12 @@ from app.server.rig_process.host import LoopStats, RigHost, RigUnavailable, exit
 from app.server.rig_process.realtime import Obtained, RealtimeOptions
 from app.server.rig_process.shared import SLOT
 from app.server.virtual_guesser import VirtualGuesser
+from exo_core.calibration.identify import leg_from_values
 from exo_core.errors import Collector, ParameterError
+from exo_core.model.body import LegModel
 from exo_core.model.environments import PRESETS, Environment, World
+from exo_core.model.population import simulated_subject
+from exo_core.rig.controller import FrictionEstimate
 from exo_core.rig.feasibility import AUTO, Feasibility, Predictor, choose_intensity
 from exo_core.rig.plant import ExoParameters
 from exo_core.rig.rig import FAULT_KINDS, RigConfig, Snapshot, check_support, check_walking_speed
@@ -74,6 +81,20 @@ __all__ = ["EstopResult", "LoopStats", "RigUnavailable", "Runtime"]
 
 LOOP_STALL = "loop_stall"
 STALL_RANGE_MS = (1.0, 2000.0)
+
+
+@dataclass(frozen=True, slots=True)
+class OnRig:
+    """The subject on the rig, and the estimate of its leg the controller uses: its
+    latest calibration (``calibration_id``), else the anthropometric one. No subject: the
+    paper's mean subject, as the rig starts."""
+
+    subject_id: int | None = None
+    code: str | None = None
+    calibration_id: int | None = None
+    calibrated_at: datetime | None = None
+    # Why a stored calibration is not used (the subject's mass or height was edited).
+    stale: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +168,9 @@ class Runtime:
         self.recovered_trials = 0
         self._virtual = VirtualGuesser(RigConfig(seed=seed), seed)
         self.blind = BlindTrials(store, redactor, self, self._virtual)
+        self.calibration = Calibrations(self)
+        self._base_config = self._config
+        self._on_rig = OnRig()
 
     # -- lifecycle ------------------------------------------------------------------
 
@@ -173,6 +197,9 @@ class Runtime:
         """Stop recording, ticking and housekeeping; store the last safety events."""
         if self.recorder.current is not None:
             self.recorder.stop()
+        if self.calibration.running and self._host is not None and self._host.alive:
+            self._host.call("calibration_abort", "the server stopped")
+            self.calibration.wait(2.0)
         self._stop.set()
         if self._housekeeper is not None:
             self._housekeeper.join(5.0)
@@ -380,8 +407,10 @@ class Runtime:
 
     def set_environment(self, env: Environment, intensity: float | str = AUTO) -> None:
         """Blend to ``env`` at ``intensity`` ("auto": all of it, or as much as fits);
-        refused (ConflictError) while a blind session owns the rig, and (ParameterError
-        naming a_max) for an intensity beyond what the actuators render."""
+        refused (ConflictError) while a blind session owns the rig or a calibration runs,
+        and (ParameterError naming a_max) for an intensity beyond what the actuators
+        render."""
+        self._refuse_while_calibrating("the world cannot be changed")
         with self.blind.lock:
             scope = self.redactor.scope
             if scope is not None:
@@ -404,8 +433,159 @@ class Runtime:
         self._intensity_request = env.intensity
 
     def start_walking(self) -> None:
-        """Start walking; a repeated start while walking changes nothing."""
+        """Start walking; a repeated start while walking changes nothing. Refused while
+        a calibration runs."""
+        self._refuse_while_calibrating("the subject cannot walk")
         self._host.call("start_walking")
+
+    # -- subjects on the rig, calibration ----------------------------------------------
+
+    @property
+    def on_rig(self) -> OnRig:
+        return self._on_rig
+
+    @property
+    def rig_config(self) -> RigConfig:
+        return self._config
+
+    def rig_call(self, op: str, *args: Any) -> Any:
+        """An operation of the rig process's (its errors raised here)."""
+        return self._host.call(op, *args)
+
+    def _refuse_while_calibrating(self, what: str) -> None:
+        if self.calibration.running:
+            raise ConflictError(
+                f"{what} while subject {self.calibration.status()['subject_id']} is being "
+                "calibrated; wait for it or abort it (POST /api/calibration/abort)"
+            )
+
+    def anthropometric_estimate(self, subject: SubjectRecord) -> LegModel:
+        """The table's estimate of the subject's leg (at the frame's segment lengths)."""
+        return self._person(subject).anthropometric_estimate()
+
+    @staticmethod
+    def _person(subject: SubjectRecord):
+        # The simulator's stand-in for the person: a leg drawn for the subject's id at its
+        # recorded mass and height (on hardware, the person in the frame).
+        return simulated_subject(subject.id, subject.body_mass_kg, subject.height_m)
+
+    def _usable(self, subject: SubjectRecord) -> tuple[CalibrationRecord | None, str | None]:
+        """The subject's latest calibration if it still fits its record, and why not."""
+        latest = self.store.latest_calibration(subject.id)
+        if latest is None:
+            return None, None
+        if (latest.body_mass_kg, latest.height_m) != (subject.body_mass_kg, subject.height_m):
+            return None, (
+                f"calibration {latest.id} was made at {latest.body_mass_kg:g} kg and "
+                f"{latest.height_m:g} m and the subject's record has changed since: "
+                "calibrate again"
+            )
+        return latest, None
+
+    def _subject_config(self, subject: SubjectRecord, calibration: CalibrationRecord | None):
+        base = self._base_config
+        person = self._person(subject)
+        if calibration is None:
+            return replace(base, leg=person.leg, estimate=person.anthropometric_estimate())
+        friction = FrictionEstimate(
+            tuple(calibration.friction["coulomb_nm"]),
+            tuple(calibration.friction["viscous_nm_s_rad"]),
+        )
+        return replace(
+            base,
+            leg=person.leg,
+            estimate=leg_from_values(calibration.estimate),
+            controller=friction.applied_to(base.controller),
+        )
+
+    def check_calibration_allowed(self) -> None:
+        """ConflictError unless a calibration may start now: not blinded, no blind
+        session pending or running, the subject not walking, no fault or e-stop."""
+        running = self.store.running_blind_session()
+        if self.redactor.scope is not None or running is not None:
+            raise ConflictError(
+                f"blind session {running or self.redactor.scope.session_id} is running; a "
+                "calibration cannot start until it is complete or aborted"
+            )
+        if self.walking:
+            raise ConflictError("the subject is walking: stop walking before calibrating")
+        state, cause = self.safety_state()
+        if state in ("fault", "estop"):
+            raise ConflictError(
+                f"the rig is in {'an e-stop' if state == 'estop' else 'a fault'} ({cause}): "
+                "reset it before calibrating"
+            )
+
+    def load_subject(self, subject_id: int | None) -> OnRig:
+        """Put the subject on the rig (None: the paper's mean subject): its leg, and the
+        controller's estimate of it from its latest calibration, else anthropometric.
+        The world goes back to Earth. ConflictError while a blind session runs, a
+        calibration runs or the subject walks; the rig process also refuses unless its
+        drives are off and the subject stands still."""
+        self._refuse_while_calibrating("another subject cannot be put on the rig")
+        with self.blind.lock:
+            scope = self.redactor.scope
+            if scope is not None:
+                raise ConflictError(
+                    f"blind session {scope.session_id} is running; the subject on the rig "
+                    "stays until it is complete or aborted"
+                )
+            if self.walking:
+                raise ConflictError(
+                    "the subject is walking; stop walking before another subject is put on the rig"
+                )
+            if subject_id is None:
+                config, on_rig = self._base_config, OnRig()
+            else:
+                subject = self.store.get_subject(subject_id)
+                if subject is None:
+                    raise NotFoundError(f"no subject has id {subject_id}")
+                calibration, stale = self._usable(subject)
+                config = self._subject_config(subject, calibration)
+                on_rig = OnRig(
+                    subject.id,
+                    subject.code,
+                    None if calibration is None else calibration.id,
+                    None if calibration is None else calibration.created_at,
+                    stale,
+                )
+            if on_rig == self._on_rig and config == self._config:
+                return on_rig  # already there, as it would be loaded
+            if self.walking:
+                raise ConflictError(
+                    "the subject is walking; stop walking before another subject is put on the rig"
+                )
+            self._host.call("load_rig", config)
+            self._adopt(config)
+            self._on_rig = on_rig
+        log.info("subject on the rig: %s", on_rig.code or "the paper's mean subject")
+        return on_rig
+
+    def use_calibration(self, record: CalibrationRecord) -> None:
+        """The subject on the rig was just calibrated: the controller uses it now."""
+        subject = self.store.get_subject(record.subject_id)
+        config = self._subject_config(subject, record)
+        self._host.call(
+            "use_estimate",
+            config.estimate,
+            FrictionEstimate(
+                (config.controller.coulomb_hip_nm, config.controller.coulomb_knee_nm),
+                (config.controller.viscous_hip_nm_s_rad, config.controller.viscous_knee_nm_s_rad),
+            ),
+        )
+        self._adopt(config, world_reset=False)
+        self._on_rig = OnRig(subject.id, subject.code, record.id, record.created_at)
+
+    def _adopt(self, config: RigConfig, world_reset: bool = True) -> None:
+        """The rig now runs ``config``: a fresh rig after a crash is built from it, and
+        the predictions of what it renders are remade; a fresh rig renders Earth."""
+        self._config = config
+        self._host.config = config
+        self._predictors.clear()
+        self._feasible.clear()
+        if world_reset:
+            self._world, self._intensity_request = PRESETS[config.world], AUTO
+        self._snapshot_key = None
 
     def stop_walking(self) -> None:
         self._host.call("stop_walking")
@@ -443,8 +623,9 @@ class Runtime:
         the settings change), and the notice saying so is returned.
 
         Refused (ConflictError) while a blind session runs: its intensities were fixed
-        at its speed and support.
+        at its speed and support; and while a calibration runs.
         """
+        self._refuse_while_calibrating("the settings cannot be changed")
         with self.blind.lock:
             running = self.store.running_blind_session()
             if running is not None:

@@ -141,6 +141,10 @@ class TrialOut(BaseModel):
     )
     first_guess: str | None = Field(description="the answer before its one correction")
     corrected_at: datetime | None
+    calibration_id: int | None = Field(
+        description="the subject's calibration in force when presented; null: the "
+        "anthropometric estimate"
+    )
 
 
 class DoseOut(BaseModel):
@@ -177,6 +181,9 @@ class BlindSessionOut(BaseModel):
     created_at: datetime
     finished_at: datetime | None
     dose: DoseOut | None = Field(description="what the subject walked during it, once finished")
+    calibration_id: int | None = Field(
+        description="the subject's calibration the controller used; null: anthropometric"
+    )
     trials: list[TrialOut]
 
 
@@ -231,6 +238,7 @@ def session_out(session: BlindSessionRecord, redactor: Redactor) -> BlindSession
         created_at=session.created_at,
         finished_at=session.finished_at,
         dose=None if session.dose is None else DoseOut(**session.dose),
+        calibration_id=session.calibration_id,
         trials=[trial_out(session, trial.n, redactor) for trial in session.trials],
     )
 
@@ -296,9 +304,12 @@ def _fixed_intensities(body: BlindSessionIn, runtime: Runtime) -> dict[str, floa
     "/api/blind-sessions",
     response_model=BlindSessionOut,
     status_code=status.HTTP_201_CREATED,
-    responses=errors(422),
+    responses=errors(409, 422),
 )
 def create_session(body: BlindSessionIn, runtime: RuntimeDep):
+    """A pending session for the subject, which is put on the rig with its latest
+    calibration (so the session records it, and its worlds' intensities are fixed for its
+    leg). 409 if another subject is on the rig and walking, or while a calibration runs."""
     store, redactor = runtime.store, runtime.redactor
     if body.seed is not None and not body.reproducible:
         raise ParameterError(
@@ -310,6 +321,9 @@ def create_session(body: BlindSessionIn, runtime: RuntimeDep):
     if body.reproducible and body.seed is None:
         raise ParameterError("seed", "a reproducible session needs the seed it reproduces")
     seed = secrets.randbits(SEED_BITS) if body.seed is None else int(body.seed)
+    # The subject's own leg and calibration on the rig before its intensities are fixed:
+    # what the actuators can render depends on the leg (409 while another subject walks).
+    on_rig = runtime.load_subject(body.subject_id) if store.get_subject(body.subject_id) else None
     intensities = _fixed_intensities(body, runtime)
     settings = runtime.settings()
     session = store.create_blind_session(
@@ -326,6 +340,7 @@ def create_session(body: BlindSessionIn, runtime: RuntimeDep):
         walking_speed_m_s=settings["walking_speed_m_s"],
         body_weight_support=settings["body_weight_support"],
         min_exposure_s=body.min_exposure_s,
+        calibration_id=None if on_rig is None else on_rig.calibration_id,
     )
     return session_out(session, redactor)
 

@@ -10,6 +10,7 @@ from typing import Literal
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
 
+from app.server.api.calibration import OnRigOut, on_rig_out
 from app.server.api.health import safety_view
 from app.server.api.schemas import (
     CheckedNumber,
@@ -84,6 +85,10 @@ class SessionOut(BaseModel):
         description="(hip, knee) RMS of angle minus target over the last strides, degrees; "
         "null before any walking and while an operator-blind session withholds angles"
     )
+    subject_on_rig: OnRigOut = Field(
+        description="the subject on the rig and the calibration the controller uses"
+    )
+    calibrating: bool = Field(description="a calibration routine runs (GET /api/calibration)")
     notice: str | None = Field(
         None, description="what the request changed besides what it asked (an intensity lowered)"
     )
@@ -154,6 +159,8 @@ def session_view(runtime: Runtime, notice: str | None = None) -> SessionOut:
         tracking_error_deg=[None, None]
         if redactor.operator_blind
         else [None if e is None else math.degrees(e) for e in runtime.tracking_error_rad()],
+        subject_on_rig=on_rig_out(runtime),
+        calibrating=runtime.calibration.running,
         notice=notice,
     )
 

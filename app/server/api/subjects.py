@@ -2,8 +2,9 @@
 edits (each change audited with its reason) and their history (blind sessions, pooled
 results, recordings). Also the subject page, ``/subjects/{id}``, on :data:`page_router`.
 
-Mass and height are kept for the record: the simulated leg is the paper's mean subject
-whatever they are.
+Mass and height scale the anthropometric estimate of the subject's leg (and, in the
+simulator, the leg drawn for the subject, :mod:`exo_core.model.population`); a
+calibration (:mod:`app.server.api.calibration`) replaces the estimate.
 """
 
 from collections.abc import Callable
@@ -16,6 +17,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, BeforeValidator, Field
 
 from app.server.api.blind import ResultsOut, blind_results
+from app.server.api.calibration import CalibrationOut, calibration_out
 from app.server.api.recordings import RecordingOut, listed_recordings
 from app.server.api.schemas import PAGE_MAX, Limit, Model, Offset, RecordId, Text, errors
 from app.server.deps import RuntimeDep, StoreDep
@@ -64,8 +66,8 @@ Notes = Annotated[Text, _store_check(SUBJECT_CHECKS["notes"])]
 Reason = Annotated[Text, _store_check(check_reason)]
 
 CODE_TEXT = "pseudonymous code: 1-32 of A-Z, a-z, 0-9, _ and -"
-MASS_TEXT = "body mass, 20 to 250 kg (kept for the record; the simulated leg is not scaled)"
-HEIGHT_TEXT = "height, 1.0 to 2.3 m (kept for the record; the simulated leg is not scaled)"
+MASS_TEXT = "body mass, 20 to 250 kg (scales the leg's anthropometric estimate)"
+HEIGHT_TEXT = "height, 1.0 to 2.3 m (scales the leg's anthropometric estimate)"
 NOTES_TEXT = "free text, at most 2000 characters"
 
 
@@ -142,8 +144,8 @@ class SubjectHistoryOut(BaseModel):
         "GET /api/blind-results?subject_id= gives it"
     )
     recordings: list[RecordingOut] = Field(description="the subject's recordings, newest first")
-    calibrations: list[dict[str, Any]] = Field(
-        description="always empty: this version records no calibrations"
+    calibrations: list[CalibrationOut] = Field(
+        description="the subject's calibrations, newest first (the newest is used)"
     )
 
 
@@ -261,8 +263,8 @@ def subject_changes(subject_id: RecordId, store: StoreDep) -> list[SubjectChange
 )
 def subject_history(subject_id: RecordId, runtime: RuntimeDep) -> SubjectHistoryOut:
     """Everything kept about a subject: its record and audit trail, its blind sessions,
-    their results pooled (Table III), its recordings. A recording begun in a blinded trial
-    shows its world once nothing is blinded; calibrations are not recorded yet."""
+    their results pooled (Table III), its recordings and calibrations. A recording begun
+    in a blinded trial shows its world once nothing is blinded."""
     store = runtime.store
     subject = _subject(store, subject_id)
     return SubjectHistoryOut(
@@ -271,7 +273,7 @@ def subject_history(subject_id: RecordId, runtime: RuntimeDep) -> SubjectHistory
         sessions=[_summary(session) for session in store.list_blind_sessions(subject_id)],
         results=blind_results(store, subject_id),
         recordings=listed_recordings(runtime, subject_id),
-        calibrations=[],
+        calibrations=[calibration_out(r) for r in store.list_calibrations(subject_id)],
     )
 
 

@@ -187,7 +187,21 @@ class StoreBase:
                     "ALTER TABLE blind_sessions ADD COLUMN dose_json TEXT",
                 ):
                     connection.execute(text(statement))
+            if "calibration_id" not in columns:
+                connection.execute(
+                    text(
+                        "ALTER TABLE blind_sessions ADD COLUMN calibration_id INTEGER "
+                        "REFERENCES calibrations (id)"
+                    )
+                )
             trial_columns = {c["name"] for c in inspect(connection).get_columns("trials")}
+            if "calibration_id" not in trial_columns:
+                connection.execute(
+                    text(
+                        "ALTER TABLE trials ADD COLUMN calibration_id INTEGER "
+                        "REFERENCES calibrations (id)"
+                    )
+                )
             if "block" not in trial_columns:
                 # Earlier sessions have no blocks; one block keeps their order by n.
                 for statement in (

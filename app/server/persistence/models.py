@@ -109,6 +109,27 @@ class SubjectChange(Base):
     changed_at: Mapped[datetime]
 
 
+class Calibration(Base):
+    """A subject's leg identified on the robot: the values, their confidence, the fit's
+    residual, and the estimate it replaced (JSON objects, SI units), with the body mass
+    and height it was made at (a later edit of either makes it stale)."""
+
+    __tablename__ = "calibrations"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    subject_id: Mapped[int] = mapped_column(ForeignKey("subjects.id"), index=True)
+    created_at: Mapped[datetime]
+    body_mass_kg: Mapped[float]
+    height_m: Mapped[float]
+    residual_hip_nm: Mapped[float]
+    residual_knee_nm: Mapped[float]
+    duration_s: Mapped[float]
+    result_json: Mapped[str] = mapped_column(Text)  # the table, parameters with CIs
+    estimate_json: Mapped[str] = mapped_column(Text)  # the leg the controller uses
+    friction_json: Mapped[str] = mapped_column(Text)
+    replaced_json: Mapped[str] = mapped_column(Text)  # the estimate in force before
+
+
 class World(Base):
     """A custom world. ``deleted_at`` marks a world deleted after finished sessions used
     it: the row stays so its slug stays reserved and past trials keep one meaning."""
@@ -162,6 +183,8 @@ class BlindSession(Base):
     # What the subject walked while it ran (JSON: walking_time_s, strides, distance_m,
     # partial), stored when it finishes.
     dose_json: Mapped[str | None] = mapped_column(Text)
+    # The subject's calibration the controller used (None: the anthropometric estimate).
+    calibration_id: Mapped[int | None] = mapped_column(ForeignKey("calibrations.id"))
 
     trials: Mapped[list["Trial"]] = relationship(
         order_by="Trial.n", lazy="selectin", cascade="all, delete-orphan"
@@ -191,6 +214,8 @@ class Trial(Base):
     events_json: Mapped[str | None] = mapped_column(Text)  # safety events meanwhile
     first_guess: Mapped[str | None] = mapped_column(String(SLUG_MAX_LEN))  # before a correction
     corrected_at: Mapped[datetime | None]
+    # The calibration in force when it was presented (None: the anthropometric estimate).
+    calibration_id: Mapped[int | None] = mapped_column(ForeignKey("calibrations.id"))
 
 
 class Recording(Base):

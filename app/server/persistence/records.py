@@ -74,6 +74,27 @@ class SubjectRecord:
     created_at: datetime
 
 
+@dataclass(frozen=True, slots=True)
+class CalibrationRecord:
+    """A subject's leg identified on the robot (see exo_core.calibration). ``result`` is
+    :meth:`exo_core.calibration.identify.Identification.to_dict`; ``estimate`` and
+    ``replaced`` are legs as :func:`exo_core.calibration.identify.leg_values` gives them;
+    ``friction`` has ``coulomb_nm`` and ``viscous_nm_s_rad`` (hip, knee)."""
+
+    id: int
+    subject_id: int
+    created_at: datetime
+    body_mass_kg: float
+    height_m: float
+    residual_hip_nm: float
+    residual_knee_nm: float
+    duration_s: float
+    result: dict
+    estimate: dict
+    friction: dict
+    replaced: dict
+
+
 SUBJECT_FIELDS: tuple[str, ...] = ("code", "body_mass_kg", "height_m", "notes")
 """What an edit may change; the id and the registration time stay."""
 
@@ -136,6 +157,7 @@ class TrialRecord:
     events: tuple[str, ...] = ()  # the safety log's entries during the presentation
     first_guess: str | None = None  # the answer before the one correction allowed
     corrected_at: datetime | None = None
+    calibration_id: int | None = None  # in force when presented; None: anthropometric
 
     @property
     def correct(self) -> bool | None:
@@ -171,6 +193,8 @@ class BlindSessionRecord:
     # What the subject walked while it ran (walking_time_s, strides, distance_m and
     # partial: true if a restart lost part of it); None until it finishes.
     dose: dict[str, float] | None = None
+    # The subject's calibration the controller used; None: the anthropometric estimate.
+    calibration_id: int | None = None
 
     def intensity(self, slug: str) -> float:
         """The intensity world ``slug`` is rendered at in this session."""

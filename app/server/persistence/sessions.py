@@ -64,6 +64,7 @@ class BlindSessionsMixin(StoreBase):
         walking_speed_m_s: float | None = None,
         body_weight_support: float | None = None,
         min_exposure_s: float | None = None,
+        calibration_id: int | None = None,
     ) -> BlindSessionRecord:
         """Create a pending session and all its trials, in one transaction.
 
@@ -74,7 +75,8 @@ class BlindSessionsMixin(StoreBase):
         fixes each offered world's intensity, for the speed and support given;
         ``min_exposure_s`` lets answers in that long into a presentation (from the blend's
         end to the presentation's; None: only once it ends). Each world is a preset or a
-        custom world slug. ParameterError names the offending field.
+        custom world slug; ``calibration_id`` is the subject's calibration the controller
+        uses (None: the anthropometric estimate). ParameterError names the offending field.
         """
         errors = Collector()  # every wrong field of the form is reported, not the first
         with errors.check():
@@ -147,6 +149,7 @@ class BlindSessionsMixin(StoreBase):
                 reveal=reveal,
                 trial_duration_s=duration,
                 min_exposure_s=None if min_exposure_s is None else float(min_exposure_s),
+                calibration_id=calibration_id,
                 guesser=guesser,
                 status=SESSION_PENDING,
                 created_at=now,
@@ -180,13 +183,14 @@ class BlindSessionsMixin(StoreBase):
         with self._reading() as db:
             return [_session_record(row) for row in db.scalars(query)]
 
-    def start_trial(self, session_id: int) -> TrialRecord:
+    def start_trial(self, session_id: int, calibration_id: int | None = None) -> TrialRecord:
         """Start the session's next pending trial (lowest ``(block, n)``) and return it.
 
         ConflictError while a trial is running or awaiting its guess, or once the session
         is complete or aborted. An interrupted trial is not re-run: its world was queued
         again at the end of its block when it was interrupted. If nothing is left to
         present, the session is marked complete and ConflictError says so.
+        ``calibration_id``: the calibration in force for it (None: anthropometric).
         """
         now = utc_now()
         with self._writing() as db:
@@ -206,6 +210,7 @@ class BlindSessionsMixin(StoreBase):
                 trial.started_at = now
                 intensities = json.loads(row.intensities_json or "{}")
                 trial.intensity = intensities.get(trial.world, 1.0)
+                trial.calibration_id = calibration_id
                 row.status = SESSION_RUNNING
                 return _trial_record(trial)
             row.status = SESSION_COMPLETE
@@ -497,6 +502,7 @@ def _trial_record(row: Trial) -> TrialRecord:
         events=tuple(json.loads(row.events_json or "[]")),
         first_guess=row.first_guess,
         corrected_at=row.corrected_at,
+        calibration_id=row.calibration_id,
     )
 
 
@@ -516,6 +522,7 @@ def _session_record(row: BlindSession) -> BlindSessionRecord:
         trial_duration_s=row.trial_duration_s,
         min_exposure_s=row.min_exposure_s,
         dose=None if row.dose_json is None else json.loads(row.dose_json),
+        calibration_id=row.calibration_id,
         guesser=row.guesser,
         status=row.status,
         created_at=row.created_at,

@@ -2,19 +2,21 @@
 
 The methods are grouped by topic in mixins (:mod:`~app.server.persistence.catalog`,
 :mod:`~app.server.persistence.sessions`, :mod:`~app.server.persistence.logs`,
-:mod:`~app.server.persistence.recording_setups`) over one engine and
-transaction discipline (:mod:`~app.server.persistence.base`, whose docstring explains the
-locking).
+:mod:`~app.server.persistence.recording_setups`, :mod:`~app.server.persistence.calibrations`)
+over one engine and transaction discipline (:mod:`~app.server.persistence.base`, whose
+docstring explains the locking).
 """
 
+from app.server.persistence.calibrations import CalibrationsMixin
 from app.server.persistence.catalog import CatalogMixin
 from app.server.persistence.logs import LogsMixin
 from app.server.persistence.recording_setups import RecordingSetupsMixin
 from app.server.persistence.sessions import BlindSessionsMixin
 
 
-class Store(CatalogMixin, BlindSessionsMixin, LogsMixin, RecordingSetupsMixin):
-    """Thread-safe persistence for subjects, worlds, blind sessions, recordings and safety.
+class Store(CatalogMixin, BlindSessionsMixin, LogsMixin, RecordingSetupsMixin, CalibrationsMixin):
+    """Thread-safe persistence for subjects, worlds, blind sessions, recordings, safety
+    and calibrations.
 
     Parameters
     ----------

@@ -49,8 +49,13 @@ from typing import Any
 
 from app.server.rig_process import realtime
 from app.server.rig_process.shared import HEADER, SAFETY_STATES, SharedRig, lateness_bin
+from exo_core.calibration import CalibrationRun, Phase
+from exo_core.calibration.protocol import Collected
 from exo_core.errors import ParameterError
+from exo_core.model.body import LegModel
 from exo_core.model.environments import World
+from exo_core.rig.controller import FrictionEstimate
+from exo_core.rig.layout import S
 from exo_core.rig.rig import PUBLISHED_FIELDS, Rig, RigConfig
 from exo_core.rig.safety import SafetyEvent, SafetyState, SafetyTransitionError
 
@@ -175,26 +180,33 @@ class RigLoop:
         self._beats, self._beat_at = shared["heartbeats"], time.monotonic_ns()
         self._replies: list[tuple] = []
         self._stopping: tuple[str, int, int] | None = None  # (why, exit code, since ns)
+        self._calibration: CalibrationRun | None = None
         self._ops: dict[str, Callable[..., Any]] = {
             "set_world": self._set_world,
             "start_walking": self._start_walking,
-            "stop_walking": rig.stop_walking,
-            "reset": rig.reset,
+            "stop_walking": self._stop_walking,
+            "reset": self._reset,
             "update_settings": self._update_settings,
             "inject_fault": self._inject_fault,
-            "clear_faults": rig.clear_faults,
+            "clear_faults": lambda: self._rig.clear_faults(),
             "flush_events": self._flush_events,
             "stop": self._stop_command,
+            "load_rig": self._load_rig,
+            "use_estimate": self._use_estimate,
+            "calibration_start": self._calibration_start,
+            "calibration_status": self._calibration_status,
+            "calibration_collected": self._calibration_collected,
+            "calibration_abort": self._calibration_abort,
         }
 
     # -- the loop ---------------------------------------------------------------------
 
     def run(self) -> int:
-        shared, rig, clock, sleep = self._shared, self._rig, time.monotonic_ns, time.sleep
+        shared, clock, sleep = self._shared, time.monotonic_ns, time.sleep
         header, lateness = shared.header, shared.lateness
         period = self._period_ns
         max_coast = round(MAX_COAST_S * 1e9) // period
-        rig.published()  # the first of each path's calls is not on the clock
+        self._rig.published()  # the first of each path's calls is not on the clock
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -207,6 +219,7 @@ class RigLoop:
         window_start, window_ticks = start, 0
         last_gc = start
         while True:
+            rig = self._rig  # a command may have loaded another subject's rig
             deadline = start + n * period
             now = clock()
             if now < deadline:
@@ -229,6 +242,8 @@ class RigLoop:
             if self._stopping is None:
                 self._check_host(now)
             rig.tick(tick_late_s=late / 1e9)
+            if self._calibration is not None:
+                self._calibration.step()
             self._publish(n, now)
             if self._estop_unacked:  # once a published slot shows it
                 shared["estop_applied"] = self._estop_seen
@@ -384,13 +399,87 @@ class RigLoop:
     # -- commands ---------------------------------------------------------------------
 
     def _set_world(self, env: World, world_id: int) -> None:
+        if self._calibrating():
+            raise SafetyTransitionError("a calibration is running")
         self._rig.set_world(env)
         self._world_id = world_id
 
     def _start_walking(self) -> None:
         rig = self._rig
+        if self._calibrating():
+            raise SafetyTransitionError("a calibration is running; abort it to walk")
         if not (rig.walking and rig.safety_state[0] is SafetyState.ACTIVE):
             rig.start_walking()  # a repeated start while walking changes nothing
+
+    def _stop_walking(self) -> None:
+        """Stop means stop: a calibration running ends too."""
+        self._calibration_abort("stopped by the operator")
+        self._rig.stop_walking()
+
+    def _reset(self) -> None:
+        self._rig.reset()
+
+    def _calibrating(self) -> bool:
+        run = self._calibration
+        return run is not None and run.phase is Phase.RUNNING
+
+    def _load_rig(self, config: RigConfig) -> None:
+        """Another subject on the robot (its leg, the controller's estimate of it): a
+        fresh rig between two ticks (about a millisecond), on the same clock, standing.
+        Only with the drives off and the subject not walking."""
+        old = self._rig
+        if self._calibrating():
+            raise SafetyTransitionError("a calibration is running")
+        state = old.safety_state[0]
+        if state is not SafetyState.IDLE or old.walking:
+            raise SafetyTransitionError(
+                f"another subject can be put on the rig only with the drives off and the "
+                f"subject not walking (the rig is {state.name.lower()}"
+                f"{', walking' if old.walking else ''})"
+            )
+        events = old.drain_safety_events()
+        if events:
+            self._outbox.put(("events", events))
+        rig = Rig(config)
+        rig.state[S.T] = rig.state[S.F_T] = old.t_s
+        self._rig, self._world_id, self._calibration = rig, 0, None
+
+    def _use_estimate(self, leg: LegModel, friction: FrictionEstimate | None) -> None:
+        if self._calibrating():
+            raise SafetyTransitionError("a calibration is running")
+        self._rig.use_estimate(leg, friction)
+
+    def _calibration_start(self) -> None:
+        if self._calibrating():
+            raise SafetyTransitionError("a calibration is already running")
+        run = CalibrationRun(self._rig)
+        run.start()  # refused while walking, or from FAULT or ESTOP
+        self._calibration = run
+
+    def _calibration_status(self) -> dict | None:
+        run = self._calibration
+        if run is None:
+            return None
+        return {
+            "phase": run.phase.value,
+            "progress": run.progress,
+            "step": run.step_name,
+            "elapsed_s": run.elapsed_s,
+            "duration_s": run.duration_s,
+            "why": run.why,
+        }
+
+    def _calibration_collected(self) -> Collected:
+        """A finished run's measurements (and the run is forgotten)."""
+        run = self._calibration
+        if run is None or run.phase is not Phase.DONE:
+            raise SafetyTransitionError("no calibration has finished")
+        self._calibration = None
+        return run.collected()
+
+    def _calibration_abort(self, why: str) -> None:
+        if self._calibrating():
+            self._calibration.abort(why)
 
     def _update_settings(self, speed: float | None, support: float | None) -> None:
         """Both checked before either stays applied."""
