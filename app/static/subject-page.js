@@ -1,13 +1,16 @@
 // The subject page (/subjects/{id}): the record with its edit form and audit trail, the
 // blind sessions (a finished one's PDF report), their results pooled (Table III and the
-// confusion matrix), the recordings (CSV), and calibrations (none are recorded yet).
-// All of it comes from GET /api/subjects/{id}/history, with the token from the console's
-// link (#token=) or typed in.
+// confusion matrix), the recordings (CSV), and the calibrations: the routine started and
+// followed here (GET /api/calibration), its outcome, the stored fits and which one the
+// controller uses, and the subject put on the rig. The record comes from
+// GET /api/subjects/{id}/history, the rig's state from GET /api/session, with the token
+// from the console's link (#token=) or typed in.
 
 import {
   api, clearFormErrors, currentToken, el, failed, keepToken, numberOrText, renderHeatMap, setToken, showFormErrors, showMessage, takeToken,
 } from "/lib.js";
 import { filenameOf } from "/reports.js";
+import { gate } from "/state.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -15,7 +18,14 @@ const FIELD_NAMES = { code: "Code", body_mass_kg: "Body mass", height_m: "Height
 const UNITS = { body_mass_kg: "kg", height_m: "m" };
 const HIDDEN = "hidden (blinded trial)";
 
-const page = { id: subjectId(), history: null, names: {} };
+const page = {
+  id: subjectId(), history: null, names: {},
+  session: null, // the latest GET /api/session (null: not read yet, or unreachable)
+  status: null, // the latest GET /api/calibration
+  watching: false, // following a run of this subject's: its outcome is shown when it ends
+  polling: null,
+  open: new Set(), // the stored calibrations expanded (kept over a reload)
+};
 
 /** The subject's id from /subjects/{id} (or ?id= when the page is opened as a file). */
 function subjectId() {
@@ -124,6 +134,7 @@ async function signIn(token) {
   keepToken(token);
   $("login").hidden = true;
   $("main").hidden = outcome !== "ok";
+  if (outcome === "ok") follow();
 }
 
 $("login-form").addEventListener("submit", (event) => {
@@ -155,9 +166,7 @@ function render() {
   renderSessions(sessions);
   renderResults(results);
   renderRecordings(recordings);
-  $("calibrations").textContent = calibrations.length
-    ? `${calibrations.length} calibrations are recorded; this page cannot show them yet.`
-    : "No calibrations recorded yet.";
+  renderCalibrations(calibrations);
 }
 
 function renderChanges(changes) {
@@ -326,6 +335,311 @@ async function save(event) {
 $("edit-open").addEventListener("click", openEdit);
 $("edit-cancel").addEventListener("click", closeEdit);
 $("edit-form").addEventListener("submit", save);
+
+// -- calibration ------------------------------------------------------------------------------
+
+const FAST_MS = 500; // while a routine runs: its progress
+const SLOW_MS = 2000; // otherwise: what the rig does (walking, a blind session, a stop)
+const RUNNING = ["running", "identifying"];
+
+// How each of the table's units is shown: mass moments in kg m to 3 decimals, girths in
+// mm, friction to 2 decimals.
+const SHOWN = {
+  "kg m": { unit: "kg m", scale: 1, digits: 3 },
+  m: { unit: "mm", scale: 1000, digits: 1 },
+  Nm: { unit: "Nm", scale: 1, digits: 2 },
+  "Nm s/rad": { unit: "Nm s/rad", scale: 1, digits: 2 },
+};
+
+function shownAs(unit) {
+  return SHOWN[unit] ?? { unit, scale: 1, digits: 3 };
+}
+
+function scaled(value, shown) {
+  return Number.isFinite(value) ? (value * shown.scale).toFixed(shown.digits) : "–";
+}
+
+/** The change from the anthropometric value, signed: "+1.9 %", "−0.8 %". */
+function change(row) {
+  const { anthropometric: a, identified: v } = row;
+  if (a === null || a === undefined) return { text: "–", title: "the anthropometric estimate has no value for it" };
+  if (!Number.isFinite(v)) return { text: "–", title: "" };
+  if (Math.abs(a) < 1e-12) return { text: "–", title: "the anthropometric value is 0: no relative change" };
+  const p = (100 * (v - a)) / Math.abs(a);
+  return { text: `${p < 0 ? "\u2212" : "+"}${Math.abs(p).toFixed(1)}\u00a0%`, title: "" };
+}
+
+/** The server's words as a sentence: with a full stop unless they end in one. */
+function sentence(text) {
+  return /[.!?]$/.test(text) ? text : `${text}.`;
+}
+
+function residuals(cal) {
+  return `hip ${cal.residual_nm.hip.toFixed(3)}\u00a0Nm, knee ${cal.residual_nm.knee.toFixed(3)}\u00a0Nm`;
+}
+
+/** Identified against anthropometric, a row per value the controller uses. */
+function calibrationTable(cal) {
+  const rows = cal.table.map((row) => {
+    const shown = shownAs(row.unit);
+    const moved = change(row);
+    return el("tr", { "data-parameter": row.parameter },
+      el("th", { scope: "row" }, el("code", {}, row.parameter)),
+      el("td", {}, row.description),
+      el("td", { class: "sp-unit" }, shown.unit),
+      el("td", { class: "num" }, row.anthropometric === null ? "–" : scaled(row.anthropometric, shown)),
+      el("td", { class: "num" }, scaled(row.identified, shown)),
+      el("td", { class: "num" }, row.ci95 === null ? "–" : `±\u00a0${scaled(row.ci95, shown)}`),
+      el("td", { class: "num", title: moved.title || undefined }, moved.text));
+  });
+  return el("table", { class: "table compact sp-cal-table" },
+    el("caption", {}, `Calibration #${cal.id}: identified against the anthropometric estimate`),
+    el("thead", {}, el("tr", {},
+      el("th", { scope: "col" }, "Value"), el("th", { scope: "col" }, "Description"), el("th", { scope: "col" }, "Unit"),
+      el("th", { scope: "col", class: "num" }, "Anthropometric"), el("th", { scope: "col", class: "num" }, "Identified"),
+      el("th", { scope: "col", class: "num" }, "95\u00a0% CI"), el("th", { scope: "col", class: "num" }, "Change"))),
+    el("tbody", {}, ...rows));
+}
+
+function onRig() {
+  return page.session?.subject_on_rig ?? null;
+}
+
+/** Whether the newest calibration is the one the controller uses for this subject:
+ * from the rig while the subject is on it, else by the server's rule (a calibration
+ * stands while the record's mass and height are the ones it was made at). */
+function inUse(cal) {
+  const code = page.history.subject.code;
+  const rig = onRig();
+  if (rig && rig.subject_id === page.id) {
+    if (rig.calibration_id === cal.id) return { used: true, title: `the controller uses it: ${code} is on the rig` };
+    return { used: false, title: rig.stale ?? "the controller does not use it" };
+  }
+  const { body_mass_kg: mass, height_m: height } = page.history.subject;
+  if (cal.body_mass_kg !== mass || cal.height_m !== height) {
+    return {
+      used: false,
+      title: `made at ${plain(cal.body_mass_kg)} kg and ${plain(cal.height_m)} m; the record has changed since: calibrate again`,
+    };
+  }
+  return { used: true, title: `used whenever ${code} is on the rig` };
+}
+
+function renderCalibrations(calibrations) {
+  $("calibrations").textContent = calibrations.length
+    ? "Stored calibrations, newest first: the newest is the one the controller uses."
+    : "No calibrations recorded yet.";
+  const items = calibrations.map((cal, i) => {
+    const use = i === 0 ? inUse(cal) : { used: false, title: "replaced by a newer calibration" };
+    const mark = i === 0
+      ? el("span", { class: `sp-use ${use.used ? "used" : "stale"}`, title: use.title }, use.used ? "in use" : "not in use")
+      : el("span", { class: "sp-use old", title: use.title }, "replaced");
+    const item = el("details", { class: "sp-cal-item", "data-calibration": cal.id, open: page.open.has(cal.id) },
+      el("summary", {},
+        el("span", { class: "sp-cal-id" }, `#${cal.id}`), " ",
+        el("span", { class: "sp-when" }, when(cal.created_at)), " ", mark,
+        el("span", { class: "sp-cal-res" }, `residual ${residuals(cal)}`)),
+      i === 0 && !use.used ? el("p", { class: "note warn" }, `Not used: ${use.title}.`) : null,
+      el("p", { class: "hint" }, `Made at ${plain(cal.body_mass_kg)} kg and ${plain(cal.height_m)} m; the routine took ` +
+        `${cal.duration_s.toFixed(0)} s of robot time; the residual is the fit's RMS over the held postures.`),
+      calibrationTable(cal));
+    item.addEventListener("toggle", () => {
+      if (item.open) page.open.add(cal.id);
+      else page.open.delete(cal.id);
+    });
+    return item;
+  });
+  $("cal-list").replaceChildren(...items);
+  page.listKey = rigKey();
+}
+
+/** What of the rig the list's marks depend on. */
+function rigKey() {
+  const rig = onRig();
+  return rig ? `${rig.subject_id}|${rig.calibration_id}|${rig.stale}` : "";
+}
+
+function renderRig() {
+  const rig = onRig();
+  const code = page.history.subject.code;
+  const here = rig?.subject_id === page.id;
+  let words;
+  if (!rig) words = "–";
+  else if (rig.subject_id === null) words = "no subject (the paper's mean subject)";
+  else {
+    const whose = `${rig.code}${here ? " (this subject)" : ""}`;
+    words = rig.calibration_id === null
+      ? `${whose}, anthropometric estimate`
+      : `${whose}, calibrated ${when(rig.calibrated_at)} (#${rig.calibration_id})`;
+  }
+  const stale = rig?.stale ? ` · its calibration is not used: ${rig.stale}` : "";
+  // Rewritten only when it changes: it is a live region, read out when it does.
+  if ($("rig-now").textContent !== `On the rig: ${words}${stale}`) {
+    $("rig-now").replaceChildren("On the rig: ", el("strong", {}, words),
+      ...(stale ? [el("span", { class: "sp-stale" }, stale)] : []));
+  }
+  $("rig-put").textContent = here && rig.stale ? `Put ${code} on the rig again` : `Put ${code} on the rig`;
+  const s = page.session;
+  const why = !s ? "the server cannot be reached"
+    : s.calibrating ? "a calibration runs; the subject on the rig stays until it ends"
+    : s.blind ? `blind session #${s.blind.session_id} is running; the subject on the rig stays until it ends`
+    : s.walking ? "the subject on the rig is walking: stop walking first (on the console)"
+    : here && !rig.stale ? `${code} is on the rig already`
+    : null;
+  gate($("rig-put"), why);
+  const shown = why !== null && !(here && !rig.stale);
+  $("rig-why").hidden = !shown;
+  $("rig-why").textContent = shown ? `Not now: ${why}.` : "";
+}
+
+function calibrateWhy() {
+  const s = page.session;
+  if (!s) return "the server cannot be reached";
+  if (s.calibrating) {
+    if (page.status?.subject_id === page.id) return "this subject's calibration is running";
+    const other = s.subject_on_rig.code;
+    return `${other ? `subject ${other}` : "another subject"} is being calibrated; wait for it or abort it on its page`;
+  }
+  if (s.blind || s.blinded) return `blind session #${s.blind?.session_id ?? ""} is running: calibrate once it is complete or aborted`;
+  if (s.walking) return "the subject is walking: stop walking first (on the console)";
+  if (s.safety_state === "estop") return "the e-stop is engaged: reset it on the console first";
+  if (s.safety_state === "fault") return "the rig is in a fault: clear its cause and reset it on the console first";
+  return null;
+}
+
+function renderGates() {
+  const why = calibrateWhy();
+  gate($("cal-start"), why);
+  // While its own run is shown the progress says it; any other reason is said in words.
+  const shown = why !== null && !page.watching;
+  $("cal-why").hidden = !shown;
+  $("cal-why").textContent = shown ? `Not now: ${why}.` : "";
+  renderRig();
+}
+
+function renderRun(status) {
+  const running = RUNNING.includes(status.state);
+  $("cal-run").hidden = !running;
+  if (!running) return;
+  const fraction = status.state === "identifying" ? 1 : Math.min(1, Math.max(0, status.progress));
+  $("cal-run-code").textContent = page.history.subject.code;
+  $("cal-progress").value = fraction;
+  $("cal-percent").textContent = `${Math.floor(100 * fraction)}\u00a0%`;
+  $("cal-step").textContent = status.step || "starting";
+  $("cal-time").textContent = status.duration_s > 0
+    ? `${Math.floor(status.elapsed_s)} s of ${Math.round(status.duration_s)} s`
+    : "about a minute";
+  gate($("cal-abort"), status.state === "running" ? null : "the measurements are done: the fit takes a moment");
+}
+
+function renderOutcome(status) {
+  const box = $("cal-outcome");
+  const code = page.history.subject.code;
+  box.hidden = false;
+  if (status.state === "done") {
+    const cal = status.calibration;
+    const rig = onRig();
+    box.className = "sp-cal-outcome done";
+    box.replaceChildren(...[
+      el("p", {}, el("strong", {}, `Calibration #${status.calibration_id} stored: in use from now on`),
+        ` whenever ${code} is on the rig${rig?.subject_id === page.id ? ` (${code} is on it now)` : ""}.`),
+      cal ? el("p", {}, `RMS fit residual: ${residuals(cal)}.`) : null,
+      cal ? calibrationTable(cal) : null,
+    ].filter(Boolean));
+  } else if (status.state === "refused") {
+    box.className = "sp-cal-outcome refused";
+    box.replaceChildren(el("div", { class: "note warn", role: "alert" },
+      el("p", {}, el("strong", {}, "Calibration refused: "), sentence(status.reason ?? "the fit is not to be used")),
+      status.advice ? el("p", {}, el("strong", {}, "What to do: "), sentence(status.advice)) : null,
+      el("p", {}, "Nothing was stored: the controller keeps the estimate it had.")));
+  } else {
+    box.className = "sp-cal-outcome aborted";
+    box.replaceChildren(el("div", { class: "note warn" },
+      el("p", {}, el("strong", {}, "Calibration aborted: "), sentence(status.reason ?? "it did not finish"), " Nothing was stored.")));
+  }
+}
+
+async function showStatus(status) {
+  page.status = status;
+  const mine = status.subject_id === page.id;
+  if (mine && RUNNING.includes(status.state)) {
+    if (!page.watching) $("cal-outcome").hidden = true;
+    page.watching = true;
+    renderRun(status);
+    return;
+  }
+  $("cal-run").hidden = true;
+  if (!page.watching) return;
+  page.watching = false;
+  if (!mine) return;
+  renderOutcome(status);
+  if (status.state === "done") {
+    // The stored calibration joins the list, marked by the rig that now uses it.
+    try {
+      page.session = await api("GET", "/api/session");
+    } catch {
+      // The next poll reads it.
+    }
+    await load();
+  }
+}
+
+/** Poll the rig (and a routine while one runs): fast while one runs, slowly otherwise. */
+async function follow() {
+  // One chain of polls: a call after a click replaces the one that was waiting.
+  clearTimeout(page.polling);
+  const chain = (page.chain ?? 0) + 1;
+  page.chain = chain;
+  try {
+    page.session = await api("GET", "/api/session");
+    if (page.session.calibrating || page.watching || page.status === null) {
+      await showStatus(await api("GET", "/api/calibration"));
+    }
+  } catch (error) {
+    if (error.status === 401) return; // the sign-in form says so
+    page.session = null;
+  }
+  if (chain !== page.chain) return;
+  renderGates();
+  if (rigKey() !== page.listKey) renderCalibrations(page.history.calibrations);
+  page.polling = setTimeout(follow, page.watching || page.session?.calibrating ? FAST_MS : SLOW_MS);
+}
+
+$("cal-start").addEventListener("click", async () => {
+  $("cal-start").disabled = true;
+  try {
+    const status = await api("POST", `/api/subjects/${page.id}/calibration`);
+    page.watching = false;
+    $("cal-outcome").hidden = true;
+    await showStatus(status);
+  } catch (error) {
+    failed("Starting the calibration", error);
+  }
+  follow();
+});
+
+$("cal-abort").addEventListener("click", async () => {
+  $("cal-abort").disabled = true;
+  try {
+    await showStatus(await api("POST", "/api/calibration/abort"));
+  } catch (error) {
+    failed("Aborting the calibration", error);
+  }
+  follow();
+});
+
+$("rig-put").addEventListener("click", async () => {
+  $("rig-put").disabled = true;
+  try {
+    const rig = await api("PUT", "/api/rig/subject", { subject_id: page.id });
+    showMessage(rig.calibration_id === null
+      ? `${rig.code} is on the rig, with the anthropometric estimate of the leg${rig.stale ? ` (${rig.stale})` : ""}; the world is the Earth.`
+      : `${rig.code} is on the rig, with calibration #${rig.calibration_id}; the world is the Earth.`, "info", "rig");
+  } catch (error) {
+    failed(`Putting ${page.history.subject.code} on the rig`, error, "", "rig");
+  }
+  follow();
+});
 
 // -- e-stop -----------------------------------------------------------------------------------
 
