@@ -3,7 +3,7 @@
 // blind.js (the blind test). Everything goes through the REST API with the token.
 
 import {
-  api, clearFormErrors, currentToken, failed, keepToken, numberOrText, setToken, showFormErrors, showMessage, takeToken,
+  api, clearFormErrors, currentToken, el, failed, keepToken, numberOrText, setToken, showFormErrors, showMessage, takeToken,
 } from "/lib.js";
 import { Panels, percent } from "/panels.js";
 import { BlindPanel } from "/blind.js";
@@ -88,6 +88,34 @@ function renderWalk(session) {
   $("st-walking").textContent = `${clockTime(dose.walking_time_s)} · ${dose.strides} ${dose.strides === 1 ? "stride" : "strides"}`;
 }
 
+/** When a calibration was made: its time today ("14:03"), else its date. */
+function calibratedWhen(iso) {
+  const date = new Date(iso);
+  const two = (n) => String(n).padStart(2, "0");
+  return date.toDateString() === new Date().toDateString()
+    ? `${two(date.getHours())}:${two(date.getMinutes())}`
+    : `${date.getFullYear()}-${two(date.getMonth() + 1)}-${two(date.getDate())}`;
+}
+
+/** Who is on the rig and which estimate of the leg the controller uses; "Calibrating"
+ * while the routine runs. */
+function renderRig(session) {
+  const rig = session.subject_on_rig;
+  const node = $("st-rig");
+  // Who, in bold, then the estimate: "S01, calibrated 14:03".
+  const [who, what] = session.calibrating ? ["Calibrating", ` ${rig.code ?? ""}`]
+    : rig.subject_id === null ? ["no subject", " (paper's mean subject)"]
+    : rig.calibration_id === null ? [`${rig.code},`, " anthropometric estimate"]
+    : [`${rig.code},`, ` calibrated ${calibratedWhen(rig.calibrated_at)}`];
+  node.replaceChildren(el("strong", {}, who), what);
+  node.title = session.calibrating
+    ? `the robot is calibrating ${rig.code}'s leg; follow it on the subject's page (Stop or the e-stop ends it)`
+    : rig.subject_id === null ? "the leg is the paper's mean subject (70.2 kg, 1.746 m)"
+    : rig.calibration_id === null ? `the controller uses the anthropometric estimate of ${rig.code}'s leg${rig.stale ? `: ${rig.stale}` : ""}`
+    : `the controller uses calibration #${rig.calibration_id} of ${rig.code}, made ${new Date(rig.calibrated_at).toLocaleString()}`;
+  node.classList.toggle("warn", Boolean(rig.stale) || session.calibrating);
+}
+
 function renderStatus() {
   const { health, session } = app;
   const rate = $("st-rate");
@@ -133,8 +161,10 @@ function renderStatus() {
       : session.blinded ? "a blinded trial is on: the world is not shown"
       : world ? `${world.name} at intensity ${percent(dose.value)}${dose.requested === "auto" ? " (auto)" : ""}; at most ${percent(dose.a_max)} at ${session.settings.walking_speed_m_s.toFixed(2)} m/s` : "";
     renderWalk(session);
+    renderRig(session);
     describeSettings();
     const extra = [];
+    if (session.subject_on_rig.stale) extra.push(`${session.subject_on_rig.code}'s calibration is not used: ${session.subject_on_rig.stale}`);
     if (["fault", "estop", "rig_down"].includes(state.key)) {
       extra.push(`${state.words}: ${state.cause}. ${state.next}`);
     }

@@ -79,7 +79,7 @@ export class Panels {
       if (this.settingsKey !== null) clearFormErrors($("intensity-form")); // about the old a_max
     }
     this.settingsKey = settingsKey;
-    this.markCurrentWorld(session);
+    this.markCurrentWorld(session, app.state?.why.worlds ?? (session.blinded ? BLINDED : null));
     this.showIntensity(session);
     const rec = session.recording_id;
     $("rec-state").textContent = rec === null ? "Not recording." : `Recording #${rec} is running.`;
@@ -240,13 +240,13 @@ export class Panels {
     return wrap;
   }
 
-  markCurrentWorld(session) {
+  markCurrentWorld(session, why) {
     const current = session.blinded ? null : session.environment?.slug;
     for (const card of document.querySelectorAll(".world-card")) {
       const on = card.dataset.slug === current;
       card.setAttribute("aria-pressed", String(on));
       card.querySelector(".on").hidden = !on;
-      gate(card, session.blinded ? BLINDED : null);
+      gate(card, why); // blinded, or a calibration runs
     }
   }
 

@@ -90,12 +90,18 @@ export function deriveState(health, session, offline = false) {
     answersIn = trial === "presenting" ? blind.answers_unlock_in_s : 0;
   }
   const now = words.toLowerCase();
+  // A calibration routine owns the robot until it ends (the subject's page follows it).
+  const calibrating = session.calibrating
+    ? `${session.subject_on_rig?.code ?? "a subject"} is being calibrated; wait for it or abort it on the subject's page`
+    : null;
   const why = {
     start: stopped ? `${STOPPED[key]}: ${NEXT_STEP[key][0].toLowerCase()}${NEXT_STEP[key].slice(1)}`
+      : calibrating ? calibrating
       : key === "walking" ? "the subject is already walking"
       : key === "stopping" ? "the stop is still under way: the torque ramps to zero"
       : null,
-    stop: key === "walking" ? null : "the subject is not walking",
+    // Stop also ends a calibration (nothing is stored).
+    stop: key === "walking" || calibrating ? null : "the subject is not walking",
     reset: !stopped ? "nothing to reset: there is no fault or e-stop"
       : ramping ? "the torque is still ramping to zero; reset once it is done"
       : null,
@@ -106,8 +112,8 @@ export function deriveState(health, session, offline = false) {
     answer: trial === null ? "no trial is waiting for an answer"
       : answersIn > 0 ? `answers unlock in ${Math.ceil(answersIn)} s, ${blind.answers_unlock_in_s < blind.trial_ends_in_s - 0.1 ? "after the minimum exposure" : "when the presentation ends"}`
       : null,
-    settings: session.blind ? "a blind session fixed the speed and the support until it ends" : null,
-    worlds: session.blinded ? "a blind session hides the world until it ends" : null,
+    settings: session.blind ? "a blind session fixed the speed and the support until it ends" : calibrating,
+    worlds: session.blinded ? "a blind session hides the world until it ends" : calibrating,
   };
   return { key, words, tone, cause, next: NEXT_STEP[key] ?? "", trial, answersIn, why };
 }
