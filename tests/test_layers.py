@@ -85,7 +85,19 @@ def test_every_module_is_read():
 LAYERS = {
     "exo_core.model": ("exo_core.model", "exo_core.errors"),
     "exo_core.rig": ("exo_core.model", "exo_core.rig", "exo_core.errors"),
-    "exo_core.study": ("exo_core.model", "exo_core.rig", "exo_core.study", "exo_core.errors"),
+    "exo_core.calibration": (
+        "exo_core.model",
+        "exo_core.rig",
+        "exo_core.calibration",
+        "exo_core.errors",
+    ),
+    "exo_core.study": (
+        "exo_core.model",
+        "exo_core.rig",
+        "exo_core.calibration",
+        "exo_core.study",
+        "exo_core.errors",
+    ),
 }
 
 

@@ -106,14 +106,18 @@ class Calibrations:
             runtime.check_calibration_allowed()
             runtime.load_subject(subject_id)
             self._start_when_still()
+            now = runtime.rig_call("calibration_status") or {}
             self._status = CalibrationStatus(
                 state=RUNNING,
                 subject_id=subject_id,
-                step="starting",
+                step=now.get("step", "starting"),
+                duration_s=now.get("duration_s", 0.0),
                 started_at=datetime.now(UTC),
             )
+            # The fit is against the record as it is now: an edit meanwhile (mass,
+            # height) must not change what this routine is compared with.
             self._monitor = threading.Thread(
-                target=self._follow, args=(subject_id,), name="exoworlds-calibration", daemon=True
+                target=self._follow, args=(subject,), name="exoworlds-calibration", daemon=True
             )
             self._monitor.start()
             log.info("calibration of subject %d started", subject_id)
@@ -150,8 +154,9 @@ class Calibrations:
         with self._lock:
             self._status = replace(self._status, **changes)
 
-    def _follow(self, subject_id: int) -> None:
+    def _follow(self, subject) -> None:
         runtime = self._runtime
+        subject_id = subject.id
         try:
             while True:
                 time.sleep(POLL_S)
@@ -173,15 +178,15 @@ class Calibrations:
                     break
             self._set(state=IDENTIFYING, step="fitting the leg's model")
             collected = runtime.rig_call("calibration_collected")
-            self._identify(subject_id, collected)
+            self._identify(subject, collected)
         except Exception as error:  # the rig died, the database failed: say so, store nothing
             log.exception("calibration of subject %d failed", subject_id)
             self._set(state=ABORTED, reason=f"{type(error).__name__}: {error}", step="aborted")
 
-    def _identify(self, subject_id: int, collected) -> None:
+    def _identify(self, subject, collected) -> None:
         runtime = self._runtime
+        subject_id = subject.id
         config = runtime.rig_config
-        subject = runtime.store.get_subject(subject_id)
         anthropometric = runtime.anthropometric_estimate(subject)
         controller = config.controller
         _, links = controller_estimates(config)

@@ -442,7 +442,28 @@ class Runtime:
 
     @property
     def on_rig(self) -> OnRig:
-        return self._on_rig
+        """The subject on the rig; ``stale`` says so as soon as the subject's record no
+        longer matches the calibration in force (it stays in force until the subject is
+        put on the rig again)."""
+        on_rig = self._on_rig
+        if on_rig.subject_id is None or on_rig.calibration_id is None or on_rig.stale:
+            return on_rig
+        subject = self.store.get_subject(on_rig.subject_id)
+        calibration = self.store.get_calibration(on_rig.calibration_id)
+        if subject is None or calibration is None:
+            return on_rig
+        if (calibration.body_mass_kg, calibration.height_m) != (
+            subject.body_mass_kg,
+            subject.height_m,
+        ):
+            return replace(
+                on_rig,
+                stale=f"calibration {calibration.id} was made at {calibration.body_mass_kg:g} "
+                f"kg and {calibration.height_m:g} m and the subject's record has changed "
+                "since: put the subject on the rig again (the table's estimate) and "
+                "calibrate again",
+            )
+        return on_rig
 
     @property
     def rig_config(self) -> RigConfig:
@@ -477,8 +498,8 @@ class Runtime:
         if (latest.body_mass_kg, latest.height_m) != (subject.body_mass_kg, subject.height_m):
             return None, (
                 f"calibration {latest.id} was made at {latest.body_mass_kg:g} kg and "
-                f"{latest.height_m:g} m and the subject's record has changed since: "
-                "calibrate again"
+                f"{latest.height_m:g} m and the subject's record has changed since: the "
+                "table's estimate is used; calibrate again"
             )
         return latest, None
 
@@ -499,13 +520,15 @@ class Runtime:
         )
 
     def check_calibration_allowed(self) -> None:
-        """ConflictError unless a calibration may start now: not blinded, no blind
-        session pending or running, the subject not walking, no fault or e-stop."""
-        running = self.store.running_blind_session()
-        if self.redactor.scope is not None or running is not None:
+        """ConflictError unless a calibration may start now: no blind session pending or
+        running, the subject not walking, no fault or e-stop."""
+        scope = self.redactor.scope
+        open_session = scope.session_id if scope is not None else self.store.open_blind_session()
+        if open_session is not None:
             raise ConflictError(
-                f"blind session {running or self.redactor.scope.session_id} is running; a "
-                "calibration cannot start until it is complete or aborted"
+                f"blind session {open_session} is pending or running, and it records the "
+                "calibration in force: a calibration cannot start until it is complete or "
+                "aborted"
             )
         if self.walking:
             raise ConflictError("the subject is walking: stop walking before calibrating")
@@ -530,10 +553,6 @@ class Runtime:
                     f"blind session {scope.session_id} is running; the subject on the rig "
                     "stays until it is complete or aborted"
                 )
-            if self.walking:
-                raise ConflictError(
-                    "the subject is walking; stop walking before another subject is put on the rig"
-                )
             if subject_id is None:
                 config, on_rig = self._base_config, OnRig()
             else:
@@ -549,7 +568,7 @@ class Runtime:
                     None if calibration is None else calibration.created_at,
                     stale,
                 )
-            if on_rig == self._on_rig and config == self._config:
+            if on_rig == self.on_rig and config == self._config:
                 return on_rig  # already there, as it would be loaded
             if self.walking:
                 raise ConflictError(

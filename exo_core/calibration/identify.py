@@ -27,6 +27,7 @@ them the girths (volume radii, for buoyancy's volume and the drag) and inertias.
 """
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from types import SimpleNamespace
 
@@ -43,8 +44,7 @@ from exo_core.rig.controller import FrictionEstimate, frame_compensation
 AIR_WEIGHT_M_S2 = EARTH_G_M_S2 * (1.0 - PRESETS["earth"].buoyancy_ratio)
 GRAVITY_FIELDS = ("x1", "y1", "x2", "y2")
 FIELDS = (*GRAVITY_FIELDS, *RECORD_FIELDS)
-# Where the fit starts (the anthropometric leg, Riener and Edrich's mean moments) and
-# what it may reach.
+# What the fit may reach.
 _LOW = (0.0, -1.0, 0.0, -1.0, *(0.0,) * TERMS, *(0.2,) * TERMS, -20.0, -20.0)
 _HIGH = (50.0, 1.0, 20.0, 1.0, *(20.0,) * TERMS, *(5.0,) * TERMS, 20.0, 20.0)
 
@@ -57,6 +57,10 @@ PLAUSIBLE_RATIO = (0.6, 1.6)  # of the anthropometric value
 CONFIDENCE = 0.95
 COULOMB_SMOOTHING_RAD_S = 0.05  # the controller's friction law (frame_compensation)
 SWING_MOVING_RAD_S = 0.05
+# A held posture the leg sags from by more than this is left out (see _reached); the
+# spring to the target leaves it a few degrees short anyway.
+REACH_TOLERANCE_RAD = math.radians(6.0)
+MAX_UNREACHED = 3
 
 
 class CalibrationRefused(Exception):
@@ -83,9 +87,10 @@ class Identification:
     coulomb_nm: tuple[Value, Value]
     viscous_nm_s_rad: tuple[Value, Value]
     residual_nm: tuple[float, float]  # RMS over the holds, hip and knee
-    holds: int
+    holds: int  # the postures fitted
     duration_s: float
     anthropometric: LegModel
+    left_out: int = 0  # postures the leg did not reach (see _reached)
 
     @property
     def passive(self) -> PassiveMoments:
@@ -148,6 +153,7 @@ class Identification:
             "parameters": {k: dataclasses.asdict(v) for k, v in self.parameters.items()},
             "residual_nm": {"hip": self.residual_nm[0], "knee": self.residual_nm[1]},
             "holds": self.holds,
+            "left_out": self.left_out,
             "duration_s": self.duration_s,
             "estimate": leg_values(leg),
             "anthropometric": leg_values(self.anthropometric),
@@ -249,9 +255,9 @@ def identify(
 ) -> Identification:
     """The leg and the frame's friction from ``collected`` (see the module docstring);
     CalibrationRefused if the fit is not to be used."""
-    holds = collected.holds
+    _check_still(collected.holds)
+    holds = _reached(collected.holds, cuff_stiffness_nm_rad)
     n = len(holds)
-    _check_still(holds)
     measured = holds[:, 2:4]
     theta1 = holds[:, 0] - measured[:, 0] / cuff_stiffness_nm_rad[0]
     theta2 = holds[:, 1] - measured[:, 1] / cuff_stiffness_nm_rad[1]
@@ -260,10 +266,7 @@ def identify(
         hip, knee = hold_model(SimpleNamespace(**dict(zip(FIELDS, x, strict=True))), theta1, theta2)
         return np.concatenate([hip - measured[:, 0], knee - measured[:, 1]])
 
-    start = np.array(
-        [getattr(anthropometric, name) for name in GRAVITY_FIELDS]
-        + list(PassiveMoments().record_values().values())
-    )
+    start = _projected_start(theta1, theta2, measured)
     fit = least_squares(residuals, np.clip(start, _LOW, _HIGH), bounds=(_LOW, _HIGH), x_scale="jac")
     error = fit.fun.reshape(2, n)
     rms = tuple(float(v) for v in np.sqrt(np.mean(error**2, axis=1)))
@@ -276,7 +279,7 @@ def identify(
             f"the leg's model does not fit the held postures (residual {rms[0]:.2f} Nm at the "
             f"hip, {rms[1]:.2f} Nm at the knee; at most {RESIDUAL_MAX_NM} Nm is accepted)",
             "Ask the subject to let the leg hang loose throughout, check the cuffs and the "
-            "segment lengths set on the frame, then calibrate again",
+            "segment lengths set on the frame, then calibrate again.",
         )
     for name in ("x1", "x2"):
         value, a = parameters[name], getattr(anthropometric, name)
@@ -286,14 +289,14 @@ def identify(
                 f"the identified {name} is {value.value:.3f} kg m, {100 * (ratio - 1):+.0f} % "
                 f"from the anthropometric {a:.3f} kg m: implausible for this subject's size",
                 "Check the subject's recorded body mass and height and the frame's segment "
-                "lengths, then calibrate again",
+                "lengths, then calibrate again.",
             )
         if not value.ci95 <= MASS_MOMENT_CI_MAX * value.value:
             raise CalibrationRefused(
                 f"{name} is poorly determined (+-{100 * value.ci95 / value.value:.1f} % at 95 %, "
                 f"at most {100 * MASS_MOMENT_CI_MAX:.0f} % is accepted)",
                 "Calibrate again with the subject relaxed; if it recurs, check that the frame "
-                "reaches the postures (its range of motion)",
+                "reaches the postures (its range of motion).",
             )
     coulomb, viscous = _friction(collected.swing, links)
     return Identification(
@@ -302,9 +305,69 @@ def identify(
         viscous_nm_s_rad=viscous,
         residual_nm=rms,
         holds=n,
+        left_out=len(collected.holds) - n,
         duration_s=collected.duration_s,
         anthropometric=anthropometric,
     )
+
+
+STEEPNESS = tuple(f"passive_steepness{i}" for i in range(TERMS))
+LINEAR = tuple(name for name in FIELDS if name not in STEEPNESS)
+# The model is linear in everything but the steepness factors: for given ones, least
+# squares gives the rest exactly. Searching the five factors alone (variable projection)
+# from a few starts finds the global fit where the full search from the mean curves
+# could stop in a local one (1 of 20 simulated subjects: x1 12 % off, residual 0.16 Nm).
+STEEPNESS_STARTS = (1.0, 0.8, 1.25)
+
+
+def _columns(steepness, theta1, theta2) -> np.ndarray:
+    """The model's column for each linear parameter, at these steepness factors."""
+    columns = []
+    for name in LINEAR:
+        values = dict.fromkeys(FIELDS, 0.0) | dict(zip(STEEPNESS, steepness, strict=True))
+        values[name] = 1.0
+        hip, knee = hold_model(SimpleNamespace(**values), theta1, theta2)
+        columns.append(np.concatenate([hip, knee]))
+    return np.column_stack(columns)
+
+
+def _projected_start(theta1, theta2, measured) -> np.ndarray:
+    """The full fit's start: the best steepness factors with the linear rest solved."""
+    target = np.concatenate([measured[:, 0], measured[:, 1]])
+
+    def projected(steepness: np.ndarray) -> np.ndarray:
+        a = _columns(steepness, theta1, theta2)
+        return a @ np.linalg.lstsq(a, target, rcond=None)[0] - target
+
+    best = min(
+        (
+            least_squares(projected, np.full(TERMS, factor), bounds=(0.2, 5.0))
+            for factor in STEEPNESS_STARTS
+        ),
+        key=lambda fit: fit.cost,
+    )
+    a = _columns(best.x, theta1, theta2)
+    linear = dict(zip(LINEAR, np.linalg.lstsq(a, target, rcond=None)[0], strict=True))
+    steep = dict(zip(STEEPNESS, best.x, strict=True))
+    return np.array([linear[name] if name in linear else steep[name] for name in FIELDS])
+
+
+def _reached(holds: np.ndarray, stiffness: tuple[float, float]) -> np.ndarray:
+    """The holds whose posture the leg reached. One that needs more than the render
+    limit (a heavy leg held straight out, with tight hamstrings) sags under it, still
+    settling when it is averaged: it is left out. Refused if more than a few are."""
+    leg = holds[:, 0:2] - holds[:, 2:4] / np.array(stiffness)
+    off = np.abs(leg - holds[:, 8:10]).max(axis=1)
+    reached = holds[off <= REACH_TOLERANCE_RAD]
+    if len(holds) - len(reached) > MAX_UNREACHED:
+        raise CalibrationRefused(
+            f"the leg did not reach {len(holds) - len(reached)} of {len(holds)} postures "
+            f"(off by up to {math.degrees(off.max()):.0f} degrees; at most {MAX_UNREACHED} may "
+            "be missed): the robot could not hold it there",
+            "Check that nothing blocks the leg or the frame and that the subject does not "
+            "resist, then calibrate again.",
+        )
+    return reached
 
 
 def _check_still(holds: np.ndarray) -> None:
@@ -316,7 +379,7 @@ def _check_still(holds: np.ndarray) -> None:
             f"to {spread.max():.2f} Nm, one standard deviation; a relaxed leg varies by less "
             f"than {HOLD_SD_MAX_NM} Nm): the subject did not relax, or a cuff or sensor moved",
             "Ask the subject to let the leg hang loose and neither help nor resist the robot, "
-            "check that the cuffs are snug, then calibrate again",
+            "check that the cuffs are snug, then calibrate again.",
         )
 
 

@@ -144,8 +144,9 @@ class Collected:
     """What the routine measured, from the encoders, load cells and drives only.
 
     ``holds``: per hold, the means over its averaged part of the frame's angles (rad),
-    the load cells (Nm) and the velocity (rad/s), and the load cells' standard
-    deviation (Nm), rows of (q1, q2, tau1, tau2, omega1, omega2, sd1, sd2). ``swing``: per
+    the load cells (Nm) and the velocity (rad/s), the load cells' standard deviation
+    (Nm) and the pose the leg was to hold (rad), rows of (q1, q2, tau1, tau2, omega1,
+    omega2, sd1, sd2, target1, target2). ``swing``: per
     tick of the swing, (q1, q2, w1, w2, tau_int1, tau_int2, motor1, motor2, the plan's
     acceleration alpha1, alpha2).
     """
@@ -266,7 +267,7 @@ class CalibrationRun:
         self._hold_samples = []
         mean = a.mean(axis=0)
         spread = a[:, 2:4].std(axis=0)
-        self._hold_rows.append((*mean, *spread))
+        self._hold_rows.append((*mean, *spread, *segment.pose))
 
     def collected(self) -> Collected:
         """What a finished routine measured."""

@@ -91,7 +91,7 @@ def test_edit_a_subject_and_see_its_history(server, pages):
 
     # Edit with a decimal comma; the audit trail shows the change and its reason.
     page.click("#edit-open")
-    expect(page.locator("#leg-note")).to_contain_text("not change the simulated leg")
+    expect(page.locator("#leg-note")).to_contain_text("makes a calibration stale")
     for label in ("Body mass (kg)", "Height (m)"):
         expect(page.get_by_label(label)).to_be_visible()
     page.fill("#e-mass", "72,5")

@@ -86,7 +86,7 @@ def _synthetic_holds(truth: dict, noise_nm: float, rng) -> Collected:
         hip, knee = hold_model(type("P", (), truth), theta1, theta2)
         tau = np.array([hip, knee]) + noise_nm * rng.standard_normal(2)
         q = (theta1 + tau[0] / 3000.0, theta2 + tau[1] / 2000.0)  # through the cuffs
-        rows.append((*q, *tau, 0.0, 0.0, 0.08, 0.08))
+        rows.append((*q, *tau, 0.0, 0.0, 0.08, 0.08, theta1, theta2))
     swing = np.zeros((0, 10))
     return Collected(np.array(rows), swing, 58.0)
 
@@ -113,6 +113,16 @@ def test_the_fit_recovers_a_leg_from_its_holds_and_refuses_holds_that_moved():
     assert found.viscous_nm_s_rad[0].value == pytest.approx(0.3, rel=1e-6)
     assert max(found.residual_nm) < 0.01
     assert set(found.parameters) == set(FIELDS)
+    assert (found.holds, found.left_out) == (16, 0)
+
+    # A posture the leg sagged from (held under the render limit) is left out of the fit.
+    sagged = _synthetic_holds(truth, 0.003, rng)
+    sagged.swing = collected.swing
+    sagged.holds[15, 2] += 1.5  # still settling, off the model
+    sagged.holds[15, 8] += math.radians(12.0)  # 12 degrees short of its target
+    kept = identify(sagged, person.anthropometric_estimate(), (3000.0, 2000.0), links)
+    assert (kept.holds, kept.left_out) == (15, 1)
+    assert kept.parameters["x1"].value == pytest.approx(truth["x1"], rel=2e-3)
 
     moved = _synthetic_holds(truth, 0.003, rng)
     moved.holds[3, 6] = 2 * HOLD_SD_MAX_NM

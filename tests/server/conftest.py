@@ -47,12 +47,18 @@ def client(settings):
         yield test_client
 
 
-def make_subject(client: TestClient, code: str = "S01") -> int:
+def make_subject(client: TestClient, code: str = "S01", on_rig: bool = True) -> int:
+    """A registered subject, put on the rig (as a session for it would, and as it must be
+    before it walks into one) unless ``on_rig`` is false."""
     response = client.post(
         "/api/subjects", json={"code": code, "body_mass_kg": 70.2, "height_m": 1.746}
     )
     assert response.status_code == 201, response.text
-    return response.json()["id"]
+    subject_id = response.json()["id"]
+    if on_rig:
+        placed = client.put("/api/rig/subject", json={"subject_id": subject_id})
+        assert placed.status_code == 200, placed.text
+    return subject_id
 
 
 def start_walking(client: TestClient) -> None:

@@ -26,7 +26,10 @@ def test_a_calibration_is_refused_while_walking_or_blinded_and_for_no_subject(cl
     start_walking(client)
     walking = client.post(f"/api/subjects/{subject}/calibration")
     assert walking.status_code == 409 and "walking" in walking.json()["detail"]
-    assert client.put("/api/rig/subject", json={"subject_id": subject}).status_code == 409
+    other = make_subject(client, "S02", on_rig=False)
+    assert client.put("/api/rig/subject", json={"subject_id": other}).status_code == 409
+    # The one on the rig is already there: putting it there again changes nothing.
+    assert client.put("/api/rig/subject", json={"subject_id": subject}).status_code == 200
     client.post("/api/session/stop")
     wait_for(lambda: not client.get("/api/state").json()["walking"], what="standing")
     session = client.post(
@@ -38,6 +41,17 @@ def test_a_calibration_is_refused_while_walking_or_blinded_and_for_no_subject(cl
     client.post(f"/api/blind-sessions/{session.json()['id']}/next")
     blinded = client.post(f"/api/subjects/{subject}/calibration")
     assert blinded.status_code == 409 and "blind session" in blinded.json()["detail"]
+    client.post(f"/api/blind-sessions/{session.json()['id']}/abort")
+    client.post("/api/session/stop")
+    wait_for(lambda: not client.get("/api/state").json()["walking"], what="standing")
+    pending = client.post(
+        "/api/blind-sessions",
+        json={"subject_id": subject, "environments": ["water", "moon"], "trial_duration_s": 1.0},
+    )
+    assert pending.status_code == 201
+    # A pending session records the calibration in force: none may start meanwhile.
+    waiting = client.post(f"/api/subjects/{subject}/calibration")
+    assert waiting.status_code == 409 and "pending" in waiting.json()["detail"]
     assert _status(client)["state"] == "idle"
 
 

@@ -169,6 +169,16 @@ class BlindSessionsMixin(StoreBase):
                 select(BlindSession.id).where(BlindSession.status == SESSION_RUNNING).limit(1)
             ).first()
 
+    def open_blind_session(self) -> int | None:
+        """The id of a session pending or running (not yet finished), the oldest."""
+        with self._reading() as db:
+            return db.scalars(
+                select(BlindSession.id)
+                .where(BlindSession.status.in_((SESSION_PENDING, SESSION_RUNNING)))
+                .order_by(BlindSession.id)
+                .limit(1)
+            ).first()
+
     def get_blind_session(self, session_id: int) -> BlindSessionRecord | None:
         """The session with all its trials, TRUE worlds included, or None."""
         with self._reading() as db:
