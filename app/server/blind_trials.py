@@ -65,6 +65,8 @@ class Rendering(Protocol):
     def read_ring(self) -> None: ...  # the ticks so far, under the scope they had
     @property
     def on_rig(self) -> Any: ...  # the subject on the rig and its calibration
+    @property
+    def rig_config(self) -> Any: ...  # the rig's configuration (that subject's leg)
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,7 +188,9 @@ class BlindTrials:
             if session.guesser == "virtual":
                 # The virtual subject's unblinded familiarization, before its first trial.
                 self._virtual.familiarize(
-                    session_id, tuple(w.at(session.intensity(w.slug)) for w in worlds)
+                    session_id,
+                    tuple(w.at(session.intensity(w.slug)) for w in worlds),
+                    self._rig.rig_config,
                 )
             previous = self.redactor.scope
             upcoming = next((t for t in session.trials if t.status == TRIAL_PENDING), None)

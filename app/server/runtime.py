@@ -188,6 +188,7 @@ class Runtime:
         self._virtual.start()
         self._stop.clear()
         self._start_rig()
+        self._restore_subject()
         self._housekeeper = threading.Thread(
             target=self._housekeep, name="exoworlds-housekeeping", daemon=True
         )
@@ -545,14 +546,7 @@ class Runtime:
         The world goes back to Earth. ConflictError while a blind session runs, a
         calibration runs or the subject walks; the rig process also refuses unless its
         drives are off and the subject stands still."""
-        self._refuse_while_calibrating("another subject cannot be put on the rig")
         with self.blind.lock:
-            scope = self.redactor.scope
-            if scope is not None:
-                raise ConflictError(
-                    f"blind session {scope.session_id} is running; the subject on the rig "
-                    "stays until it is complete or aborted"
-                )
             if subject_id is None:
                 config, on_rig = self._base_config, OnRig()
             else:
@@ -570,15 +564,45 @@ class Runtime:
                 )
             if on_rig == self.on_rig and config == self._config:
                 return on_rig  # already there, as it would be loaded
+            self._refuse_while_calibrating("another subject cannot be put on the rig")
+            scope = self.redactor.scope
+            if scope is not None:
+                raise ConflictError(
+                    f"blind session {scope.session_id} is running; the subject on the rig "
+                    "stays until it is complete or aborted"
+                )
             if self.walking:
                 raise ConflictError(
                     "the subject is walking; stop walking before another subject is put on the rig"
                 )
-            self._host.call("load_rig", config)
-            self._adopt(config)
-            self._on_rig = on_rig
-        log.info("subject on the rig: %s", on_rig.code or "the paper's mean subject")
+            self._put_on_rig(config, on_rig)
         return on_rig
+
+    def _put_on_rig(self, config: RigConfig, on_rig: OnRig) -> None:
+        self._host.call("load_rig", config)
+        self._adopt(config)
+        self._on_rig = on_rig
+        log.info("subject on the rig: %s", on_rig.code or "the paper's mean subject")
+
+    def _restore_subject(self) -> None:
+        """After a restart mid-session, the session's subject back on the (fresh) rig,
+        with the calibration the session recorded: its trials go on as they began."""
+        scope = self.redactor.scope
+        session = None if scope is None else self.store.get_blind_session(scope.session_id)
+        if session is None:
+            return
+        subject = self.store.get_subject(session.subject_id)
+        calibration = None
+        if session.calibration_id is not None:
+            calibration = self.store.get_calibration(session.calibration_id)
+        config = self._subject_config(subject, calibration)
+        on_rig = OnRig(
+            subject.id,
+            subject.code,
+            None if calibration is None else calibration.id,
+            None if calibration is None else calibration.created_at,
+        )
+        self._put_on_rig(config, on_rig)
 
     def use_calibration(self, record: CalibrationRecord) -> None:
         """The subject on the rig was just calibrated: the controller uses it now."""

@@ -57,13 +57,18 @@ class VirtualGuesser:
             self._pool.shutdown(cancel_futures=True)
             self._pool = None
 
-    def familiarize(self, session_id: int, worlds: Sequence[Environment]) -> None:
-        """One unblinded walk in each world; remembered, noisily, as templates."""
+    def familiarize(
+        self, session_id: int, worlds: Sequence[Environment], config: RigConfig | None = None
+    ) -> None:
+        """One unblinded walk in each world, on ``config`` (the rig as it is: the subject
+        on it and the controller's estimate; default the one it was made with);
+        remembered, noisily, as templates."""
         if self._session == session_id:
             return
         if self._pool is None:
             raise RuntimeError("the virtual guesser was not started")
-        profile = self._pool.submit(_familiar_profiles, self.config, list(worlds), self.seed)
+        config = config or self.config
+        profile = self._pool.submit(_familiar_profiles, config, list(worlds), self.seed)
         profile = profile.result()
         templates = {env.slug: profile[k] for k, env in enumerate(worlds)}
         self._perceiver = Perceiver.familiarize(templates, rng=self.seed + session_id)

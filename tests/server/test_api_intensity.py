@@ -86,7 +86,11 @@ def test_auto_renders_peanut_butter_within_the_actuators(client):
 
 def test_a_faster_speed_lowers_a_fixed_intensity_first_with_a_notice(client):
     start_walking(client)
-    client.put("/api/session/environment", json={"environment": "honey", "intensity": 1.0})
+    # 0.99: at 2 km/h the paper's mean subject renders 99.2 % of honey.
+    set_honey = client.put(
+        "/api/session/environment", json={"environment": "honey", "intensity": 0.99}
+    )
+    assert set_honey.status_code == 200, set_honey.text
     expected = predict(PRESETS["honey"], RigConfig(), 1.0, 0.9).a_max
     started = time.monotonic()
     reply = client.put("/api/session/settings", json={"walking_speed_m_s": 1.0})
@@ -95,7 +99,7 @@ def test_a_faster_speed_lowers_a_fixed_intensity_first_with_a_notice(client):
     assert time.monotonic() - started >= 1.5  # the blend down ran before the speed changed
     assert body["intensity"]["value"] == pytest.approx(expected)
     assert body["intensity"]["requested"] == pytest.approx(expected)
-    assert "lowered from 100.0 %" in body["notice"] and "1.00 m/s" in body["notice"]
+    assert "lowered from 99.0 %" in body["notice"] and "1.00 m/s" in body["notice"]
     time.sleep(3.0)
     assert _limit_events(client) == []
     # Back to a slow walk: a fixed intensity stays where it was put.
@@ -109,6 +113,11 @@ def test_auto_follows_a_max_as_the_speed_changes(client):
     expected = predict(PRESETS["peanut_butter"], RigConfig(), 1.0, 0.9).a_max
     assert body["intensity"] == {"value": expected, "requested": "auto", "a_max": expected}
     assert "intensity auto, now" in body["notice"]
+
+
+def _pb_a_max(client) -> float:
+    """Peanut butter's a_max on the rig as it is now (its subject's leg)."""
+    return client.get("/api/environments/peanut_butter/feasibility").json()["a_max"]
 
 
 def _blind(client, subject_id=None, **fields):
@@ -128,7 +137,7 @@ def test_a_blind_session_fixes_every_worlds_intensity_at_creation(client):
     assert created.status_code == 201, created.text
     session = created.json()
     subject = session["subject_id"]
-    assert session["intensities"] == {"water": 0.5, "peanut_butter": PB_A_MAX}
+    assert session["intensities"] == {"water": 0.5, "peanut_butter": _pb_a_max(client)}
     assert session["walking_speed_m_s"] == pytest.approx(0.5556, abs=1e-4)
     assert session["body_weight_support"] == pytest.approx(0.9)
     refused = _blind(client, subject, intensities={"peanut_butter": 0.9})
@@ -143,8 +152,9 @@ def test_a_blind_session_fixes_every_worlds_intensity_at_creation(client):
 
 
 def test_a_blinded_trial_leaks_no_intensity_and_locks_the_settings(client):
+    subject = make_subject(client)  # on the rig before it walks into the session
     start_walking(client)
-    session = _blind(client, intensities={"water": 0.5}).json()
+    session = _blind(client, subject, intensities={"water": 0.5}).json()
     sid = session["id"]
     trial = client.post(f"/api/blind-sessions/{sid}/next")
     assert trial.status_code == 200 and trial.json()["intensity"] is None
@@ -177,16 +187,17 @@ def test_a_blinded_trial_leaks_no_intensity_and_locks_the_settings(client):
     done = client.get(f"/api/blind-sessions/{sid}").json()
     assert done["status"] == "complete"
     by_world = {t["world"]: t["intensity"] for t in done["trials"]}
-    assert by_world == {"water": 0.5, "peanut_butter": PB_A_MAX}
+    assert by_world == {"water": 0.5, "peanut_butter": _pb_a_max(client)}
     results = client.get(f"/api/blind-sessions/{sid}/results").json()
-    assert results["intensities"] == {"water": [0.5], "peanut_butter": [PB_A_MAX]}
+    assert results["intensities"] == {"water": [0.5], "peanut_butter": [_pb_a_max(client)]}
     # Unlocked with the session's end.
     assert client.put("/api/session/settings", json={"walking_speed_m_s": 1.0}).status_code == 200
 
 
 def test_a_session_runs_only_at_the_settings_its_intensities_were_fixed_for(client):
+    subject = make_subject(client)
     start_walking(client)
-    session = _blind(client).json()
+    session = _blind(client, subject).json()
     client.put("/api/session/settings", json={"walking_speed_m_s": 1.0})
     refused = client.post(f"/api/blind-sessions/{session['id']}/next")
     assert (

@@ -77,6 +77,7 @@ def test_kill_minus_nine_mid_session_then_restart_on_the_same_data_dir(serve, tm
     server = serve(data)
     api = server.client
     subject = api.post("/api/subjects", json={"code": "S07", "body_mass_kg": 71, "height_m": 1.8})
+    assert api.put("/api/rig/subject", json={"subject_id": subject.json()["id"]}).status_code == 200
     api.post("/api/sim/faults", json={"type": "encoder_frozen", "joint": "knee"})
     fault = wait_for(
         lambda: [e for e in api.get("/api/safety-events").json() if e["to_state"] == "fault"],

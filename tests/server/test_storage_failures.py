@@ -91,6 +91,7 @@ def test_a_full_disk_loses_nothing_acknowledged_and_every_error_is_json(disk, se
     subject = api.post(
         "/api/subjects", json={"code": "S01", "body_mass_kg": 70.0, "height_m": 1.75}
     ).json()["id"]
+    assert api.put("/api/rig/subject", json={"subject_id": subject}).status_code == 200
     assert api.post("/api/session/start").status_code == 200
     wait_for(lambda: api.get("/api/state").json()["walking"], what="walking")
     recording = api.post(

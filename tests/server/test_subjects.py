@@ -24,7 +24,13 @@ def _fields(response) -> dict[str, str]:
 
 
 def _finish_session(client, subject_id: int, right: int) -> int:
-    """A reproducible two-trial session, answered: the first ``right`` answers correct."""
+    """A reproducible two-trial session, answered: the first ``right`` answers correct.
+    The subject is put on the rig first (standing) if another is there."""
+    if client.get("/api/rig/subject").json()["subject_id"] != subject_id:
+        client.post("/api/session/stop")
+        wait_for(lambda: not client.get("/api/state").json()["walking"], what="standing")
+        assert client.put("/api/rig/subject", json={"subject_id": subject_id}).status_code == 200
+        start_walking(client)
     body = {
         "subject_id": subject_id,
         "environments": WORLDS,
@@ -138,7 +144,7 @@ def test_unknown_subjects_are_not_found(client):
 
 def test_the_history_has_sessions_pooled_results_and_recordings(client):
     sid = make_subject(client, "S01")
-    other = make_subject(client, "S02")
+    other = make_subject(client, "S02", on_rig=False)
     start_walking(client)
     mine = client.post("/api/recordings/start", json={"label": "baseline", "subject_id": sid})
     assert mine.status_code == 201 and mine.json()["subject_code"] == "S01"
