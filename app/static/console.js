@@ -164,7 +164,7 @@ function renderStatus() {
     renderRig(session);
     describeSettings();
     const extra = [];
-    if (session.subject_on_rig.stale) extra.push(`${session.subject_on_rig.code}'s calibration is not used: ${session.subject_on_rig.stale}`);
+    if (session.subject_on_rig.stale) extra.push(`${session.subject_on_rig.code}'s calibration: ${session.subject_on_rig.stale}`);
     if (["fault", "estop", "rig_down"].includes(state.key)) {
       extra.push(`${state.words}: ${state.cause}. ${state.next}`);
     }

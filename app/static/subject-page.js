@@ -472,7 +472,7 @@ function renderRig() {
       ? `${whose}, anthropometric estimate`
       : `${whose}, calibrated ${when(rig.calibrated_at)} (#${rig.calibration_id})`;
   }
-  const stale = rig?.stale ? ` · its calibration is not used: ${rig.stale}` : "";
+  const stale = rig?.stale ? ` · ${rig.stale}` : "";
   // Rewritten only when it changes: it is a live region, read out when it does.
   if ($("rig-now").textContent !== `On the rig: ${words}${stale}`) {
     $("rig-now").replaceChildren("On the rig: ", el("strong", {}, words),

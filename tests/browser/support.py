@@ -96,6 +96,13 @@ class Server:
 
         wait_for(idle, what="the rig to be idle")
 
+    def put_on_rig(self, subject_id: int | None) -> None:
+        """Put a subject on the rig (None: the paper's mean subject, as the server
+        starts), standing: the server is shared by a module's tests."""
+        self.make_idle()
+        response = self.api.put("/api/rig/subject", json={"subject_id": subject_id})
+        assert response.status_code == 200, response.text
+
     def start_walking(self) -> None:
         """Start walking over the API from whatever state the last test left."""
         self.make_idle()

@@ -8,6 +8,7 @@ is engaged."""
 import re
 import time
 
+import pytest
 from playwright.sync_api import Page, expect
 
 from tests.browser.support import TOKEN, Server, open_console, screenshot
@@ -15,6 +16,13 @@ from tests.browser.support import TOKEN, Server, open_console, screenshot
 ROUTINE_TIMEOUT_MS = 100_000  # the routine's 58 s of robot time, on a loaded machine
 NUMBER_3 = re.compile(r"^-?\d+\.\d{3}$")  # a mass moment, kg m to 3 decimals
 NUMBER_2 = re.compile(r"^\d+\.\d{2}$")  # friction, to 2 decimals
+
+
+@pytest.fixture(autouse=True)
+def _no_subject_after(server: Server):
+    """The shared server's rig back to the paper's mean subject for the next tests."""
+    yield
+    server.put_on_rig(None)
 
 
 def _register(server: Server, code: str) -> int:

@@ -1,6 +1,7 @@
 """The therapist's console in Chromium: sign-in, status bar, worlds, e-stop, forms, faults,
 subjects and recordings, against a real server."""
 
+import math
 import os
 import re
 import signal
@@ -96,7 +97,8 @@ def test_an_intensity_set_from_the_console_shows_in_the_status_bar_and_the_viewe
     pb = predict(PRESETS["peanut_butter"], RigConfig())
     shown = f"{100 * pb.a_max:.0f} %"
     card = page.locator('.world-card[data-slug="peanut_butter"]')
-    expect(card.locator(".a-max")).to_have_text(f"max {shown} at 0.56 m/s")
+    most = f"{math.floor(100 * pb.a_max)} %"  # a maximum is shown rounded down
+    expect(card.locator(".a-max")).to_have_text(f"max {most} at 0.56 m/s")
     expect(page.locator('.world-card[data-slug="water"] .a-max')).to_have_text(
         "max 100 % at 0.56 m/s"
     )
@@ -114,7 +116,8 @@ def test_an_intensity_set_from_the_console_shows_in_the_status_bar_and_the_viewe
     expect(page.locator("#st-world")).to_have_text(f"Peanut butter · {shown}")
 
     page.click('.world-card[data-slug="honey"]')
-    expect(page.locator("#st-world")).to_have_text("Honey · 100 %")
+    # At 2 km/h the paper's mean subject renders 99.2 % of honey (auto).
+    expect(page.locator("#st-world")).to_have_text("Honey · 99 %")
     page.fill("#intensity", "0.8")
     page.press("#intensity", "Enter")
     expect(page.locator("#st-world")).to_have_text("Honey · 80 %")

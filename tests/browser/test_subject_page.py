@@ -22,6 +22,7 @@ def _subject_with_a_history(server: Server) -> int:
         "/api/subjects",
         json={"code": "P-014", "body_mass_kg": 68.4, "height_m": 1.71, "notes": "right AFO"},
     ).json()["id"]
+    server.put_on_rig(subject)  # before it walks into its sessions
     server.start_walking()
     assert api.put("/api/session/environment", json={"environment": "honey"}).status_code == 200
     started = api.post(

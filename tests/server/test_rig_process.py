@@ -104,7 +104,9 @@ def test_a_rig_that_dies_during_a_trial_interrupts_it(client):
     assert trials[1]["status"] == "pending"
     time.sleep(2.2)  # past the trial's time: nothing ends it as presented
     assert client.get(f"/api/blind-sessions/{sid}").json()["trials"][0]["status"] == "interrupted"
-    assert client.get("/api/session").json()["blind"] is None  # after_each: not blinded now
+    # after_each: not blinded once the interrupted world is gone (on a loaded machine the
+    # housekeeper may take a moment past its period to release it).
+    wait_for(lambda: client.get("/api/session").json()["blind"] is None, what="no blind scope")
     assert client.post("/api/estop/reset").status_code == 200
     start_walking(client)
     assert client.post(f"/api/blind-sessions/{sid}/next").json()["n"] == 1
