@@ -69,13 +69,15 @@ export class Panels {
   update(app) {
     const { session, health } = app;
     this.session = session;
-    const settingsKey = `${session.settings.walking_speed_m_s}|${session.settings.body_weight_support}`;
+    // The subject on the rig and its estimate move every world's a_max as the settings do.
+    const rig = session.subject_on_rig;
+    const settingsKey = `${session.settings.walking_speed_m_s}|${session.settings.body_weight_support}|${rig.subject_id}|${rig.calibration_id}`;
     if (session.blinded !== this.blinded) {
       // Entering or leaving a blinded trial hides or restores the worlds' parameters.
       this.blinded = session.blinded;
       this.loadWorlds();
     } else if (settingsKey !== this.settingsKey && !this.blinded) {
-      this.loadFeasibility(); // a new speed or support moves every world's a_max
+      this.loadFeasibility(); // a new speed, support or leg moves every world's a_max
       if (this.settingsKey !== null) clearFormErrors($("intensity-form")); // about the old a_max
     }
     this.settingsKey = settingsKey;

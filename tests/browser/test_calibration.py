@@ -5,6 +5,7 @@ calibrated), an abort that stores nothing (the console saying "Calibrating" mean
 and the Calibrate button refused, with its reason, while the subject walks or the e-stop
 is engaged."""
 
+import math
 import re
 import time
 
@@ -168,6 +169,12 @@ def test_abort_a_calibration(server, pages):
     expect(page.locator("#cal-start")).to_be_enabled()
     expect(console.locator("#st-rig")).to_have_text("C-02, anthropometric estimate")
     expect(console.locator("#walk-start")).to_be_enabled()
+    # The worlds' cards follow the leg now on the rig (the console was opened before).
+    a_max = server.get("/api/environments/peanut_butter/feasibility")["a_max"]
+    card = console.locator('.world-card[data-slug="peanut_butter"] .a-max')
+    percent = 100 * a_max  # shown rounded down, to a tenth below 10 %
+    shown = f"{math.floor(10 * percent) / 10:.1f}" if percent < 10 else f"{math.floor(percent)}"
+    expect(card).to_have_text(re.compile(rf"^max {re.escape(shown)}\s%\sat 0\.56\sm/s$"))
 
 
 def test_calibrate_is_refused_while_walking_or_stopped(server, pages):
