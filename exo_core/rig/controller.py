@@ -74,6 +74,15 @@ class ControllerParameters:
     # water (9.9 %; 6.6 % unfiltered, 9.3 % at 35 Hz), but from 40 Hz on the noise it lets
     # through takes the torque loop's error in Mars past 5 %.
     grf_filter_hz: float = 35.0
+    # The drag is computed from the velocity this far ahead, to first order: the
+    # encoders' filter (80 Hz), the frame's tick and the actuators' lag delay what is
+    # rendered. Its rate goes through a 20 Hz filter: unfiltered, a 6 ms lead rang in
+    # honey (3 Nm steps of tau_ref from tick to tick, a loop through the drag). A
+    # simulated subject's felt knee error fell from 10.4 to 7.9 % in honey, 10.9 to
+    # 7.9 % in peanut butter and 9.3 to 7.8 % in water; the torque loop's error is
+    # unchanged and tau_ref's steps at a world change stay under 0.5 Nm a tick.
+    velocity_lead_s: float = 0.006
+    velocity_lead_filter_hz: float = 20.0
     # Cuff stiffness estimates: the encoders sit on the frame, and the leg is off it by
     # the cuff's deflection, tau_int / K. (Correcting the velocity by d(tau_int)/dt / K
     # too would close a loop through the drag torque that destabilises thick fluids.)
@@ -222,6 +231,8 @@ def controller_constants(k: np.ndarray, p: ControllerParameters, dt_s: float) ->
         K.AIR_WEIGHT: AIR.g_m_s2 * (1.0 - AIR.buoyancy_ratio),
         K.AIR_DRAG: AIR.drag_factor,
         K.DRAG_MODEL: float(p.drag_model == "paper"),  # else passive
+        K.VEL_LEAD: p.velocity_lead_s,
+        K.A_VLEAD: lag(p.velocity_lead_filter_hz),
         K.POSE_KP1: p.posture_kp_hip,
         K.POSE_KP2: p.posture_kp_knee,
         K.POSE_KD1: p.posture_kd_hip,
@@ -237,6 +248,7 @@ def clear_filters(s):
     s[S.ACC1] = s[S.ACC2] = s[S.LEAD1] = s[S.LEAD2] = 0.0
     s[S.PREV_ERR1] = s[S.PREV_ERR2] = s[S.ERR_RATE1] = s[S.ERR_RATE2] = 0.0
     s[S.GRF_STAGE] = s[S.GRF] = 0.0
+    s[S.VRATE1] = s[S.VRATE2] = 0.0
     s[S.ENGAGE_START] = math.nan
     s[S.PREV_CMD1] = s[S.PREV_CMD2] = math.nan
 
@@ -255,6 +267,13 @@ def world_reference(s, k, legs):
     # unit-world torques, so one evaluation serves the world, the blend and the air.
     leg = legs[EST_LEG]
     gu1, gu2 = _gravity(leg, th1, th2, 1.0)
+    if s[S.PRIMED] != 0.0:
+        # The drag of the velocity a few ms ahead (see velocity_lead_s).
+        a_v = k[K.A_VLEAD]
+        s[S.VRATE1] += a_v * ((om1 - s[S.PREV_OM1]) / k[K.DT] - s[S.VRATE1])
+        s[S.VRATE2] += a_v * ((om2 - s[S.PREV_OM2]) / k[K.DT] - s[S.VRATE2])
+        om1 += k[K.VEL_LEAD] * s[S.VRATE1]
+        om2 += k[K.VEL_LEAD] * s[S.VRATE2]
     if k[K.DRAG_MODEL] != 0.0:
         du1, du2 = _paper_drag(leg, th2, om1, om2, 1.0)
     else:

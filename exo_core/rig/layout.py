@@ -51,7 +51,7 @@ S = _numbered(
     " REF1 REF2 GRAV1 GRAV2 BUOY1 BUOY2 DRAG1 DRAG2 AIR1 AIR2 GRFT1 GRFT2 LIMITED LIMITED_EVER"
     # posture control (a calibration): on or off, the frame's target pose and velocity;
     # the subject relaxed (foot off the ground), and what it pushes with if it does not
-    " POSTURE POSE1 POSE2 POSE_VEL1 POSE_VEL2 RELAX PUSH1 PUSH2"
+    " POSTURE POSE1 POSE2 POSE_VEL1 POSE_VEL2 RELAX PUSH1 PUSH2 VRATE1 VRATE2"
     # supervisor: state, output, stop ramp, sensor freshness, limit latching, drives
     " SAFETY OUT1 OUT2 RAMP_LEFT RAMP_FROM1 RAMP_FROM2 ENC_PREV LC_PREV ENC_STILL LC_STILL"
     " SAFETY_T FAULT_KEY_PREV LATCHED1 LATCHED2 QUIET1 QUIET2 PRED1 PRED2 POWER_OFF"
@@ -87,7 +87,7 @@ K = _numbered(
     " ADAPT_GAIN START_STOP LEARN_LEAD"
     " SAT1 SAT2 SUBSTEPS CK1 CK2 CC1 CC2 COUL1 COUL2 VISC1 VISC2 ENC_STEP BIAS1 BIAS2"
     " LC_NOISE INSOLE_NOISE AIR_BUOY REAL_AIR_DRAG TRANSPARENT CMD_TIMEOUT"
-    " POSE_KP1 POSE_KP2 POSE_KD1 POSE_KD2",
+    " POSE_KP1 POSE_KP2 POSE_KD1 POSE_KD2 VEL_LEAD A_VLEAD",
 )
 """Constants: the configuration and the filter gains derived from it."""
 

@@ -213,6 +213,7 @@ def ideal_config(**overrides) -> RigConfig:
         viscous_knee_nm_s_rad=0.0,
         cuff_stiffness_hip_nm_rad=math.inf,
         cuff_stiffness_knee_nm_rad=math.inf,
+        velocity_lead_s=0.0,
     )
     config = dataclasses.replace(
         RigConfig(exo=exo, controller=controller, dt_s=0.0005), **overrides

@@ -12,6 +12,7 @@ from exo_core.model.body import PAPER_SUBJECT
 from exo_core.model.environments import PRESETS, Environment
 from exo_core.model.gait import SPEED_MAX_M_S, SPEED_MIN_M_S, normal_gait
 from exo_core.rig.feasibility import AUTO, Predictor, choose_intensity, predict
+from exo_core.rig.layout import S
 from exo_core.rig.rig import BODY_WEIGHT_SUPPORT_RANGE, Rig, RigConfig
 from exo_core.study import headless
 
@@ -67,7 +68,11 @@ def test_the_tick_renders_a_world_at_an_intensity_as_the_model_does():
     assert np.allclose(
         snap.buoyancy, np.multiply(-world.buoyancy_ratio * world.g_m_s2, unit), rtol=1e-12
     )
-    drag = dynamics.drag_scalar(leg, theta2, frame.omega1, frame.omega2, world.drag_factor)
+    # The drag is of the velocity the lead puts a few ms ahead (its rate as the tick had it).
+    om1 = frame.omega1 + c.velocity_lead_s * rig.state[S.VRATE1]
+    om2 = frame.omega2 + c.velocity_lead_s * rig.state[S.VRATE2]
+    assert om1 != frame.omega1
+    drag = dynamics.drag_scalar(leg, theta2, om1, om2, world.drag_factor)
     assert np.allclose(snap.drag, drag, rtol=1e-12)
 
 
