@@ -210,10 +210,7 @@ class Calibrations:
             duration_s=found.duration_s,
             result=found.to_dict(),
             estimate=leg_values(found.leg),
-            friction={
-                "coulomb_nm": list(found.friction.coulomb_nm),
-                "viscous_nm_s_rad": list(found.friction.viscous_nm_s_rad),
-            },
+            friction=found.friction.to_dict(),
             replaced=leg_values(replaced),
         )
         runtime.use_calibration(record)

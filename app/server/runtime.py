@@ -97,6 +97,15 @@ class OnRig:
     stale: str | None = None
 
 
+def _on_rig_of(
+    subject: SubjectRecord, calibration: CalibrationRecord | None, stale: str | None = None
+) -> OnRig:
+    """The subject on the rig with ``calibration`` in force (None: anthropometric)."""
+    if calibration is None:
+        return OnRig(subject.id, subject.code, stale=stale)
+    return OnRig(subject.id, subject.code, calibration.id, calibration.created_at, stale)
+
+
 @dataclass(frozen=True, slots=True)
 class EstopResult:
     """An e-stop as the operator's reply tells it: whether the rig has applied it yet,
@@ -509,10 +518,7 @@ class Runtime:
         person = self._person(subject)
         if calibration is None:
             return replace(base, leg=person.leg, estimate=person.anthropometric_estimate())
-        friction = FrictionEstimate(
-            tuple(calibration.friction["coulomb_nm"]),
-            tuple(calibration.friction["viscous_nm_s_rad"]),
-        )
+        friction = FrictionEstimate.from_dict(calibration.friction)
         return replace(
             base,
             leg=person.leg,
@@ -555,13 +561,7 @@ class Runtime:
                     raise NotFoundError(f"no subject has id {subject_id}")
                 calibration, stale = self._usable(subject)
                 config = self._subject_config(subject, calibration)
-                on_rig = OnRig(
-                    subject.id,
-                    subject.code,
-                    None if calibration is None else calibration.id,
-                    None if calibration is None else calibration.created_at,
-                    stale,
-                )
+                on_rig = _on_rig_of(subject, calibration, stale)
             if on_rig == self.on_rig and config == self._config:
                 return on_rig  # already there, as it would be loaded
             self._refuse_while_calibrating("another subject cannot be put on the rig")
@@ -595,29 +595,17 @@ class Runtime:
         calibration = None
         if session.calibration_id is not None:
             calibration = self.store.get_calibration(session.calibration_id)
-        config = self._subject_config(subject, calibration)
-        on_rig = OnRig(
-            subject.id,
-            subject.code,
-            None if calibration is None else calibration.id,
-            None if calibration is None else calibration.created_at,
+        self._put_on_rig(
+            self._subject_config(subject, calibration), _on_rig_of(subject, calibration)
         )
-        self._put_on_rig(config, on_rig)
 
     def use_calibration(self, record: CalibrationRecord) -> None:
         """The subject on the rig was just calibrated: the controller uses it now."""
         subject = self.store.get_subject(record.subject_id)
         config = self._subject_config(subject, record)
-        self._host.call(
-            "use_estimate",
-            config.estimate,
-            FrictionEstimate(
-                (config.controller.coulomb_hip_nm, config.controller.coulomb_knee_nm),
-                (config.controller.viscous_hip_nm_s_rad, config.controller.viscous_knee_nm_s_rad),
-            ),
-        )
+        self._host.call("use_estimate", config.estimate, FrictionEstimate.of(config.controller))
         self._adopt(config, world_reset=False)
-        self._on_rig = OnRig(subject.id, subject.code, record.id, record.created_at)
+        self._on_rig = _on_rig_of(subject, record)
 
     def _adopt(self, config: RigConfig, world_reset: bool = True) -> None:
         """The rig now runs ``config``: a fresh rig after a crash is built from it, and

@@ -94,8 +94,7 @@ class Identification:
 
     @property
     def passive(self) -> PassiveMoments:
-        p = [self.parameters[name].value for name in RECORD_FIELDS]
-        return PassiveMoments(tuple(p[:TERMS]), tuple(p[TERMS : 2 * TERMS]), p[-2], p[-1])
+        return PassiveMoments.from_values({k: v.value for k, v in self.parameters.items()})
 
     @property
     def friction(self) -> FrictionEstimate:
@@ -175,20 +174,9 @@ def _row(name, unit, what, anthropometric, identified, ci95) -> dict:
     }
 
 
-LEG_FIELDS = (
-    "thigh_length_m",
-    "shank_length_m",
-    "thigh_mass_kg",
-    "lower_leg_mass_kg",
-    "x1",
-    "y1",
-    "x2",
-    "y2",
-    "j1",
-    "j2",
-    "r1",
-    "r2",
-    "body_mass_kg",
+# A leg's numbers, all but its name and passive moments (stored beside them).
+LEG_FIELDS = tuple(
+    f.name for f in dataclasses.fields(LegModel) if f.name not in ("name", "passive")
 )
 
 
@@ -203,10 +191,10 @@ def leg_values(leg: LegModel) -> dict:
 
 def leg_from_values(values: dict) -> LegModel:
     """The leg :func:`leg_values` stored."""
-    p = [values["passive"][name] for name in RECORD_FIELDS]
-    passive = PassiveMoments(tuple(p[:TERMS]), tuple(p[TERMS : 2 * TERMS]), p[-2], p[-1])
     return LegModel(
-        name=values["name"], **{name: values[name] for name in LEG_FIELDS}, passive=passive
+        name=values["name"],
+        **{name: values[name] for name in LEG_FIELDS},
+        passive=PassiveMoments.from_values(values["passive"]),
     )
 
 
@@ -219,7 +207,6 @@ def estimate_from(anthropometric: LegModel, values: dict[str, float]) -> LegMode
     c1 = (a.x1 - a.lower_leg_mass_kg * l1) / a.thigh_mass_kg  # the table's fraction, in m
     m1 = max((values["x1"] - m2 * l1) / c1, 0.05 * a.thigh_mass_kg)
     own1 = (a.j1 - a.lower_leg_mass_kg * l1 * l1) * m1 / a.thigh_mass_kg
-    p = [values[name] for name in RECORD_FIELDS]
     return dataclasses.replace(
         a,
         name=f"{a.name}, calibrated",
@@ -233,7 +220,7 @@ def estimate_from(anthropometric: LegModel, values: dict[str, float]) -> LegMode
         j2=a.j2 * m2 / a.lower_leg_mass_kg,
         r1=volume_radius(m1, l1),
         r2=volume_radius(m2, l2),
-        passive=PassiveMoments(tuple(p[:TERMS]), tuple(p[TERMS : 2 * TERMS]), p[-2], p[-1]),
+        passive=PassiveMoments.from_values(values),
     )
 
 

@@ -69,6 +69,13 @@ class PassiveMoments:
         check_number("hip_constant", self.hip_constant, -20.0, 20.0)
         check_number("knee_constant", self.knee_constant, -20.0, 20.0)
 
+    @classmethod
+    def from_values(cls, values) -> "PassiveMoments":
+        """The factors in :data:`RECORD_FIELDS` order (a mapping by those names or a
+        sequence)."""
+        p = [values[name] for name in RECORD_FIELDS] if hasattr(values, "keys") else list(values)
+        return cls(tuple(p[:TERMS]), tuple(p[TERMS : 2 * TERMS]), p[-2], p[-1])
+
     def record_values(self) -> dict[str, float]:
         """The factors under the leg record's field names (:data:`RECORD_FIELDS`)."""
         values = (*self.amplitude, *self.steepness, self.hip_constant, self.knee_constant)

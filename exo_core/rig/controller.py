@@ -129,6 +129,24 @@ class FrictionEstimate:
     coulomb_nm: tuple[float, float]
     viscous_nm_s_rad: tuple[float, float]
 
+    def to_dict(self) -> dict[str, list[float]]:
+        return {
+            "coulomb_nm": list(self.coulomb_nm),
+            "viscous_nm_s_rad": list(self.viscous_nm_s_rad),
+        }
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "FrictionEstimate":
+        return cls(tuple(values["coulomb_nm"]), tuple(values["viscous_nm_s_rad"]))
+
+    @classmethod
+    def of(cls, params: ControllerParameters) -> "FrictionEstimate":
+        """The estimates ``params`` hold."""
+        return cls(
+            (params.coulomb_hip_nm, params.coulomb_knee_nm),
+            (params.viscous_hip_nm_s_rad, params.viscous_knee_nm_s_rad),
+        )
+
     def applied_to(self, params: ControllerParameters) -> ControllerParameters:
         return dataclasses.replace(
             params,

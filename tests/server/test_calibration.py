@@ -96,10 +96,7 @@ def test_a_stored_calibration_survives_a_restart_and_is_applied_to_the_next_sess
             duration_s=found.duration_s,
             result=found.to_dict(),
             estimate=leg_values(found.leg),
-            friction={
-                "coulomb_nm": list(found.friction.coulomb_nm),
-                "viscous_nm_s_rad": list(found.friction.viscous_nm_s_rad),
-            },
+            friction=found.friction.to_dict(),
             replaced=leg_values(person.anthropometric_estimate()),
         )
     with TestClient(create_app(settings), headers=AUTH) as client:
