@@ -57,7 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = Store(settings.database_url, data_dir=settings.data_dir)
-        store.create_all()
+        store.upgrade()
         runtime = Runtime(
             store,
             redactor,

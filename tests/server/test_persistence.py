@@ -53,7 +53,7 @@ def store(request, tmp_path):
     else:
         opened = Store(POSTGRES_URL, data_dir=data_dir)
         Base.metadata.drop_all(opened.engine)  # start from an empty schema every test
-    opened.create_all()
+    opened.upgrade()
     yield opened
     opened.close()
 
@@ -61,7 +61,7 @@ def store(request, tmp_path):
 @pytest.fixture
 def sqlite_store(tmp_path):
     opened = Store(data_dir=tmp_path / "data")
-    opened.create_all()
+    opened.upgrade()
     yield opened
     opened.close()
 
@@ -101,7 +101,7 @@ def test_sqlite_enforces_foreign_keys(sqlite_store):
 def test_default_database_is_a_file_in_the_data_dir(tmp_path):
     data_dir = tmp_path / "nested" / "data"
     opened = Store(data_dir=data_dir)
-    opened.create_all()
+    opened.upgrade()
     opened.add_subject("S01", 70, 1.7)
     opened.close()
     assert (data_dir / "exoworlds.db").is_file()
@@ -109,8 +109,8 @@ def test_default_database_is_a_file_in_the_data_dir(tmp_path):
     assert Store(data_dir=data_dir).list_subjects()[0].code == "S01"
 
 
-def test_create_all_keeps_existing_rows(store, subject):
-    store.create_all()
+def test_upgrade_keeps_existing_rows(store, subject):
+    store.upgrade()
     assert store.list_subjects() == [subject]
 
 
@@ -331,7 +331,7 @@ def test_a_database_of_64_bit_seeds_is_moved_to_text_seeds_marked_reproducible(
             "ALTER TABLE blind_sessions DROP COLUMN reproducible;"
         )
     reopened = Store(data_dir=tmp_path / "data")
-    reopened.create_all()
+    reopened.upgrade()
     moved = reopened.get_blind_session(session.id)
     assert moved.seed == 2**63 - 1 and moved.reproducible is True
     assert [t.world for t in moved.trials] == make_schedule(DEFAULT_WORLDS, 1, moved.seed)

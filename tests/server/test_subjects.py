@@ -205,7 +205,7 @@ def test_the_subject_page_is_served_without_the_token():
 @pytest.fixture
 def store(tmp_path):
     opened = Store(data_dir=tmp_path / "data")
-    opened.create_all()
+    opened.upgrade()
     yield opened
     opened.close()
 
@@ -235,7 +235,7 @@ def test_update_subject_checks_every_field_and_writes_nothing_on_error(store):
 def test_an_old_database_gains_the_recordings_setup_columns(tmp_path):
     data_dir = tmp_path / "data"
     store = Store(data_dir=data_dir)
-    store.create_all()
+    store.upgrade()
     old = store.start_recording("before setups", 250.0)
     store.close()
     with sqlite3.connect(data_dir / "exoworlds.db") as db:  # back to the earlier layout
@@ -249,7 +249,7 @@ def test_an_old_database_gains_the_recordings_setup_columns(tmp_path):
             "DROP TABLE subject_changes;"
         )
     reopened = Store(data_dir=data_dir)
-    reopened.create_all()
+    reopened.upgrade()
     subject = reopened.add_subject("S01", 70.0, 1.75)
     assert reopened.recording_setup(old.id).software_version is None  # unknown
     assert reopened.get_recording(old.id) == old
@@ -264,5 +264,5 @@ def test_an_old_database_gains_the_recordings_setup_columns(tmp_path):
         "water",
         0.5,
     )
-    reopened.create_all()  # a second start adds nothing twice
+    reopened.upgrade()  # a second start adds nothing twice
     reopened.close()

@@ -119,7 +119,7 @@ class StoreBase:
         """The data directory, absolute."""
         return self._data_dir
 
-    def create_all(self) -> None:
+    def upgrade(self) -> None:
         """Create the tables that do not exist yet, and the recordings folder; add the
         columns a database made by an earlier version lacks."""
         Base.metadata.create_all(self._engine)

@@ -23,7 +23,7 @@ class Store(CatalogMixin, BlindSessionsMixin, LogsMixin, RecordingSetupsMixin, C
     url : str or None
         Any SQLAlchemy database URL. None (the default) means
         :func:`~app.server.persistence.base.default_url`, an SQLite file in ``data_dir``, which
-        is created if missing. Call :meth:`create_all` once before first use.
+        is created if missing. Call :meth:`upgrade` once before first use.
     data_dir : path
         The data directory; recordings' CSV files live in its ``recordings/`` folder.
     """
