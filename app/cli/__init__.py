@@ -107,12 +107,24 @@ def _parser() -> argparse.ArgumentParser:
     camp.add_argument("--json", action="store_true")
     camp.add_argument("--plot", metavar="FILE.png", help="confusion heat map and profiles")
 
+    db = sub.add_parser("db", help="the database: schema revision, upgrade, backup")
+    db.add_argument("action", choices=["current", "history", "upgrade", "backup"])
+    db.add_argument("--data-dir", help="the server's data directory (default ./data)")
+    db.add_argument(
+        "--database-url", help="SQLAlchemy URL (default: EXOWORLDS_DATABASE_URL, else SQLite)"
+    )
+    db.add_argument("--rig-id", help="upgrade: the rig that owns the data from before rigs")
+
     serve = sub.add_parser("serve", help="run the console's server with the rig at 1 kHz")
     serve.add_argument("--host", help="bind address (default 127.0.0.1)")
     serve.add_argument("--port", type=int, help="HTTP port (default 8000)")
     serve.add_argument("--data-dir", help="database, token and recordings (default ./data)")
     serve.add_argument("--token", help="API token (default: EXOWORLDS_TOKEN, else generated)")
     serve.add_argument("--no-viewer", action="store_true", help="do not start the 3D viewer")
+    serve.add_argument(
+        "--rig-id",
+        help="this rig's name on a database several rigs share (default: the host name)",
+    )
     serve.add_argument(
         "--rt-priority",
         type=int,
@@ -142,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
         from app.cli import calibrate as command
     elif args.command == "serve":
         from app.cli import serve as command
+    elif args.command == "db":
+        from app.cli import db as command
     elif args.which == "server":
         from app.cli import bench_server as command
     else:

@@ -9,6 +9,8 @@ import uvicorn
 
 from app.server.auth import TOKEN_FILE
 from app.server.main import create_app
+from app.server.persistence import Store
+from app.server.persistence.schema import SchemaError
 from app.server.settings import Settings
 
 # Python hands the GIL to a waiting thread only every switch interval (5 ms by
@@ -36,6 +38,7 @@ def settings_from_args(args) -> Settings:
         "port": args.port,
         "data_dir": args.data_dir,
         "token": args.token,
+        "rig_id": args.rig_id,
         "rt_priority": args.rt_priority,
         "rt_cpus": _cpus(args.rt_cpus),
     }
@@ -53,7 +56,10 @@ def unusable(data_dir: Path) -> str | None:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as error:
-        return f"data directory {data_dir.resolve()} is unusable ({error.strerror})"
+        return (
+            f"data directory {data_dir.resolve()} is unusable ({error.strerror}); "
+            "fix it or pass --data-dir"
+        )
     return None
 
 
@@ -67,11 +73,13 @@ def run(args) -> int:
         settings = settings_from_args(args)
         problem = unusable(settings.data_dir)
         if problem is None:
+            problem = _upgrade_database(settings)
+        if problem is None:
             app = create_app(settings)
     except ValueError as error:  # a TokenError, a ValidationError, a bad --rt-cpus
         problem = str(error)
     if problem is not None:
-        print(f"exoworlds serve: error: {problem}; fix it or pass --data-dir", file=sys.stderr)
+        print(f"exoworlds serve: error: {problem}", file=sys.stderr)
         return 2
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
@@ -85,6 +93,26 @@ def run(args) -> int:
     )
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
     return 0
+
+
+def _upgrade_database(settings: Settings) -> str | None:
+    """Bring the database to this software's schema before anything uses it, and say so;
+    why it cannot be (a newer database, a failed upgrade), or None."""
+    store = Store(settings.database_url, data_dir=settings.data_dir, rig_id=settings.rig_id)
+    try:
+        outcome = store.upgrade()
+    except SchemaError as error:
+        return str(error)
+    finally:
+        store.close()
+    if outcome.changed:
+        backup = f"; the database before is in {outcome.backup}" if outcome.backup else ""
+        print(
+            f"database upgraded from schema revision {outcome.before or 'unversioned'} "
+            f"to {outcome.after}{backup}",
+            flush=True,
+        )
+    return None
 
 
 def _token_source(settings: Settings) -> str:

@@ -359,8 +359,9 @@ class BlindTrials:
             self._refresh_scope(clock.session_id)
 
     def restore_scope(self) -> None:
-        """At startup: the newest running session that implies a scope owns the rig."""
-        running = [s for s in self.store.list_blind_sessions() if s.status == SESSION_RUNNING]
+        """At startup: this rig's newest running session that implies a scope owns it."""
+        own = self.store.list_blind_sessions(rig_id=self.store.rig_id)
+        running = [s for s in own if s.status == SESSION_RUNNING]
         for session in running:  # newest first
             scope = self._scope_for(session)
             if scope is not None:

@@ -56,7 +56,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        store = Store(settings.database_url, data_dir=settings.data_dir)
+        store = Store(settings.database_url, data_dir=settings.data_dir, rig_id=settings.rig_id)
         store.upgrade()
         runtime = Runtime(
             store,

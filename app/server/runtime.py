@@ -757,7 +757,7 @@ class Runtime:
         stored = self.store.list_safety_events(limit)
         now = datetime.now(UTC)
         unstored = [
-            SafetyEventRecord(id=0, **safety_event_values(event, n, now))
+            SafetyEventRecord(id=0, **safety_event_values(event, n, now), rig_id=self.store.rig_id)
             for n, event in enumerate(reversed(pending))
         ]
         return (unstored + stored)[:limit]

@@ -26,6 +26,13 @@ class Settings(BaseSettings):
     database_url: str | None = Field(
         None, description="any SQLAlchemy URL; default: SQLite file in data_dir"
     )
+    rig_id: str | None = Field(
+        None,
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9._-]+$",
+        description="this rig's name on a database several rigs share; default: the host name",
+    )
     token: SecretStr | None = Field(
         None, description="API token; default: generated once and kept in data_dir/token"
     )

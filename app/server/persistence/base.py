@@ -14,37 +14,56 @@ Reads use plain ``BEGIN`` and, under WAL, never wait for writers.
 """
 
 import os
+import re
+import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import URL, Engine, create_engine, event, inspect, make_url, text
+from sqlalchemy import URL, Engine, create_engine, event, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.server.persistence.models import (
-    SLUG_MAX_LEN,
-    SUBJECT_CODE_MAX_LEN,
-    VERSION_MAX_LEN,
-    Base,
-)
-from app.server.persistence.records import SEED_DIGITS
+from app.server.persistence import schema
+from app.server.persistence.models import RIG_ID_MAX_LEN
+from app.server.persistence.schema import UpgradeOutcome
+from exo_core.errors import ParameterError
 
 DATABASE_FILE = "exoworlds.db"
+RIG_ID_PATTERN = re.compile(r"[A-Za-z0-9._-]")
+RIG_ID_RE = re.compile(rf"{RIG_ID_PATTERN.pattern}{{1,{RIG_ID_MAX_LEN}}}")
 RECORDINGS_DIR = "recordings"
 PRIVATE_DIR, PRIVATE_FILE = 0o700, 0o600
 # Transactions here take milliseconds; a writer still waiting after this long means
 # something is stuck, and the error should surface instead of the request hanging.
 SQLITE_BUSY_TIMEOUT_S = 10.0
 
-_WRITE = "exoworlds_write"  # execution option that selects BEGIN IMMEDIATE on SQLite
+# The execution option that makes a transaction open with BEGIN IMMEDIATE on SQLite.
+WRITE_OPTION = "exoworlds_write"
 
 
 def default_url(data_dir: str | os.PathLike[str]) -> str:
     """The default database: SQLite file ``exoworlds.db`` in ``data_dir``."""
     path = Path(data_dir).resolve() / DATABASE_FILE
     return URL.create("sqlite", database=str(path)).render_as_string()
+
+
+def default_rig_id() -> str:
+    """The host's name, as far as it is a valid rig id (the part before the first dot)."""
+    name = socket.gethostname().split(".")[0]
+    valid = "".join(c if RIG_ID_PATTERN.fullmatch(c) else "-" for c in name)
+    return valid[:RIG_ID_MAX_LEN] or "rig"
+
+
+def check_rig_id(rig_id: str) -> str:
+    """``rig_id`` if it is 1-64 letters, digits, '.', '_' or '-'; else ParameterError."""
+    if not isinstance(rig_id, str) or not RIG_ID_RE.fullmatch(rig_id):
+        raise ParameterError(
+            "rig_id",
+            f"must be 1-{RIG_ID_MAX_LEN} letters, digits, '.', '_' or '-', got {rig_id!r}",
+        )
+    return rig_id
 
 
 def utc_now() -> datetime:
@@ -79,7 +98,7 @@ def _configure_sqlite(engine: Engine) -> None:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        write = connection.get_execution_options().get(_WRITE, False)
+        write = connection.get_execution_options().get(WRITE_OPTION, False)
         connection.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
 
 
@@ -87,8 +106,15 @@ class StoreBase:
     """Engine, sessions and lifecycle shared by the parts of :class:`~app.server.persistence.Store`,
     whose docstring gives the parameters."""
 
-    def __init__(self, url: str | None = None, *, data_dir: str | os.PathLike[str]):
+    def __init__(
+        self,
+        url: str | None = None,
+        *,
+        data_dir: str | os.PathLike[str],
+        rig_id: str | None = None,
+    ):
         self._data_dir = Path(data_dir).resolve()
+        self._rig_id = check_rig_id(rig_id or default_rig_id())
         if url is None:
             self._data_dir.mkdir(parents=True, exist_ok=True)
             url = default_url(self._data_dir)
@@ -103,7 +129,7 @@ class StoreBase:
         # method's transaction ends with, without a reload per attribute.
         self._read = sessionmaker(engine, expire_on_commit=False)
         self._write_sessions = sessionmaker(
-            engine.execution_options(**{_WRITE: True}), expire_on_commit=False
+            engine.execution_options(**{WRITE_OPTION: True}), expire_on_commit=False
         )
 
     def __repr__(self) -> str:
@@ -115,106 +141,26 @@ class StoreBase:
         return self._engine
 
     @property
+    def rig_id(self) -> str:
+        """The rig this store's live data (sessions, recordings, safety events) belongs to."""
+        return self._rig_id
+
+    @property
     def data_dir(self) -> Path:
         """The data directory, absolute."""
         return self._data_dir
 
-    def upgrade(self) -> None:
-        """Create the tables that do not exist yet, and the recordings folder; add the
-        columns a database made by an earlier version lacks."""
-        Base.metadata.create_all(self._engine)
-        with self._engine.begin() as connection:
-            columns = {c["name"] for c in inspect(connection).get_columns("recordings")}
-            if "stopped_samples" not in columns:
-                connection.execute(
-                    text(
-                        "ALTER TABLE recordings ADD COLUMN stopped_samples INTEGER NOT NULL "
-                        "DEFAULT 0"
-                    )
-                )
-            if "lost_samples" not in columns:
-                connection.execute(
-                    text(
-                        "ALTER TABLE recordings ADD COLUMN lost_samples INTEGER NOT NULL DEFAULT 0"
-                    )
-                )
-            if "subject_id" not in columns:
-                # How a recording began; earlier recordings keep nulls (unknown).
-                add = "ALTER TABLE recordings ADD COLUMN"
-                for statement in (
-                    f"{add} subject_id INTEGER REFERENCES subjects (id)",
-                    f"{add} subject_code VARCHAR({SUBJECT_CODE_MAX_LEN})",
-                    f"{add} world VARCHAR({SLUG_MAX_LEN})",
-                    f"{add} intensity FLOAT",
-                    f"{add} walking_speed_m_s FLOAT",
-                    f"{add} body_weight_support FLOAT",
-                    f"{add} world_sealed BOOLEAN NOT NULL DEFAULT FALSE",
-                    f"{add} software_version VARCHAR({VERSION_MAX_LEN})",
-                    "CREATE INDEX ix_recordings_subject_id ON recordings (subject_id)",
-                ):
-                    connection.execute(text(statement))
-            columns = {c["name"] for c in inspect(connection).get_columns("blind_sessions")}
-            if "schedule_seed" not in columns:
-                # Seeds were 64-bit integers and could be chosen by the caller: they move
-                # to text, and every earlier session counts as reproducible (not blind),
-                # since nothing tells which seeds were chosen.
-                for statement in (
-                    f"ALTER TABLE blind_sessions ADD COLUMN schedule_seed VARCHAR({SEED_DIGITS})",
-                    "UPDATE blind_sessions SET schedule_seed = CAST(seed AS VARCHAR(40))",
-                    "ALTER TABLE blind_sessions ADD COLUMN reproducible BOOLEAN NOT NULL "
-                    "DEFAULT TRUE",
-                    "ALTER TABLE blind_sessions DROP COLUMN seed",
-                ):
-                    connection.execute(text(statement))
-            if "operator_blind" not in columns:
-                connection.execute(
-                    text(
-                        "ALTER TABLE blind_sessions ADD COLUMN operator_blind BOOLEAN NOT NULL "
-                        "DEFAULT FALSE"
-                    )
-                )
-            if "intensities_json" not in columns:
-                for statement in (
-                    "ALTER TABLE blind_sessions ADD COLUMN intensities_json TEXT",
-                    "ALTER TABLE blind_sessions ADD COLUMN walking_speed_m_s FLOAT",
-                    "ALTER TABLE blind_sessions ADD COLUMN body_weight_support FLOAT",
-                    "ALTER TABLE trials ADD COLUMN intensity FLOAT",
-                ):
-                    connection.execute(text(statement))
-            if "min_exposure_s" not in columns:
-                for statement in (
-                    "ALTER TABLE blind_sessions ADD COLUMN min_exposure_s FLOAT",
-                    "ALTER TABLE blind_sessions ADD COLUMN dose_json TEXT",
-                ):
-                    connection.execute(text(statement))
-            if "calibration_id" not in columns:
-                connection.execute(
-                    text(
-                        "ALTER TABLE blind_sessions ADD COLUMN calibration_id INTEGER "
-                        "REFERENCES calibrations (id)"
-                    )
-                )
-            trial_columns = {c["name"] for c in inspect(connection).get_columns("trials")}
-            if "calibration_id" not in trial_columns:
-                connection.execute(
-                    text(
-                        "ALTER TABLE trials ADD COLUMN calibration_id INTEGER "
-                        "REFERENCES calibrations (id)"
-                    )
-                )
-            if "block" not in trial_columns:
-                # Earlier sessions have no blocks; one block keeps their order by n.
-                for statement in (
-                    "ALTER TABLE trials ADD COLUMN block INTEGER NOT NULL DEFAULT 0",
-                    "ALTER TABLE trials ADD COLUMN requeued_from INTEGER",
-                    "ALTER TABLE trials ADD COLUMN exposure_s FLOAT",
-                    "ALTER TABLE trials ADD COLUMN events_json TEXT",
-                    f"ALTER TABLE trials ADD COLUMN first_guess VARCHAR({SLUG_MAX_LEN})",
-                    "ALTER TABLE trials ADD COLUMN corrected_at TIMESTAMP WITH TIME ZONE",
-                ):
-                    connection.execute(text(statement))
+    def upgrade(self) -> UpgradeOutcome:
+        """Bring the schema to the newest revision (:mod:`~app.server.persistence.schema`:
+        on SQLite with a backup first), make the recordings folder, and close the data
+        directory to other users. Raises :class:`~app.server.persistence.schema.SchemaError`
+        on a database newer than this software or a failed upgrade."""
+        # Writing transactions: on SQLite the upgrade holds the write lock from its BEGIN.
+        writer = self._engine.execution_options(**{WRITE_OPTION: True})
+        outcome = schema.upgrade(writer, self._data_dir, self._rig_id)
         (self._data_dir / RECORDINGS_DIR).mkdir(parents=True, exist_ok=True)
         self._make_private()
+        return outcome
 
     def _make_private(self) -> None:
         """The data directory and all in it readable by the service user only: it holds

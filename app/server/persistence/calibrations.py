@@ -58,6 +58,7 @@ class CalibrationsMixin(StoreBase):
                 estimate_json=_dumps(estimate),
                 friction_json=_dumps(friction),
                 replaced_json=_dumps(replaced),
+                rig_id=self._rig_id,
             )
             db.add(row)
             db.flush()
@@ -97,4 +98,5 @@ def _record(row: Calibration) -> CalibrationRecord:
         estimate=json.loads(row.estimate_json),
         friction=json.loads(row.friction_json),
         replaced=json.loads(row.replaced_json),
+        rig_id=row.rig_id,
     )

@@ -33,6 +33,7 @@ class LogsMixin(StoreBase):
                 "sample_rate_hz", sample_rate_hz, 0.0, SAMPLE_RATE_MAX_HZ, "Hz", open_low=True
             ),
             started_at=utc_now(),
+            rig_id=self._rig_id,
         )
         (self._data_dir / RECORDINGS_DIR).mkdir(parents=True, exist_ok=True)
         with self._writing() as db:
@@ -69,9 +70,10 @@ class LogsMixin(StoreBase):
             return None if row is None else recording_record(row)
 
     def list_recordings(self) -> list[RecordingRecord]:
-        """All recordings, newest first."""
+        """This rig's recordings (their files are in its data directory), newest first."""
+        query = select(Recording).where(Recording.rig_id == self._rig_id)
         with self._reading() as db:
-            rows = db.scalars(select(Recording).order_by(Recording.id.desc()))
+            rows = db.scalars(query.order_by(Recording.id.desc()))
             return [recording_record(row) for row in rows]
 
     def recording_path(self, recording_id: int) -> Path:
@@ -92,16 +94,24 @@ class LogsMixin(StoreBase):
         :func:`app.server.persistence.validation.safety_event_values`.
         """
         now = utc_now()
-        rows = [check.safety_event_values(e, i, now) for i, e in enumerate(events)]
+        rows = [
+            {**check.safety_event_values(e, i, now), "rig_id": self._rig_id}
+            for i, e in enumerate(events)
+        ]
         if rows:
             with self._writing() as db:
                 db.execute(insert(SafetyEventRow), rows)
         return len(rows)
 
     def list_safety_events(self, limit: int = 200) -> list[SafetyEventRecord]:
-        """The latest ``limit`` events (1 to 10000), newest first."""
+        """This rig's latest ``limit`` events (1 to 10000), newest first."""
         limit = check_int("limit", limit, 1, SAFETY_EVENTS_LIMIT_MAX)
-        query = select(SafetyEventRow).order_by(SafetyEventRow.id.desc()).limit(limit)
+        query = (
+            select(SafetyEventRow)
+            .where(SafetyEventRow.rig_id == self._rig_id)
+            .order_by(SafetyEventRow.id.desc())
+            .limit(limit)
+        )
         with self._reading() as db:
             return [_safety_record(row) for row in db.scalars(query)]
 
@@ -116,6 +126,7 @@ def recording_record(row: Recording) -> RecordingRecord:
         row.n_samples,
         row.lost_samples,
         row.stopped_samples,
+        rig_id=row.rig_id,
     )
 
 
@@ -129,4 +140,5 @@ def _safety_record(row: SafetyEventRow) -> SafetyEventRecord:
         row.to_state,
         row.joint,
         row.cause,
+        row.rig_id,
     )

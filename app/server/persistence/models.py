@@ -35,6 +35,7 @@ SUBJECT_CODE_MAX_LEN = 32
 RECORDING_LABEL_MAX_LEN = 100
 SUBJECT_FIELD_MAX_LEN = 32
 VERSION_MAX_LEN = 40
+RIG_ID_MAX_LEN = 64
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -128,6 +129,7 @@ class Calibration(Base):
     estimate_json: Mapped[str] = mapped_column(Text)  # the leg the controller uses
     friction_json: Mapped[str] = mapped_column(Text)
     replaced_json: Mapped[str] = mapped_column(Text)  # the estimate in force before
+    rig_id: Mapped[str] = mapped_column(String(RIG_ID_MAX_LEN))  # the robot it was made on
 
 
 class World(Base):
@@ -156,6 +158,8 @@ class BlindSession(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     subject_id: Mapped[int] = mapped_column(ForeignKey("subjects.id"), index=True)
+    # The rig that runs it: only that rig's console drives it; results pool over rigs.
+    rig_id: Mapped[str] = mapped_column(String(RIG_ID_MAX_LEN), index=True)
     # The offered worlds in order, as a JSON list of slugs. Not a foreign key: presets
     # have no rows, and a finished session must outlive the custom worlds it used.
     worlds_json: Mapped[str] = mapped_column(Text)
@@ -222,6 +226,7 @@ class Recording(Base):
     __tablename__ = "recordings"
 
     id: Mapped[int] = mapped_column(primary_key=True)
+    rig_id: Mapped[str] = mapped_column(String(RIG_ID_MAX_LEN), index=True)  # its file is there
     label: Mapped[str] = mapped_column(String(RECORDING_LABEL_MAX_LEN))
     sample_rate_hz: Mapped[float]
     started_at: Mapped[datetime]
@@ -249,6 +254,7 @@ class SafetyEventRow(Base):
     __tablename__ = "safety_events"
 
     id: Mapped[int] = mapped_column(primary_key=True)
+    rig_id: Mapped[str] = mapped_column(String(RIG_ID_MAX_LEN), index=True)
     t_s: Mapped[float]
     wall_time: Mapped[datetime]
     kind: Mapped[str] = mapped_column(String(32))

@@ -83,6 +83,7 @@ class RecordingSetupsMixin(StoreBase):
                 sample_rate_hz=sample_rate_hz,
                 started_at=utc_now(),
                 subject_code=code,
+                rig_id=self._rig_id,
                 **values,
             )
             db.add(row)

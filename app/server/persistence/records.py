@@ -5,7 +5,7 @@ the transaction that read it, so it can cross threads and outlive its database s
 without lazy loads or stale state. All times are timezone-aware datetimes in UTC.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 
 from exo_core.model.environments import Environment
@@ -93,6 +93,7 @@ class CalibrationRecord:
     estimate: dict
     friction: dict
     replaced: dict
+    rig_id: str  # the robot it was measured on
 
 
 SUBJECT_FIELDS: tuple[str, ...] = ("code", "body_mass_kg", "height_m", "notes")
@@ -188,6 +189,7 @@ class BlindSessionRecord:
     created_at: datetime
     finished_at: datetime | None
     trials: tuple[TrialRecord, ...]
+    rig_id: str  # the rig that runs it; only that rig's console drives it
     # Answers unlock this long into a presentation; None: when the presentation ends.
     min_exposure_s: float | None = None
     # What the subject walked while it ran (walking_time_s, strides, distance_m and
@@ -222,6 +224,7 @@ class RecordingRecord:
     n_samples: int | None
     lost_samples: int = 0
     stopped_samples: int = 0  # taken in a fault or an e-stop
+    rig_id: str = field(default="", kw_only=True)  # the rig (and data directory) it is on
 
     @property
     def csv_path(self) -> str:
@@ -269,3 +272,4 @@ class SafetyEventRecord:
     to_state: str
     joint: str | None
     cause: str
+    rig_id: str

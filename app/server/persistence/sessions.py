@@ -151,6 +151,7 @@ class BlindSessionsMixin(StoreBase):
                 min_exposure_s=None if min_exposure_s is None else float(min_exposure_s),
                 calibration_id=calibration_id,
                 guesser=guesser,
+                rig_id=self._rig_id,
                 status=SESSION_PENDING,
                 created_at=now,
                 trials=[
@@ -163,18 +164,24 @@ class BlindSessionsMixin(StoreBase):
             return _session_record(row)
 
     def running_blind_session(self) -> int | None:
-        """The id of a session that is running (presented a trial, not yet finished)."""
-        with self._reading() as db:
-            return db.scalars(
-                select(BlindSession.id).where(BlindSession.status == SESSION_RUNNING).limit(1)
-            ).first()
-
-    def open_blind_session(self) -> int | None:
-        """The id of a session pending or running (not yet finished), the oldest."""
+        """The id of this rig's session that is running (presented a trial, not yet
+        finished)."""
         with self._reading() as db:
             return db.scalars(
                 select(BlindSession.id)
-                .where(BlindSession.status.in_((SESSION_PENDING, SESSION_RUNNING)))
+                .where(BlindSession.status == SESSION_RUNNING, BlindSession.rig_id == self._rig_id)
+                .limit(1)
+            ).first()
+
+    def open_blind_session(self) -> int | None:
+        """The id of this rig's session pending or running (not yet finished), the oldest."""
+        with self._reading() as db:
+            return db.scalars(
+                select(BlindSession.id)
+                .where(
+                    BlindSession.status.in_((SESSION_PENDING, SESSION_RUNNING)),
+                    BlindSession.rig_id == self._rig_id,
+                )
                 .order_by(BlindSession.id)
                 .limit(1)
             ).first()
@@ -185,11 +192,15 @@ class BlindSessionsMixin(StoreBase):
             row = db.get(BlindSession, session_id)
             return None if row is None else _session_record(row)
 
-    def list_blind_sessions(self, subject_id: int | None = None) -> list[BlindSessionRecord]:
-        """All sessions, or one subject's, newest first, each with its trials."""
+    def list_blind_sessions(
+        self, subject_id: int | None = None, rig_id: str | None = None
+    ) -> list[BlindSessionRecord]:
+        """All sessions, or one subject's, or one rig's, newest first, with their trials."""
         query = select(BlindSession).order_by(BlindSession.id.desc())
         if subject_id is not None:
             query = query.where(BlindSession.subject_id == subject_id)
+        if rig_id is not None:
+            query = query.where(BlindSession.rig_id == rig_id)
         with self._reading() as db:
             return [_session_record(row) for row in db.scalars(query)]
 
@@ -204,7 +215,7 @@ class BlindSessionsMixin(StoreBase):
         """
         now = utc_now()
         with self._writing() as db:
-            row = _lock_session(db, session_id)
+            row = _lock_session(db, session_id, self._rig_id)
             _require_open(row)
             active = next((t for t in row.trials if t.status in TRIAL_ACTIVE), None)
             if active is not None:
@@ -230,7 +241,7 @@ class BlindSessionsMixin(StoreBase):
     def end_trial(self, session_id: int, n: int) -> TrialRecord:
         """The presentation of trial ``n`` is over: running -> awaiting_guess."""
         with self._writing() as db:
-            row = _lock_session(db, session_id)
+            row = _lock_session(db, session_id, self._rig_id)
             _require_open(row)
             trial = _trial(row, n)
             if trial.status != TRIAL_RUNNING:
@@ -239,7 +250,7 @@ class BlindSessionsMixin(StoreBase):
                     "trial can be ended"
                 )
             trial.status = TRIAL_AWAITING_GUESS
-            _close_presentation(db, trial, utc_now())
+            _close_presentation(db, trial, utc_now(), row.rig_id)
             return _trial_record(trial)
 
     def interrupt_trial(self, session_id: int, n: int, why: str) -> TrialRecord | None:
@@ -251,7 +262,7 @@ class BlindSessionsMixin(StoreBase):
         ended, was answered, or the session closed meanwhile).
         """
         with self._writing() as db:
-            row = _lock_session(db, session_id)
+            row = _lock_session(db, session_id, self._rig_id)
             trial = _trial(row, n)
             if row.status in SESSION_FINISHED or trial.status != TRIAL_RUNNING:
                 return None
@@ -271,7 +282,7 @@ class BlindSessionsMixin(StoreBase):
         """
         now = utc_now()
         with self._writing() as db:
-            row = _lock_session(db, session_id)
+            row = _lock_session(db, session_id, self._rig_id)
             trial = _trial(row, n)
             # Checked before the session's state: a repeated last guess should say so,
             # not that the session (which that guess completed) is closed.
@@ -290,7 +301,7 @@ class BlindSessionsMixin(StoreBase):
             if trial.status == TRIAL_RUNNING:
                 _require_exposed(row, trial, now)
             if trial.status == TRIAL_RUNNING:
-                _close_presentation(db, trial, now)
+                _close_presentation(db, trial, now, row.rig_id)
             trial.guess = slug
             trial.guessed_at = now
             trial.status = TRIAL_GUESSED
@@ -309,7 +320,7 @@ class BlindSessionsMixin(StoreBase):
         """
         now = utc_now()
         with self._writing() as db:
-            row = _lock_session(db, session_id)
+            row = _lock_session(db, session_id, self._rig_id)
             trial = _trial(row, n)
             where = f"trial {n} of session {session_id}"
             if trial.status != TRIAL_GUESSED:
@@ -341,7 +352,7 @@ class BlindSessionsMixin(StoreBase):
     def set_session_dose(self, session_id: int, dose: Mapping[str, float]) -> None:
         """Store what the subject walked during the session (when it finishes)."""
         with self._writing() as db:
-            _lock_session(db, session_id).dose_json = json.dumps(dict(dose))
+            _lock_session(db, session_id, self._rig_id).dose_json = json.dumps(dict(dose))
 
     def abort_session(self, session_id: int) -> BlindSessionRecord:
         """Stop a session for good; repeating it on an aborted session changes nothing.
@@ -352,7 +363,7 @@ class BlindSessionsMixin(StoreBase):
         """
         now = utc_now()
         with self._writing() as db:
-            row = _lock_session(db, session_id)
+            row = _lock_session(db, session_id, self._rig_id)
             if row.status == SESSION_COMPLETE:
                 raise ConflictError(f"session {session_id} is complete; it cannot be aborted")
             if row.status != SESSION_ABORTED:
@@ -374,13 +385,16 @@ class BlindSessionsMixin(StoreBase):
         empty since when the rendering stopped is unknown. A trial awaiting its guess was
         presented in full and keeps that state, so the subject can still answer it.
 
-        It assumes no other process is running trials on this database, as holds for the
-        one console that owns the robot.
+        Only this rig's trials: another rig's running trial is its own console's.
         """
         with self._writing() as db:
-            running = db.scalars(select(Trial).where(Trial.status == TRIAL_RUNNING)).all()
+            running = db.scalars(
+                select(Trial)
+                .join(BlindSession)
+                .where(Trial.status == TRIAL_RUNNING, BlindSession.rig_id == self._rig_id)
+            ).all()
             for trial in running:
-                row = _lock_session(db, trial.session_id)
+                row = _lock_session(db, trial.session_id, self._rig_id)
                 _interrupt(db, row, trial, None, why)
             return len(running)
 
@@ -420,10 +434,17 @@ class BlindSessionsMixin(StoreBase):
             ]
 
 
-def _lock_session(db: Session, session_id: int) -> BlindSession:
+def _lock_session(db: Session, session_id: int, rig_id: str) -> BlindSession:
+    """The session's row, locked for the change to come; ConflictError if another rig runs
+    it (each rig's console drives its own sessions and sees the others' read-only)."""
     row = db.scalar(select(BlindSession).where(BlindSession.id == session_id).with_for_update())
     if row is None:
         raise NotFoundError(f"no blind session has id {session_id!r}")
+    if row.rig_id != rig_id:
+        raise ConflictError(
+            f"blind session {session_id} runs on rig {row.rig_id!r}; this is rig {rig_id!r}: "
+            "only the console of the rig that runs a session can change it"
+        )
     return row
 
 
@@ -462,13 +483,18 @@ def _require_exposed(row: BlindSession, trial: Trial, now: datetime) -> None:
         )
 
 
-def _close_presentation(db: Session, trial: Trial, now: datetime) -> None:
-    """The presentation is over: its real exposure and the safety events during it."""
+def _close_presentation(db: Session, trial: Trial, now: datetime, rig_id: str) -> None:
+    """The presentation is over: its real exposure and the safety events during it (on
+    its rig)."""
     trial.ended_at = now
     trial.exposure_s = (now - trial.started_at).total_seconds()
     rows = db.scalars(
         select(SafetyEventRow)
-        .where(SafetyEventRow.wall_time >= trial.started_at, SafetyEventRow.wall_time <= now)
+        .where(
+            SafetyEventRow.rig_id == rig_id,
+            SafetyEventRow.wall_time >= trial.started_at,
+            SafetyEventRow.wall_time <= now,
+        )
         .order_by(SafetyEventRow.id)
         .limit(EVENTS_KEPT)
     )
@@ -480,7 +506,7 @@ def _interrupt(
 ) -> Trial:
     """``trial`` interrupted (``now`` None: when is unknown), its world queued again."""
     if now is not None:
-        _close_presentation(db, trial, now)
+        _close_presentation(db, trial, now, row.rig_id)
     events = json.loads(trial.events_json or "[]")
     trial.events_json = json.dumps([*events, f"interrupted: {why}"])
     trial.status = TRIAL_INTERRUPTED
@@ -538,4 +564,5 @@ def _session_record(row: BlindSession) -> BlindSessionRecord:
         created_at=row.created_at,
         finished_at=row.finished_at,
         trials=tuple(_trial_record(trial) for trial in row.trials),
+        rig_id=row.rig_id,
     )
