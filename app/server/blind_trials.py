@@ -42,7 +42,7 @@ from app.server.persistence.records import (
     TRIAL_AWAITING_GUESS,
     TRIAL_PENDING,
 )
-from app.server.persistence.sessions import BLEND_TIME_S
+from app.server.persistence.sessions import BLEND_TIME_S, another_rigs_session
 from app.server.redaction import BlindScope, Redactor
 from app.server.virtual_guesser import VirtualGuesser
 from exo_core.errors import ParameterError
@@ -142,6 +142,8 @@ class BlindTrials:
         """Start the session's next trial: stored first, then the world blends in."""
         with self.lock:
             session = self._session(session_id)
+            if session.rig_id != self.store.rig_id:
+                raise another_rigs_session(session_id, session.rig_id, self.store.rig_id)
             owner = self._active_session
             if owner is not None and owner != session_id:
                 other = self.store.get_blind_session(owner)

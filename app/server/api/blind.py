@@ -157,6 +157,10 @@ class DoseOut(BaseModel):
 class BlindSessionOut(BaseModel):
     id: int
     subject_id: int
+    rig_id: str = Field(
+        description="the rig that runs it: only that rig's console can change it; the "
+        "others list it read-only (GET /api/health gives this console's rig_id)"
+    )
     worlds: list[str] = Field(description="the choices offered, in the order given")
     repeats: int
     seed: str | None = Field(
@@ -220,6 +224,7 @@ def session_out(session: BlindSessionRecord, redactor: Redactor) -> BlindSession
     return BlindSessionOut(
         id=session.id,
         subject_id=session.subject_id,
+        rig_id=session.rig_id,
         worlds=list(session.worlds),
         repeats=session.repeats,
         seed=str(session.seed) if finished else None,
@@ -350,8 +355,13 @@ def list_sessions(
     store: StoreDep,
     redactor: RedactorDep,
     subject_id: Annotated[int | None, Query(ge=0, le=ID_MAX)] = None,
+    rig_id: Annotated[
+        str | None, Query(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._-]+$")
+    ] = None,
 ) -> list[BlindSessionOut]:
-    return [session_out(s, redactor) for s in store.list_blind_sessions(subject_id)]
+    """Every rig's sessions on this database (newest first), or one subject's or rig's."""
+    sessions = store.list_blind_sessions(subject_id, rig_id=rig_id)
+    return [session_out(s, redactor) for s in sessions]
 
 
 @router.get(

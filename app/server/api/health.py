@@ -58,6 +58,7 @@ class RigOut(BaseModel):
 
 class HealthOut(BaseModel):
     status: Literal["ok", "rig_stopped"]
+    rig_id: str = Field(description="this console's rig, on a database several rigs may share")
     rig: RigOut
     loop: LoopOut
     safety: SafetyOut
@@ -107,6 +108,7 @@ def health(
         return LivenessOut(status=status)
     return HealthOut(
         status=status,
+        rig_id=runtime.store.rig_id,
         rig=RigOut(**rig),
         loop=LoopOut(**asdict(runtime.loop_stats())),
         safety=safety_view(runtime, redactor),

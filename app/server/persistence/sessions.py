@@ -435,17 +435,23 @@ class BlindSessionsMixin(StoreBase):
 
 
 def _lock_session(db: Session, session_id: int, rig_id: str) -> BlindSession:
-    """The session's row, locked for the change to come; ConflictError if another rig runs
-    it (each rig's console drives its own sessions and sees the others' read-only)."""
+    """The session's row, locked for the change to come; ConflictError if another rig
+    runs it."""
     row = db.scalar(select(BlindSession).where(BlindSession.id == session_id).with_for_update())
     if row is None:
         raise NotFoundError(f"no blind session has id {session_id!r}")
     if row.rig_id != rig_id:
-        raise ConflictError(
-            f"blind session {session_id} runs on rig {row.rig_id!r}; this is rig {rig_id!r}: "
-            "only the console of the rig that runs a session can change it"
-        )
+        raise another_rigs_session(session_id, row.rig_id, rig_id)
     return row
+
+
+def another_rigs_session(session_id: int, owner: str, rig_id: str) -> ConflictError:
+    """The refusal to change a session another rig runs (each rig's console drives its
+    own sessions and lists the others' read-only)."""
+    return ConflictError(
+        f"blind session {session_id} runs on rig {owner!r}; this is rig {rig_id!r}: only the "
+        "console of the rig that runs a session can change it"
+    )
 
 
 def _require_open(row: BlindSession) -> None:
