@@ -45,6 +45,7 @@ STATIC_DIR = Path(__file__).parent.parent / "static"
 # Loggers whose lines an operator sees: ours, and uvicorn's (its access log names paths
 # and queries): each is blinded during a trial and never shows the token.
 REDACTED_LOGGERS = ("exoworlds", "uvicorn.access", "uvicorn.error")
+_OPENAPI_SCHEMA: list[dict] = []  # the first app's, for the next ones (see the lifespan)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -74,8 +75,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         # FastAPI builds its routes and schemas lazily, on the first request, in pydantic's
         # compiled core, which holds the GIL for ~100 ms: long enough to delay the rig's
-        # heartbeat and every other request. Build them now.
-        app.openapi()
+        # heartbeat and every other request. Build them now; every app this function
+        # builds has the same routes, so a process that builds several (the tests) builds
+        # the schema once.
+        if _OPENAPI_SCHEMA:
+            app.openapi_schema = _OPENAPI_SCHEMA[0]
+        else:
+            _OPENAPI_SCHEMA.append(app.openapi())
         log_filters = (TokenFilter(token), redactor.log_filter())
         for name in REDACTED_LOGGERS:
             for log_filter in log_filters:

@@ -7,8 +7,10 @@ during a trial the live rig's muscle torque is averaged over the gait cycle; whe
 presentation ends, :class:`exo_core.study.perception.Perceiver` names the world it felt.
 """
 
+import contextlib
 import multiprocessing
 import os
+import signal
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 
@@ -34,6 +36,7 @@ class VirtualGuesser:
         self._count = np.zeros(PHASE_BINS)
         self.collecting = False
         self._pool: ProcessPoolExecutor | None = None
+        self._worker_pid: int | None = None
 
     def start(self) -> None:
         """Start the worker process, with the server.
@@ -47,14 +50,18 @@ class VirtualGuesser:
         self._pool = ProcessPoolExecutor(
             max_workers=1, mp_context=context, initializer=os.nice, initargs=(19,)
         )
-        self._pool.submit(int).result()  # the worker is up and importable
+        self._worker_pid = self._pool.submit(os.getpid).result()  # up and importable
         # Compiling (or loading) the batch rig's kernel takes seconds: done now, not
         # in the first session's "next trial" request. Not waited for.
         self._pool.submit(_warm_up, self.config)
 
     def stop(self) -> None:
+        """End the worker at once: what it computes (the warm-up, a familiarisation) is of
+        no use to a stopping server, and waiting for it would hold the stop for seconds."""
         if self._pool is not None:
-            self._pool.shutdown(cancel_futures=True)
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self._worker_pid, signal.SIGKILL)
             self._pool = None
 
     def familiarize(
