@@ -1,6 +1,8 @@
 // The blind-test panel: create a session, present its trials, record the subject's
 // answers, and at the end show the success rates (Table III) and the confusion matrix.
 // The true worlds come from the API only once its reveal policy allows.
+// Several rigs may share one database: the list holds every rig's sessions, and another
+// rig's is shown read-only (tagged with its rig, none of its controls live), never driven.
 
 import { api, clearFormErrors, el, failed, fmt, numberOrText, renderHeatMap, showFormErrors, showMessage } from "/lib.js";
 import { wireReports } from "/reports.js";
@@ -21,6 +23,7 @@ export class BlindPanel {
     this.asked = 0;
     this.resultsFor = null;
     this.correcting = null; // the trial whose answer the next choice corrects
+    this.rigId = null; // this console's rig (GET /api/health): only its sessions are driven
     panels.onSubjects((subjects) => this.fillSubjects(subjects));
     panels.onWorlds((envs) => this.fillWorlds(envs));
     $("blind-form").addEventListener("submit", (event) => this.create(event));
@@ -54,17 +57,19 @@ export class BlindPanel {
     button.click();
   }
 
-  /** Open the session that owns the rig (after a reload, say), else the newest open one. */
+  /** Open the session that owns the rig (after a reload, say), else the newest open one
+   * of this rig (another rig's open session is never picked: it is that rig's to run). */
   async load(session) {
     const sessions = await this.loadPast();
     const owner = session.blind?.session_id;
-    const open = sessions.find((s) => !FINISHED.has(s.status));
+    const open = sessions.find((s) => !FINISHED.has(s.status) && this.readOnly(s) === null);
     const id = owner ?? open?.id;
     if (id !== undefined) await this.open(id);
   }
 
   /** Called after every status poll: the countdown comes from the session view. */
   update(app) {
+    if (app.health?.rig_id) this.rigId = app.health.rig_id;
     this.status = app.session;
     this.state = app.state;
     if (this.session) this.render();
@@ -90,17 +95,39 @@ export class BlindPanel {
     box.replaceChildren(...items);
   }
 
+  /** Null if this console may change session `s`, else why not: it runs on another rig. */
+  readOnly(s) {
+    if (this.rigId === null) return "this console's rig is not known yet (the server has not said)";
+    if (s.rig_id !== this.rigId) {
+      return `session #${s.id} runs on rig ${s.rig_id}; only that rig's console can change it (this is rig ${this.rigId})`;
+    }
+    return null;
+  }
+
   async loadPast() {
     let sessions = [];
     try {
-      sessions = await api("GET", "/api/blind-sessions");
+      // Every rig's sessions (newest first); the rig's id tells this console's own apart.
+      const [listed, health] = await Promise.all([
+        api("GET", "/api/blind-sessions"),
+        this.rigId === null ? api("GET", "/api/health") : null,
+      ]);
+      sessions = listed;
+      if (health) this.rigId = health.rig_id;
     } catch (error) {
       failed("Loading the blind sessions", error);
       return sessions;
     }
     const code = (id) => this.panels.subjects.find((s) => s.id === id)?.code ?? `subject ${id}`;
-    const options = sessions.map((s) =>
-      el("option", { value: s.id }, `#${s.id} · ${code(s.subject_id)} · ${s.status} · ${new Date(s.created_at).toLocaleString()}`));
+    const label = (s) => `#${s.id} · ${code(s.subject_id)} · ${s.status} · ${new Date(s.created_at).toLocaleString()}`;
+    const own = sessions.filter((s) => this.readOnly(s) === null).map((s) => el("option", { value: s.id }, label(s)));
+    const others = sessions.filter((s) => this.readOnly(s) !== null).map((s) =>
+      el("option", { value: s.id, "data-rig": s.rig_id }, `${label(s)} · on ${s.rig_id} (read-only)`));
+    // With no other rig's session the list is as it always was; else grouped by rig.
+    const options = others.length === 0 ? own : [
+      own.length ? el("optgroup", { label: `This rig (${this.rigId ?? "not known yet"})` }, own) : null,
+      el("optgroup", { label: "Other rigs (read-only here)" }, others),
+    ].filter(Boolean);
     $("b-past").replaceChildren(el("option", { value: "" }, sessions.length ? "choose…" : "none yet"), ...options);
     return sessions;
   }
@@ -144,9 +171,11 @@ export class BlindPanel {
   show(session) {
     this.session = session;
     this.resultsFor = null;
+    this.correcting = null; // a correction begun belongs to the session shown before
     $("blind-last").textContent = "";
-    // While a session runs, its controls come first and the new-session form folds away.
-    $("blind-new").open = FINISHED.has(session.status);
+    // While a session runs, its controls come first and the new-session form folds away
+    // (not for another rig's: this console has no controls for it).
+    $("blind-new").open = FINISHED.has(session.status) || this.readOnly(session) !== null;
     clearInterval(this.timer);
     this.timer = FINISHED.has(session.status) ? null : setInterval(() => this.refresh(), SESSION_POLL_MS);
     this.renderGuessButtons();
@@ -185,10 +214,15 @@ export class BlindPanel {
     const pending = s.trials.find((t) => t.status === "pending");
     const active = this.active();
     const subject = this.panels.subjects.find((x) => x.id === s.subject_id)?.code ?? `subject ${s.subject_id}`;
+    // Another rig's session: shown as the API gives it, and nothing here can change it.
+    const elsewhere = this.readOnly(s);
+    const foreign = elsewhere !== null && this.rigId !== null;
     $("blind-session").hidden = false;
-    $("blind-title").textContent =
+    $("blind-session").classList.toggle("read-only", elsewhere !== null);
+    $("blind-title").replaceChildren(
       `Session #${s.id} · ${subject} · ${s.status}${s.operator_blind ? " · operator blind" : ""}` +
-      (s.reproducible ? " · reproducible, not blind" : "");
+      (s.reproducible ? " · reproducible, not blind" : ""),
+      foreign ? el("span", { class: "rig-tag", id: "blind-rig-tag", title: `Read-only here: ${elsewhere}` }, `on ${s.rig_id}`) : null);
     $("blind-progress").max = total;
     $("blind-progress").value = answered + interrupted;
     $("blind-progress-text").textContent =
@@ -197,17 +231,19 @@ export class BlindPanel {
     const finished = FINISHED.has(s.status);
     const why = this.state?.why ?? {};
     const owns = this.status?.blind?.session_id === s.id || !this.status?.blind;
-    gate($("blind-next"), this.busy ? "the last request is still under way"
+    gate($("blind-next"), elsewhere ?? (this.busy ? "the last request is still under way"
       : active !== null ? `trial ${active.n + 1} is still on`
       : !pending ? "no trials are left"
       : !owns ? `session #${this.status.blind.session_id} owns the rig`
-      : why.next ?? null);
+      : why.next ?? null));
     $("blind-next").textContent = pending ? `Run trial ${pending.n + 1} of ${total}` : "No trials left";
-    for (const id of ["blind-actions", "guess-set", "blind-abort"]) $(id).hidden = finished;
-    const answerWhy = this.correcting !== null ? null
+    // Another rig's session has no controls here (and each stays disabled, saying why).
+    for (const id of ["blind-actions", "guess-set", "blind-abort"]) $(id).hidden = finished || elsewhere !== null;
+    gate($("blind-abort"), elsewhere);
+    const answerWhy = elsewhere ?? (this.correcting !== null ? null
       : this.busy ? "the last request is still under way"
       : active === null ? "no trial is waiting for an answer"
-      : why.answer ?? null;
+      : why.answer ?? null);
     $("guess-set").disabled = answerWhy !== null;
     for (const button of $("guess-buttons").children) gate(button, answerWhy);
     $("guess-lock").textContent = answerWhy && active ? `Answers are locked: ${answerWhy}.` : "";
@@ -229,6 +265,15 @@ export class BlindPanel {
   describe(s, active, pending) {
     if (s.status === "complete") return "Session complete: every trial has its answer.";
     if (s.status === "aborted") return "Session aborted.";
+    if (this.readOnly(s) !== null) {
+      // Only what the API gives: this rig's countdown and state say nothing of that rig.
+      const where = s.rig_id;
+      const now = active?.status === "running" ? `Trial ${active.n + 1} is on at rig ${where}: the world is hidden.`
+        : active ? `Trial ${active.n + 1}: presentation over; rig ${where}'s console takes the answer.`
+        : pending ? `Trial ${pending.n + 1} waits for rig ${where}'s console.`
+        : "";
+      return `${now} Shown read-only: only rig ${where}'s console runs its trials, takes its answers or aborts it.`.trim();
+    }
     const state = this.state;
     if (active?.status === "running") {
       const blind = this.status?.blind;
@@ -250,7 +295,7 @@ export class BlindPanel {
 
   /** The latest answer, if the server would take its one correction now. */
   correctable(s) {
-    if (FINISHED.has(s.status) || s.reveal !== "at_end" || this.active()) return null;
+    if (FINISHED.has(s.status) || s.reveal !== "at_end" || this.active() || this.readOnly(s) !== null) return null;
     const started = s.trials.filter((t) => t.started_at).sort((a, b) => a.started_at.localeCompare(b.started_at));
     const last = started.pop();
     return last && last.status === "guessed" && last.first_guess === null ? last : null;
@@ -286,6 +331,7 @@ export class BlindPanel {
   }
 
   async next() {
+    if (this.readOnly(this.session) !== null) return;
     this.busy = true;
     this.render();
     try {
@@ -299,6 +345,7 @@ export class BlindPanel {
   }
 
   async guess(slug) {
+    if (this.readOnly(this.session) !== null) return;
     if (this.correcting !== null) {
       await this.correct(this.correcting, slug);
       return;
@@ -335,6 +382,7 @@ export class BlindPanel {
   }
 
   async abort() {
+    if (this.readOnly(this.session) !== null) return;
     // An aborted session cannot be resumed: its pending trials are never presented.
     if (!window.confirm(`Abort session #${this.session.id}? Its remaining trials will not be presented.`)) return;
     try {

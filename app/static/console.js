@@ -134,6 +134,11 @@ function renderStatus() {
     rate.classList.toggle("bad", rigDown || health.loop.rate_hz < 0.98 * health.loop.target_rate_hz);
     lag.textContent = `${health.loop.sim_lag_ms.toFixed(1)} ms`;
     lag.classList.toggle("bad", health.loop.sim_lag_ms > 10);
+    // Several rigs may share one database: this console drives only its own rig's sessions.
+    $("st-rig-id").textContent = health.rig_id ?? "–";
+    $("st-rig-id-wrap").title = health.rig_id
+      ? `This console drives rig ${health.rig_id}. Blind sessions of other rigs on the same database are listed read-only.`
+      : "";
   }
   stateChip($("st-safety"), state);
   if (app.announcedState !== undefined && app.announcedState !== state.key) {

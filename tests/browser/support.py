@@ -39,9 +39,10 @@ EXPECTED_API_STATUS = re.compile(r"status of (401|404|409|422|503) ")
 
 
 class Server:
-    """``exoworlds serve`` on a free port of 127.0.0.1, with the viewer, in ``data_dir``."""
+    """``exoworlds serve`` on a free port of 127.0.0.1, with the viewer, in ``data_dir``;
+    ``args``: more of its flags (``--rig-id NAME``, say)."""
 
-    def __init__(self, data_dir: Path):
+    def __init__(self, data_dir: Path, args: tuple[str, ...] = ()):
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.log = data_dir.parent / f"server-{self.port}.log"
@@ -50,6 +51,7 @@ class Server:
             "--port", str(self.port),
             "--data-dir", str(data_dir),
             "--token", TOKEN,
+            *args,
         ]  # fmt: skip
         data_dir.parent.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, **STALL_TOLERANT_ENV}  # see tests/support.py
