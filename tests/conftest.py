@@ -1,8 +1,13 @@
-"""Shared fixtures: the reference data in ../shared, which the product itself never reads."""
+"""Shared fixtures: the reference data in ../shared, which the product itself never reads,
+and the databases the store's tests run on."""
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from app.server.persistence.base import default_url
+from tests.postgres import PostgresCluster
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 OPENSIM = SHARED / "reference" / "opensim"
@@ -13,3 +18,30 @@ def opensim_dir() -> Path:
     if not OPENSIM.is_dir():
         pytest.fail(f"reference data missing: {OPENSIM} (CI lays shared/ beside the clone)")
     return OPENSIM
+
+
+@pytest.fixture(scope="session")
+def postgres_cluster() -> Iterator[PostgresCluster]:
+    """This test process's own PostgreSQL server (tests/postgres.py), started on first use.
+    Without PostgreSQL installed the tests that need it fail; they are never skipped."""
+    with PostgresCluster.running() as cluster:
+        yield cluster
+
+
+@pytest.fixture
+def postgres_url(postgres_cluster) -> Iterator[str]:
+    """The SQLAlchemy URL of an empty PostgreSQL database made for this test."""
+    with postgres_cluster.new_database() as url:
+        yield url
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def fresh_database_url(request, tmp_path) -> str:
+    """The SQLAlchemy URL of an empty database made for this test, once on each backend:
+    SQLite at its default place in the data dir ``tmp_path / "data"``, then PostgreSQL."""
+    if request.param == "postgresql":
+        return request.getfixturevalue("postgres_url")
+    data_dir = tmp_path / "data"
+    # SQLite makes the file but not its folder (the store makes it only for its default).
+    data_dir.mkdir(exist_ok=True)
+    return default_url(data_dir)

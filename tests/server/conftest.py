@@ -29,10 +29,18 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 @pytest.fixture
-def settings(tmp_path) -> Settings:
+def database_url() -> str | None:
+    """The app's database: None, the default (SQLite in the data dir). A module whose
+    routes should be tested on PostgreSQL too overrides this with ``fresh_database_url``."""
+    return None
+
+
+@pytest.fixture
+def settings(tmp_path, database_url) -> Settings:
     # The rig's timeouts sit above this machine's stalls (tests/support.py).
     return Settings(
         data_dir=tmp_path / "data",
+        database_url=database_url,
         token=TOKEN,
         viewer=False,
         tick_overrun_limit_ms=STALL_TOLERANCE_MS,
@@ -69,7 +77,13 @@ def start_walking(client: TestClient) -> None:
 class Server:
     """A real ``exoworlds serve`` subprocess on 127.0.0.1 and a free port."""
 
-    def __init__(self, data_dir: Path, *extra: str, token: str | None = TOKEN):
+    def __init__(
+        self,
+        data_dir: Path,
+        *extra: str,
+        token: str | None = TOKEN,
+        database_url: str | None = None,
+    ):
         self.data_dir = data_dir
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
@@ -90,6 +104,8 @@ class Server:
             command += ["--token", token]
         data_dir.parent.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, **STALL_TOLERANT_ENV}
+        if database_url is not None:
+            env["EXOWORLDS_DATABASE_URL"] = database_url
         with self.log.open("wb") as out:
             self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
@@ -117,11 +133,19 @@ class Server:
 
 @pytest.fixture
 def serve(tmp_path):
-    """Start servers on ``tmp_path/data`` (or another dir); all are stopped at the end."""
+    """Start servers on ``tmp_path/data`` (or another dir) and the default database (or
+    ``database_url``); all are stopped at the end."""
     started: list[Server] = []
 
-    def start(data_dir: Path | None = None, *extra: str, token: str | None = TOKEN) -> Server:
-        server = Server(data_dir or tmp_path / "data", *extra, token=token)
+    def start(
+        data_dir: Path | None = None,
+        *extra: str,
+        token: str | None = TOKEN,
+        database_url: str | None = None,
+    ) -> Server:
+        server = Server(
+            data_dir or tmp_path / "data", *extra, token=token, database_url=database_url
+        )
         started.append(server)
         return server
 

@@ -10,6 +10,12 @@ from app.server.settings import Settings
 from tests.server.conftest import TOKEN
 
 
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
+
+
 def _routes(app) -> list[tuple[str, str]]:
     routes = []
     for path, item in app.openapi()["paths"].items():

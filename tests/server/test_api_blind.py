@@ -6,6 +6,12 @@ from exo_core.study.blind import DEFAULT_WORLDS, make_schedule, score
 from tests.server.conftest import answer, make_subject, presented, start_walking
 
 
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
+
+
 def _create(client, subject_id, **fields):
     # A chosen seed (so the test knows the order) makes the session reproducible.
     body = {

@@ -1,6 +1,14 @@
 """The world catalogue: presets, custom worlds, and their errors."""
 
+import pytest
+
 from exo_core.model.environments import PRESET_ORDER, PRESETS
+
+
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
 
 
 def test_presets_are_listed_with_table_one_parameters(client):

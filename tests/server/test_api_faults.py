@@ -17,6 +17,12 @@ STEP_MAX_NM = (LIMITS.hip_torque_rate_max_nm_s * 1e-3, LIMITS.knee_torque_rate_m
 TICK_S = 1e-3
 
 
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
+
+
 def _recorded(client, recording_id):
     text = client.get(f"/api/recordings/{recording_id}.csv").text
     # The download's first lines ("# key: value") say how the recording began.

@@ -1,7 +1,15 @@
 """What every request passes before its route: HEAD, body size, duplicate keys, and
 bounded lists with readable errors."""
 
+import pytest
+
 from tests.server.conftest import make_subject
+
+
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
 
 
 def test_head_on_a_guarded_route_is_answered_as_get(client):

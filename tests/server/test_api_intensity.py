@@ -12,6 +12,12 @@ from tests.server.conftest import make_subject, start_walking, wait_for
 PB_A_MAX = predict(PRESETS["peanut_butter"], RigConfig()).a_max
 
 
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
+
+
 def _limit_events(client) -> list[str]:
     events = client.get("/api/safety-events").json()
     return [f"{e['t_s']:.3f} s {e['joint']}: {e['cause']}" for e in events if e["kind"] == "limit"]

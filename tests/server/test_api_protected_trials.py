@@ -9,6 +9,12 @@ from tests.server.conftest import answer, make_subject, presented, start_walking
 WORLDS = ["water", "moon"]
 
 
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
+
+
 def _session(client, subject, **fields):
     body = {"subject_id": subject, "environments": WORLDS, "seed": 7, "reproducible": True}
     body |= {"trial_duration_s": 3.0, **fields}

@@ -6,6 +6,8 @@ import itertools
 from datetime import UTC, datetime
 from importlib import metadata
 
+import pytest
+
 from app.server.persistence import RecordingRecord, RecordingSetup
 from app.server.recorder import HIDDEN, metadata_header
 from exo_core.study.blind import make_schedule
@@ -24,6 +26,12 @@ HEADER_KEYS = [
     "sample_rate_hz",
     "exoworlds_version",
 ]
+
+
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
 
 
 def read_download(text: str) -> tuple[dict[str, str], list[list[str]]]:

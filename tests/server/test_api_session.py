@@ -22,6 +22,12 @@ PAIRS = (
 )
 
 
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
+
+
 def test_state_carries_the_snapshot(client):
     state = client.get("/api/state").json()
     for key in PAIRS:

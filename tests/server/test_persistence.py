@@ -1,8 +1,8 @@
-"""Tests for app.server.persistence: real database files in tmp_path, no mocks.
+"""Tests for app.server.persistence: real databases, no mocks.
 
-Every test runs on SQLite. Set EXO_TEST_POSTGRES_URL (for example
-``postgresql+psycopg://user@localhost/exo_test``, an empty database this suite may drop
-tables in) to run each test that takes the ``store`` fixture on PostgreSQL too.
+Every test that takes the ``store`` fixture runs on SQLite and on PostgreSQL (an empty
+database of its own each time, tests/conftest.py). Those on ``sqlite_store`` are about
+SQLite itself: its pragmas, its file and what it keeps in it.
 """
 
 import dataclasses
@@ -28,31 +28,25 @@ from app.server.persistence import (
     NotFoundError,
     Store,
     TrialRecord,
+    default_url,
 )
 from app.server.persistence.models import Base, Trial
 from exo_core.errors import ParameterError, ParameterErrors
 from exo_core.model.environments import Environment
 from exo_core.rig.safety import SafetyEvent, SafetyState
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule, score
+from tests.server.schema_support import before_migrations
 
 REPO = Path(__file__).resolve().parents[2]
-POSTGRES_URL = os.environ.get("EXO_TEST_POSTGRES_URL")
-
-BACKENDS = ["sqlite", "postgresql"] if POSTGRES_URL else ["sqlite"]
 
 
 def url_of(store: Store) -> str:
     return store.engine.url.render_as_string(hide_password=False)
 
 
-@pytest.fixture(params=BACKENDS)
-def store(request, tmp_path):
-    data_dir = tmp_path / "data"
-    if request.param == "sqlite":
-        opened = Store(data_dir=data_dir)
-    else:
-        opened = Store(POSTGRES_URL, data_dir=data_dir)
-        Base.metadata.drop_all(opened.engine)  # start from an empty schema every test
+@pytest.fixture
+def store(fresh_database_url, tmp_path):
+    opened = Store(fresh_database_url, data_dir=tmp_path / "data")
     opened.upgrade()
     yield opened
     opened.close()
@@ -323,6 +317,7 @@ def test_a_database_of_64_bit_seeds_is_moved_to_text_seeds_marked_reproducible(
     session = new_session(sqlite_store, subject.id, seed=2**63 - 1)
     database = tmp_path / "data" / "exoworlds.db"
     sqlite_store.close()
+    before_migrations(default_url(tmp_path / "data"))
     with sqlite3.connect(database) as old:  # back to the earlier layout
         old.executescript(
             "ALTER TABLE blind_sessions ADD COLUMN seed BIGINT;"
@@ -891,8 +886,8 @@ def test_safety_event_limit_is_checked(store, limit):
     assert caught.value.field == "limit"
 
 
-def test_naive_datetimes_never_reach_the_database(sqlite_store):
-    with pytest.raises(Exception, match="naive datetime"), sqlite_store.engine.begin() as conn:
+def test_naive_datetimes_never_reach_the_database(store):
+    with pytest.raises(Exception, match="naive datetime"), store.engine.begin() as conn:
         conn.execute(
             insert(Base.metadata.tables["recordings"]).values(
                 label="x", sample_rate_hz=1.0, started_at=datetime(2026, 1, 1)
@@ -901,6 +896,7 @@ def test_naive_datetimes_never_reach_the_database(sqlite_store):
 
 
 def test_times_are_stored_as_utc(sqlite_store):
+    # SQLite has no time type: the text it keeps must be the UTC time.
     recording = sqlite_store.start_recording("walk", 100)
     with sqlite_store.engine.connect() as connection:
         stored = connection.execute(

@@ -72,9 +72,11 @@ def test_the_data_directory_and_everything_in_it_are_private(serve, tmp_path):
     assert {"theta", "tau_motor", "safety_state"} <= set(frames[-1])
 
 
-def test_kill_minus_nine_mid_session_then_restart_on_the_same_data_dir(serve, tmp_path):
+def test_kill_minus_nine_mid_session_then_restart_on_the_same_data_dir(
+    serve, tmp_path, fresh_database_url
+):
     data = tmp_path / "data"
-    server = serve(data)
+    server = serve(data, database_url=fresh_database_url)
     api = server.client
     subject = api.post("/api/subjects", json={"code": "S07", "body_mass_kg": 71, "height_m": 1.8})
     assert api.put("/api/rig/subject", json={"subject_id": subject.json()["id"]}).status_code == 200
@@ -102,7 +104,9 @@ def test_kill_minus_nine_mid_session_then_restart_on_the_same_data_dir(serve, tm
     wait_for(lambda: (data / "recordings" / "1.csv").stat().st_size > 1000, what="samples")
     server.kill()
 
-    restarted = serve(data)
+    restarted = serve(data, database_url=fresh_database_url)
+    # The servers kept their data in the database they were given.
+    assert (data / "exoworlds.db").exists() == fresh_database_url.startswith("sqlite")
     api = restarted.client
     after = api.get(f"/api/blind-sessions/{sid}").json()
     assert after["status"] == "running"

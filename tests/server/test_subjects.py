@@ -9,13 +9,20 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from app.server.api.subjects import page_router
-from app.server.persistence import NotFoundError, RecordingSetup, Store
+from app.server.persistence import NotFoundError, RecordingSetup, Store, default_url
 from exo_core.errors import ParameterError, ParameterErrors
 from exo_core.study.blind import make_schedule
 from tests.server.conftest import make_subject, start_walking, wait_for
+from tests.server.schema_support import before_migrations
 
 SEED = 11
 WORLDS = ["water", "moon"]
+
+
+@pytest.fixture
+def database_url(fresh_database_url):
+    """The app's database: these routes run on SQLite, then on PostgreSQL."""
+    return fresh_database_url
 
 
 def _fields(response) -> dict[str, str]:
@@ -203,8 +210,8 @@ def test_the_subject_page_is_served_without_the_token():
 
 
 @pytest.fixture
-def store(tmp_path):
-    opened = Store(data_dir=tmp_path / "data")
+def store(fresh_database_url, tmp_path):
+    opened = Store(fresh_database_url, data_dir=tmp_path / "data")
     opened.upgrade()
     yield opened
     opened.close()
@@ -238,6 +245,7 @@ def test_an_old_database_gains_the_recordings_setup_columns(tmp_path):
     store.upgrade()
     old = store.start_recording("before setups", 250.0)
     store.close()
+    before_migrations(default_url(data_dir))
     with sqlite3.connect(data_dir / "exoworlds.db") as db:  # back to the earlier layout
         db.executescript(
             "CREATE TABLE old (id INTEGER PRIMARY KEY, label VARCHAR(100) NOT NULL, "
