@@ -107,8 +107,14 @@ def _parser() -> argparse.ArgumentParser:
     camp.add_argument("--json", action="store_true")
     camp.add_argument("--plot", metavar="FILE.png", help="confusion heat map and profiles")
 
-    db = sub.add_parser("db", help="the database: schema revision, upgrade, backup")
-    db.add_argument("action", choices=["current", "history", "upgrade", "backup"])
+    db = sub.add_parser(
+        "db", help="the database: schema revision, upgrade, backup, the study's archive"
+    )
+    db.add_argument(
+        "action", choices=["current", "history", "upgrade", "backup", "export", "import"]
+    )
+    db.add_argument("archive", nargs="?", help="import: the archive (a ZIP file)")
+    db.add_argument("--out", metavar="FILE.zip", help="export: the archive to write")
     db.add_argument("--data-dir", help="the server's data directory (default ./data)")
     db.add_argument(
         "--database-url", help="SQLAlchemy URL (default: EXOWORLDS_DATABASE_URL, else SQLite)"
