@@ -188,6 +188,7 @@ function renderSessions(sessions) {
         download(s.report_url, `exoworlds-session-${s.id}-report.pdf`, `Downloading the report of session #${s.id}`));
     }
     const flags = [
+      el("span", { class: "sp-flag", title: "the rig that ran it" }, `rig ${s.rig_id}`),
       s.reproducible ? el("span", { class: "sp-flag" }, "reproducible, not blind") : null,
       s.operator_blind ? el("span", { class: "sp-flag" }, "operator blind") : null,
       s.n_interrupted ? el("span", { class: "sp-flag" }, `${s.n_interrupted} interrupted`) : null,

@@ -115,6 +115,7 @@ class SessionSummaryOut(BaseModel):
     world; how many were named correctly is given once the session has ended."""
 
     id: int
+    rig_id: str = Field(description="the rig that ran it (several rigs may share a database)")
     created_at: datetime
     finished_at: datetime | None
     status: str = Field(description="pending, running, complete or aborted")
@@ -178,6 +179,7 @@ def _summary(session: BlindSessionRecord) -> SessionSummaryOut:
     finished = session.status in SESSION_FINISHED
     return SessionSummaryOut(
         id=session.id,
+        rig_id=session.rig_id,
         created_at=session.created_at,
         finished_at=session.finished_at,
         status=session.status,
