@@ -51,6 +51,8 @@ def _act(args, store: Store) -> int:
         outcome = store.upgrade()
         if not outcome.changed:
             print(f"already at the head revision {head}")
+        elif outcome.created:
+            print(f"an empty database: its schema made at revision {outcome.after}")
         else:
             print(f"upgraded {outcome.before or 'unversioned'} -> {outcome.after}")
             if outcome.backup is not None:

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import socket
 import sys
 from pathlib import Path
 
@@ -69,9 +70,12 @@ def run(args) -> int:
     # A file grown past a size limit is a write error the server reports (EFBIG, then
     # 503 and queued data), not a reason for the kernel to kill it.
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    listener = None
     try:
         settings = settings_from_args(args)
         problem = unusable(settings.data_dir)
+        if problem is None:
+            listener, problem = _listen(settings.host, settings.port)
         if problem is None:
             problem = _upgrade_database(settings)
         if problem is None:
@@ -79,20 +83,36 @@ def run(args) -> int:
     except ValueError as error:  # a TokenError, a ValidationError, a bad --rt-cpus
         problem = str(error)
     if problem is not None:
+        if listener is not None:
+            listener.close()
         print(f"exoworlds serve: error: {problem}", file=sys.stderr)
         return 2
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+    port = listener.getsockname()[1]
     # The token goes to a terminal only: a service's output is kept in logs
     # (journald, docker logs), and the token opens the robot.
     token = app.state.token if sys.stdout.isatty() else "<the token>"
     print(
-        f"exoworlds console: http://{shown}:{settings.port}/?token={token}\n"
-        f"token: {_token_source(settings)}   API docs: http://{shown}:{settings.port}/docs",
+        f"exoworlds console: http://{shown}:{port}/?token={token}\n"
+        f"token: {_token_source(settings)}   API docs: http://{shown}:{port}/docs\n"
+        "starting the rig (its control loop compiles on a first start, about a minute); "
+        "the console answers once it runs",
         flush=True,
     )
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    uvicorn.Server(uvicorn.Config(app, log_level="info")).run(sockets=[listener])
     return 0
+
+
+def _listen(host: str, port: int) -> tuple[socket.socket | None, str | None]:
+    """The server's socket, listening already: a browser opened on the URL while the rig
+    starts waits for the page instead of being refused. (uvicorn binds only after the
+    app's start-up, which compiles the rig's loop on a first start.) Or why not."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        return socket.create_server((host, port), family=family, backlog=2048), None
+    except OSError as error:
+        return None, f"cannot listen on {host} port {port} ({error.strerror}); pass another --port"
 
 
 def _upgrade_database(settings: Settings) -> str | None:
@@ -105,7 +125,9 @@ def _upgrade_database(settings: Settings) -> str | None:
         return str(error)
     finally:
         store.close()
-    if outcome.changed:
+    if outcome.created:
+        print(f"database created at schema revision {outcome.after}", flush=True)
+    elif outcome.changed:
         backup = f"; the database before is in {outcome.backup}" if outcome.backup else ""
         print(
             f"database upgraded from schema revision {outcome.before or 'unversioned'} "

@@ -46,11 +46,13 @@ class Revision:
 
 @dataclass(frozen=True)
 class UpgradeOutcome:
-    """What :func:`upgrade` did: the revisions before and after, and the backup made."""
+    """What :func:`upgrade` did: the revisions before and after, the backup made, and
+    whether the database was empty (its schema made, not changed)."""
 
     before: str | None
     after: str
     backup: Path | None
+    created: bool = False
 
     @property
     def changed(self) -> bool:
@@ -168,8 +170,9 @@ def upgrade(engine: Engine, data_dir: Path, rig_id: str) -> UpgradeOutcome:
     if before == head:
         return UpgradeOutcome(before, head, None)
     database = _sqlite_file(engine)
+    empty = not inspect(engine).get_table_names()
     made = None
-    if database is not None and database.exists() and inspect(engine).get_table_names():
+    if database is not None and database.exists() and not empty:
         made = backup(engine, data_dir)
     try:
         with engine.connect() as connection:
@@ -186,7 +189,7 @@ def upgrade(engine: Engine, data_dir: Path, rig_id: str) -> UpgradeOutcome:
             f"the upgrade from schema revision {before or UNVERSIONED} to {head} failed "
             f"({error}); the database was restored from {made}"
         ) from error
-    return UpgradeOutcome(before, head, made)
+    return UpgradeOutcome(before, head, made, created=empty)
 
 
 def _upgrade_locked(connection: Connection, rig_id: str) -> None:
