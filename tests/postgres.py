@@ -57,15 +57,21 @@ def server_bindir() -> Path:
     if pg_config := shutil.which("pg_config"):
         # libpq-dev alone has a pg_config too: its bindir then lacks the server.
         bindir = subprocess.run([pg_config, "--bindir"], capture_output=True, text=True)
-        candidates.append(Path(bindir.stdout.strip()))
-    versions = glob.glob("/usr/lib/postgresql/*/bin")
-    candidates += sorted(map(Path, versions), key=lambda p: int(p.parent.name), reverse=True)
+        if bindir.returncode == 0 and bindir.stdout.strip():
+            candidates.append(Path(bindir.stdout.strip()))
+    versions = map(Path, glob.glob("/usr/lib/postgresql/*/bin"))
+    candidates += sorted(versions, key=_version_of, reverse=True)
     if initdb := shutil.which("initdb"):
         candidates.append(Path(initdb).parent)
     for bindir in candidates:
         if (bindir / "initdb").is_file() and (bindir / "pg_ctl").is_file():
             return bindir
     raise ClusterError(f"no PostgreSQL server (initdb, pg_ctl) is installed: {INSTALL_HINT}")
+
+
+def _version_of(bindir: Path) -> tuple[int, ...]:
+    """15 of /usr/lib/postgresql/15/bin, so that 15 sorts above 9.6."""
+    return tuple(int(part) for part in bindir.parent.name.split(".") if part.isdigit())
 
 
 class PostgresCluster:
