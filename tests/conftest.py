@@ -1,13 +1,16 @@
 """Shared fixtures: the reference data in ../shared, which the product itself never reads,
 and the databases the store's tests run on."""
 
+import re
+import subprocess
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from app.server.persistence.base import default_url
-from tests.postgres import PostgresCluster
+from tests.postgres import PostgresCluster, server_bindir
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 OPENSIM = SHARED / "reference" / "opensim"
@@ -45,3 +48,25 @@ def fresh_database_url(request, tmp_path) -> str:
     # SQLite makes the file but not its folder (the store makes it only for its default).
     data_dir.mkdir(exist_ok=True)
     return default_url(data_dir)
+
+
+BACKEND_IN_ID = re.compile(r"[\[-](sqlite|postgresql)[\]-]")
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """How many tests passed on each database, and which PostgreSQL server they ran on,
+    so that the log shows both backends without -v."""
+    passed = Counter(
+        match.group(1)
+        for report in terminalreporter.stats.get("passed", [])
+        if (match := BACKEND_IN_ID.search(report.nodeid))
+    )
+    if not passed:
+        return
+    version = subprocess.run(
+        [server_bindir() / "postgres", "--version"], capture_output=True, text=True
+    ).stdout.strip()
+    terminalreporter.write_line(
+        f"databases: {passed['sqlite']} tests passed on SQLite, {passed['postgresql']} on "
+        f"PostgreSQL ({version}, a throwaway cluster of this run)"
+    )
