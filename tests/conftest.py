@@ -63,10 +63,12 @@ def pytest_terminal_summary(terminalreporter) -> None:
     )
     if not passed:
         return
-    version = subprocess.run(
-        [server_bindir() / "postgres", "--version"], capture_output=True, text=True
-    ).stdout.strip()
-    terminalreporter.write_line(
-        f"databases: {passed['sqlite']} tests passed on SQLite, {passed['postgresql']} on "
-        f"PostgreSQL ({version}, a throwaway cluster of this run)"
-    )
+    line = f"databases: {passed['sqlite']} tests passed on SQLite, {passed['postgresql']} on "
+    line += "PostgreSQL"
+    # Only then is a server sure to be installed (server_bindir fails without one).
+    if passed["postgresql"]:
+        version = subprocess.run(
+            [server_bindir() / "postgres", "--version"], capture_output=True, text=True
+        ).stdout.strip()
+        line += f" ({version}, a throwaway cluster of this run)"
+    terminalreporter.write_line(line)
