@@ -108,7 +108,11 @@ class Server:
             env["EXOWORLDS_DATABASE_URL"] = database_url
         with self.log.open("wb") as out:
             self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
-        wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
+        try:
+            wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
+        except BaseException:  # pytest.fail's too: a server too slow to start is not left running
+            stop_process(self.process)
+            raise
         self.client = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
         self.token = token or (data_dir / "token").read_text().strip()
         self.rig_pid = rig_pid(self.base, self.token)
