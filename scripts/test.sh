@@ -16,4 +16,16 @@ if [ "${#missing[@]}" -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 .venv/bin/ruff check .
-.venv/bin/python -m pytest "$@"
+if [ "$#" -gt 0 ]; then
+  .venv/bin/python -m pytest "$@"
+  exit
+fi
+# The whole suite in two runs. First, one at a time, the tests that compute hard or
+# measure the loop (the tick, simulations, benchmarks, the browser tests): beside each
+# other they would starve the rig's loop of this machine's two cores. Then the server's
+# tests, two at a time (pytest-xdist): they mostly wait on real time (walking, trials,
+# a restart) and share the cores without starving each other. Both always run.
+status=0
+.venv/bin/python -m pytest --ignore=tests/server || status=$?
+.venv/bin/python -m pytest -n 2 tests/server || status=$?
+exit "$status"

@@ -109,7 +109,7 @@ class Server:
         with self.log.open("wb") as out:
             self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
         try:
-            wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
+            wait_for(self._up, timeout_s=60.0, what=f"the server on port {self.port}")
         except BaseException:  # pytest.fail's too: a server too slow to start is not left running
             stop_process(self.process)
             raise
