@@ -173,5 +173,11 @@ def test_health_reports_the_loop(client):
     loop = health["loop"]
     # Ticks are counted as they run; those dropped after a late wake-up (which this
     # machine's stalls may cause) are counted apart and never exceed the ones that ran.
-    wait_for(lambda: client.get("/api/health").json()["loop"]["ticks"] >= loop["ticks"] + 50)
-    assert 0 <= loop["dropped_ticks"] < loop["ticks"]
+    # (Read after 50 more ticks: a stall in the first few ms may drop as many as ran.)
+
+    def after_50_more():
+        later = client.get("/api/health").json()["loop"]
+        return later if later["ticks"] >= loop["ticks"] + 50 else None
+
+    later = wait_for(after_50_more)
+    assert 0 <= later["dropped_ticks"] <= later["ticks"]

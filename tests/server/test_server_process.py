@@ -1,15 +1,19 @@
 """A real ``exoworlds serve`` subprocess: telemetry over a socket, kill -9 and restart."""
 
 import json
+import os
 import re
+import socket
 import subprocess
 import sys
 import time
 
+import httpx
 from websockets.sync.client import connect
 
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule
 from tests.server.conftest import TOKEN, answer, wait_for
+from tests.support import STALL_TOLERANT_ENV, free_port, stop_process
 
 SEED = 3
 
@@ -44,6 +48,37 @@ def test_an_unusable_data_directory_stops_the_start_with_one_line(tmp_path):
         f"exoworlds serve: error: data directory {not_a_dir} is unusable (File exists); "
         "fix it or pass --data-dir"
     ]
+
+
+def test_serve_listens_before_its_rig_starts_and_a_taken_port_is_one_line(tmp_path):
+    """A browser opened on the printed URL while the rig starts (its loop compiles for a
+    minute on a first start) waits for the page instead of being refused."""
+    port = free_port()
+    command = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--no-viewer",
+               "--data-dir", str(tmp_path / "data"), "--token", TOKEN]  # fmt: skip
+    env = {**os.environ, **STALL_TOLERANT_ENV}
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+    try:
+        lines = []
+        for line in process.stdout:
+            lines.append(line.decode())
+            if "starting the rig" in lines[-1]:
+                break
+        assert not any("startup complete" in line for line in lines), lines
+        # Accepted now, answered once the rig runs.
+        socket.create_connection(("127.0.0.1", port), timeout=5.0).close()
+        health = httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=120.0)
+        assert health.status_code == 200
+        taken = subprocess.run(
+            [*command[:-4], "--data-dir", str(tmp_path / "other")],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert taken.returncode == 2
+        assert f"cannot listen on 127.0.0.1 port {port}" in taken.stderr
+    finally:
+        stop_process(process)
 
 
 def test_the_data_directory_and_everything_in_it_are_private(serve, tmp_path):
