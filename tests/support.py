@@ -1,8 +1,9 @@
-"""What the server tests and the browser tests share: polling, free ports, the watchdog."""
+"""What the tests share: polling, free ports, the watchdog, running the command line."""
 
 import signal
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -10,6 +11,8 @@ from typing import Any
 
 import httpx
 import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # The servers under test run their rig's watchdog, its drives' command timeout and its
 # host-heartbeat timeout this far above the product's defaults (5, 20 and 100 ms). This
@@ -40,6 +43,17 @@ def wait_for(predicate: Callable[[], Any], timeout_s: float = 10.0, what: str = 
         if time.monotonic() > deadline:
             pytest.fail(f"timed out after {timeout_s:g} s waiting for {what or predicate}")
         time.sleep(0.02)
+
+
+def exoworlds(*args: str) -> subprocess.CompletedProcess:
+    """``exoworlds ARGS`` as a user runs it: a real subprocess, its output as text."""
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def free_port() -> int:

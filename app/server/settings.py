@@ -11,6 +11,9 @@ from typing import Annotated
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from app.server.persistence.models import RIG_ID_MAX_LEN
+from app.server.persistence.validation import RIG_ID_CHARS
+
 TELEMETRY_RATE_RANGE_HZ = (1.0, 100.0)
 
 
@@ -29,8 +32,8 @@ class Settings(BaseSettings):
     rig_id: str | None = Field(
         None,
         min_length=1,
-        max_length=64,
-        pattern=r"^[A-Za-z0-9._-]+$",
+        max_length=RIG_ID_MAX_LEN,
+        pattern=rf"^[{RIG_ID_CHARS}]+$",
         description="this rig's name on a database several rigs share; default: the host name",
     )
     token: SecretStr | None = Field(

@@ -1,22 +1,15 @@
 """``exoworlds tables`` and ``figure`` as a user runs them: a real subprocess."""
 
 import json
-import subprocess
-import sys
 
 import pytest
 
 from exo_core.model.environments import PRESET_ORDER
-
-
-def _exoworlds(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=120
-    )
+from tests.support import exoworlds
 
 
 def test_tables_json_uses_the_reference_keys():
-    out = _exoworlds("tables", "--body", "paper_fit", "--drag", "paper", "--json")
+    out = exoworlds("tables", "--body", "paper_fit", "--drag", "paper", "--json")
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     assert [row["environment"] for row in data["table1"]] == list(PRESET_ORDER)
@@ -30,7 +23,7 @@ def test_tables_json_uses_the_reference_keys():
 
 
 def test_tables_text_shows_paper_beside_computed():
-    out = _exoworlds("tables")
+    out = exoworlds("tables")
     assert out.returncode == 0, out.stderr
     assert "Table I" in out.stdout and "Table II" in out.stdout
     assert "109800" in out.stdout  # the paper's Re for water, beside ours
@@ -38,7 +31,7 @@ def test_tables_text_shows_paper_beside_computed():
 
 @pytest.mark.parametrize("name", ["normal.mot", "subject01_walk1_ik.mot"])
 def test_tables_with_reference_gait_file(opensim_dir, name):
-    out = _exoworlds("tables", "--gait", str(opensim_dir / name), "--json")
+    out = exoworlds("tables", "--gait", str(opensim_dir / name), "--json")
     assert out.returncode == 0, out.stderr
     assert len(json.loads(out.stdout)["table2"]) == 16
 
@@ -46,21 +39,21 @@ def test_tables_with_reference_gait_file(opensim_dir, name):
 def test_bad_gait_file_is_a_clear_error(tmp_path):
     bad = tmp_path / "bad.mot"
     bad.write_text("endheader\ntime\thip_flexion_r\tknee_angle_r\n0\t1\tx\n")
-    out = _exoworlds("tables", "--gait", str(bad))
+    out = exoworlds("tables", "--gait", str(bad))
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
     assert "line 3" in out.stderr
 
 
 def test_speed_out_of_range_is_a_clear_error():
-    out = _exoworlds("tables", "--speed", "3")
+    out = exoworlds("tables", "--speed", "3")
     assert out.returncode == 2
     assert "speed_m_s" in out.stderr and "1.5" in out.stderr
 
 
 def test_figure_gait_torques(tmp_path):
     path = tmp_path / "fig4.png"
-    out = _exoworlds("figure", "gait-torques", "--out", str(path))
+    out = exoworlds("figure", "gait-torques", "--out", str(path))
     assert out.returncode == 0, out.stderr
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert path.stat().st_size > 50_000

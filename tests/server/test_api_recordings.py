@@ -196,7 +196,9 @@ def test_a_recording_begun_in_a_blinded_trial_names_no_world_until_the_reveal(cl
 
 
 def test_a_sealed_header_withholds_world_and_intensity():
-    record = RecordingRecord(7, "trial", 250.0, datetime(2025, 1, 2, tzinfo=UTC), None, None)
+    record = RecordingRecord(
+        7, "trial", 250.0, datetime(2025, 1, 2, tzinfo=UTC), None, None, rig_id="rig-a"
+    )
     setup = RecordingSetup(1, "S01", "honey", 0.75, 0.56, 0.9, True, "0.1.0")
     sealed = metadata_header(record, setup, hidden=True)
     assert f"# world: {HIDDEN}\r\n" in sealed and f"# intensity: {HIDDEN}\r\n" in sealed

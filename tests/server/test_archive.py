@@ -9,8 +9,6 @@ import csv
 import hashlib
 import io
 import json
-import subprocess
-import sys
 import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -34,6 +32,7 @@ from app.server.persistence.models import Base
 from app.server.persistence.schema import head_revision
 from app.server.persistence.sessions import BLEND_TIME_S
 from exo_core.rig.safety import SafetyEvent, SafetyState
+from tests.support import exoworlds
 
 SEED_128_BITS = 2**128 - 1
 # Every character a CSV field can trip over: separator, quotes, both line ends, non-ASCII.
@@ -535,31 +534,21 @@ def test_a_failed_export_leaves_no_archive(tmp_path):
 # --- the command line -----------------------------------------------------------------
 
 
-def exoworlds_db(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "app.cli", "db", *args],
-        cwd=Path(__file__).resolve().parents[2],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-
-
 def test_db_export_then_import_into_a_fresh_data_dir_reproduces_every_row(tmp_path):
     source_dir, target_dir = tmp_path / "clinic", tmp_path / "archive-check"
     with empty_store(None, source_dir) as store:
         fill(store)
         before, recordings = snapshot(store.engine), recordings_of(source_dir)
     out = tmp_path / "study.zip"
-    exported = exoworlds_db("export", "--data-dir", str(source_dir), "--out", str(out))
+    exported = exoworlds("db", "export", "--data-dir", str(source_dir), "--out", str(out))
     assert exported.returncode == 0, exported.stderr
     assert "22 rows in 8 tables, 3 recording files" in exported.stdout
-    again = exoworlds_db("export", "--data-dir", str(source_dir), "--out", str(out))
+    again = exoworlds("db", "export", "--data-dir", str(source_dir), "--out", str(out))
     assert again.returncode == 2 and "exists" in again.stderr  # never over an archive
-    imported = exoworlds_db("import", str(out), "--data-dir", str(target_dir))
+    imported = exoworlds("db", "import", str(out), "--data-dir", str(target_dir))
     assert imported.returncode == 0, imported.stderr
     with empty_store(None, target_dir) as store:
         assert snapshot(store.engine) == before
     assert recordings_of(target_dir) == recordings
-    twice = exoworlds_db("import", str(out), "--data-dir", str(target_dir))
+    twice = exoworlds("db", "import", str(out), "--data-dir", str(target_dir))
     assert twice.returncode == 2 and "already holds" in twice.stderr  # never over data

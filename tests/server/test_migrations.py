@@ -26,6 +26,7 @@ from app.server.persistence.schema import (
     history,
 )
 from tests.server.schema_support import BASELINE, before_migrations
+from tests.support import exoworlds
 
 REPO = Path(__file__).resolve().parents[2]
 T0 = datetime(2026, 3, 1, 9, 30, tzinfo=UTC)
@@ -454,36 +455,9 @@ def test_serve_refuses_a_newer_database_and_says_why(tmp_path):
     with store.engine.begin() as connection:
         connection.execute(text("UPDATE alembic_version SET version_num = '0099_future'"))
     store.close()
-    served = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "app.cli",
-            "serve",
-            "--data-dir",
-            str(data_dir),
-            "--no-viewer",
-            "--port",
-            "0",
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    served = exoworlds("serve", "--data-dir", str(data_dir), "--no-viewer", "--port", "0")
     assert served.returncode == 2
     assert "0099_future" in served.stderr and head_revision() in served.stderr
-
-
-def exoworlds(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "app.cli", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env={**os.environ, **(env or {})},
-    )
 
 
 def test_the_db_command_tells_upgrades_and_backs_up(tmp_path):

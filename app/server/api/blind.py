@@ -25,7 +25,9 @@ from app.server.api.schemas import (
 )
 from app.server.deps import RedactorDep, RuntimeDep, StoreDep
 from app.server.persistence import BlindSessionRecord, ConflictError, NotFoundError, Store
+from app.server.persistence.models import RIG_ID_MAX_LEN
 from app.server.persistence.records import SEED_BITS, SEED_MAX, SESSION_FINISHED
+from app.server.persistence.validation import RIG_ID_CHARS
 from app.server.redaction import Redactor
 from app.server.runtime import Runtime
 from exo_core.errors import ParameterError
@@ -356,7 +358,8 @@ def list_sessions(
     redactor: RedactorDep,
     subject_id: Annotated[int | None, Query(ge=0, le=ID_MAX)] = None,
     rig_id: Annotated[
-        str | None, Query(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._-]+$")
+        str | None,
+        Query(min_length=1, max_length=RIG_ID_MAX_LEN, pattern=rf"^[{RIG_ID_CHARS}]+$"),
     ] = None,
 ) -> list[BlindSessionOut]:
     """Every rig's sessions on this database (newest first), or one subject's or rig's."""

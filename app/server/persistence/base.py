@@ -14,8 +14,6 @@ Reads use plain ``BEGIN`` and, under WAL, never wait for writers.
 """
 
 import os
-import re
-import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -26,13 +24,10 @@ from sqlalchemy import URL, Engine, create_engine, event, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.server.persistence import schema
-from app.server.persistence.models import RIG_ID_MAX_LEN
 from app.server.persistence.schema import UpgradeOutcome
-from exo_core.errors import ParameterError
+from app.server.persistence.validation import check_rig_id, default_rig_id
 
 DATABASE_FILE = "exoworlds.db"
-RIG_ID_PATTERN = re.compile(r"[A-Za-z0-9._-]")
-RIG_ID_RE = re.compile(rf"{RIG_ID_PATTERN.pattern}{{1,{RIG_ID_MAX_LEN}}}")
 RECORDINGS_DIR = "recordings"
 PRIVATE_DIR, PRIVATE_FILE = 0o700, 0o600
 # Transactions here take milliseconds; a writer still waiting after this long means
@@ -47,23 +42,6 @@ def default_url(data_dir: str | os.PathLike[str]) -> str:
     """The default database: SQLite file ``exoworlds.db`` in ``data_dir``."""
     path = Path(data_dir).resolve() / DATABASE_FILE
     return URL.create("sqlite", database=str(path)).render_as_string()
-
-
-def default_rig_id() -> str:
-    """The host's name, as far as it is a valid rig id (the part before the first dot)."""
-    name = socket.gethostname().split(".")[0]
-    valid = "".join(c if RIG_ID_PATTERN.fullmatch(c) else "-" for c in name)
-    return valid[:RIG_ID_MAX_LEN] or "rig"
-
-
-def check_rig_id(rig_id: str) -> str:
-    """``rig_id`` if it is 1-64 letters, digits, '.', '_' or '-'; else ParameterError."""
-    if not isinstance(rig_id, str) or not RIG_ID_RE.fullmatch(rig_id):
-        raise ParameterError(
-            "rig_id",
-            f"must be 1-{RIG_ID_MAX_LEN} letters, digits, '.', '_' or '-', got {rig_id!r}",
-        )
-    return rig_id
 
 
 def utc_now() -> datetime:

@@ -224,7 +224,7 @@ class RecordingRecord:
     n_samples: int | None
     lost_samples: int = 0
     stopped_samples: int = 0  # taken in a fault or an e-stop
-    rig_id: str = field(default="", kw_only=True)  # the rig (and data directory) it is on
+    rig_id: str = field(kw_only=True)  # the rig (and data directory) it is on
 
     @property
     def csv_path(self) -> str:

@@ -172,7 +172,7 @@ def upgrade(engine: Engine, data_dir: Path, rig_id: str) -> UpgradeOutcome:
     database = _sqlite_file(engine)
     empty = not inspect(engine).get_table_names()
     made = None
-    if database is not None and database.exists() and not empty:
+    if database is not None and not empty:
         made = backup(engine, data_dir)
     try:
         with engine.connect() as connection:

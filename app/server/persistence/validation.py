@@ -7,17 +7,20 @@ constraint error would name a column and a constraint nobody chose.
 
 import math
 import re
+import socket
 import unicodedata
 from collections.abc import Collection
 from datetime import UTC, datetime
 from enum import Enum
 from typing import Any
 
-from app.server.persistence.models import SLUG_MAX_LEN
+from app.server.persistence.models import RIG_ID_MAX_LEN, SLUG_MAX_LEN
 from exo_core.errors import ParameterError
 
 SUBJECT_CODE_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,32}")
 SLUG_PATTERN = re.compile(rf"[a-z0-9_]{{1,{SLUG_MAX_LEN}}}")
+RIG_ID_CHARS = "A-Za-z0-9._-"  # a rig id: 1-64 of these (settings and the API say it too)
+RIG_ID_PATTERN = re.compile(rf"[{RIG_ID_CHARS}]{{1,{RIG_ID_MAX_LEN}}}")
 
 SAFETY_EVENT_FIELDS: tuple[str, ...] = (
     "t_s",
@@ -67,6 +70,23 @@ def check_slug(value: Any) -> str:
             f"must be 1 to {SLUG_MAX_LEN} characters from a-z, 0-9 and '_', got {value!r}",
         )
     return value
+
+
+def check_rig_id(value: Any) -> str:
+    """A rig's id: 1-64 characters from A-Z, a-z, 0-9, '.', '_' and '-'."""
+    if not isinstance(value, str) or not RIG_ID_PATTERN.fullmatch(value):
+        raise ParameterError(
+            "rig_id",
+            f"must be 1 to {RIG_ID_MAX_LEN} characters from A-Z, a-z, 0-9, '.', '_' and '-', "
+            f"got {value!r}",
+        )
+    return value
+
+
+def default_rig_id() -> str:
+    """The host's name, as far as it is a valid rig id (the part before the first dot)."""
+    name = re.sub(rf"[^{RIG_ID_CHARS}]", "-", socket.gethostname().split(".")[0])
+    return name[:RIG_ID_MAX_LEN] or "rig"
 
 
 def slug_from_name(name: str) -> str:
