@@ -55,7 +55,9 @@ BACKEND_IN_ID = re.compile(r"[\[-](sqlite|postgresql)[\]-]")
 
 def pytest_terminal_summary(terminalreporter) -> None:
     """How many tests passed on each database, and which PostgreSQL server they ran on,
-    so that the log shows both backends without -v."""
+    so that the log shows both backends without -v; and the protective stops the
+    machine caused (tests/browser/conftest.py), each with its figures."""
+    _report_host_stalls(terminalreporter)
     passed = Counter(
         match.group(1)
         for report in terminalreporter.stats.get("passed", [])
@@ -72,3 +74,20 @@ def pytest_terminal_summary(terminalreporter) -> None:
         ).stdout.strip()
         line += f" ({version}, a throwaway cluster of this run)"
     terminalreporter.write_line(line)
+
+
+def _report_host_stalls(terminalreporter) -> None:
+    stops = [
+        (report.nodeid, value)
+        for reports in terminalreporter.stats.values()
+        for report in reports
+        for name, value in getattr(report, "user_properties", ())
+        if name == "host_stall_stop"
+    ]
+    if not stops:
+        return
+    terminalreporter.write_line(
+        f"host stalls: {len(stops)} protective stop(s) caused by the machine, not the rig:"
+    )
+    for nodeid, stop in stops:
+        terminalreporter.write_line(f"  {nodeid}: {stop}")

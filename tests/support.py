@@ -14,24 +14,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# The servers under test run their rig's watchdog, its drives' command timeout and its
-# host-heartbeat timeout this far above the product's defaults (5, 20 and 100 ms). This
-# 2-core virtual machine stalls whatever the rig's priority: the hypervisor took 14 s of
-# CPU in a 45 s run (steal time in /proc/stat) and a tick then woke 153 ms late; and a
-# container started without CAP_SYS_NICE (Docker's default, as CI's) runs the rig at
-# normal priority. A test about something else must not be faulted by its host; tests
-# still fail on any fault they did not inject, and the tests of the watchdogs stall the
-# loop past these limits.
-STALL_TOLERANCE_MS = 1000.0
-# The drives hold their last torque through a stall for this long: above the stalls seen
-# here (153 ms), short enough that a held torque cannot swing the leg out of range.
-DRIVE_HOLD_MS = 250.0
-STALL_TOLERANT_ENV = {
-    "EXOWORLDS_TICK_OVERRUN_LIMIT_MS": str(STALL_TOLERANCE_MS),
-    "EXOWORLDS_DRIVE_TIMEOUT_MS": str(DRIVE_HOLD_MS),
-    "EXOWORLDS_HOST_TIMEOUT_MS": str(STALL_TOLERANCE_MS),
-}
-
 
 def wait_for(predicate: Callable[[], Any], timeout_s: float = 10.0, what: str = "") -> Any:
     """Poll ``predicate`` until it returns something truthy; fail after ``timeout_s``."""

@@ -221,6 +221,20 @@ def _parser() -> argparse.ArgumentParser:
         help="SCHED_FIFO priority of the rig process, 1-99 (default 80)",
     )
     serve.add_argument(
+        "--drive-timeout-ms",
+        type=float,
+        metavar="MS",
+        help="the drives cut their torque after this long without a command, a protective "
+        "stop (10-100, default 50; EXOWORLDS_DRIVE_TIMEOUT_MS)",
+    )
+    serve.add_argument(
+        "--host-timeout-ms",
+        type=float,
+        metavar="MS",
+        help="the rig stops itself when the server's heartbeat is this old (above the drive "
+        "timeout; default 100; EXOWORLDS_HOST_TIMEOUT_MS)",
+    )
+    serve.add_argument(
         "--rt-cpus",
         metavar="LIST",
         help="CPUs the rig process may run on, e.g. 1 or 0,1 (default: any)",

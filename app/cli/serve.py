@@ -7,12 +7,13 @@ import sys
 from pathlib import Path
 
 import uvicorn
+from pydantic import ValidationError
 
 from app.server.auth import TOKEN_FILE
 from app.server.main import create_app
 from app.server.persistence import Store
 from app.server.persistence.schema import SchemaError
-from app.server.settings import Settings
+from app.server.settings import Settings, describe
 
 # Python hands the GIL to a waiting thread only every switch interval (5 ms by
 # default). The rig runs in its own process, but the heartbeat it watches is written by
@@ -42,6 +43,8 @@ def settings_from_args(args) -> Settings:
         "rig_id": args.rig_id,
         "rt_priority": args.rt_priority,
         "rt_cpus": _cpus(args.rt_cpus),
+        "drive_timeout_ms": args.drive_timeout_ms,
+        "host_timeout_ms": args.host_timeout_ms,
     }
     overrides = {key: value for key, value in given.items() if value is not None}
     if args.no_viewer:
@@ -80,7 +83,9 @@ def run(args) -> int:
             problem = _upgrade_database(settings)
         if problem is None:
             app = create_app(settings)
-    except ValueError as error:  # a TokenError, a ValidationError, a bad --rt-cpus
+    except ValidationError as error:
+        problem = describe(error)
+    except ValueError as error:  # a TokenError, a bad --rt-cpus
         problem = str(error)
     if problem is not None:
         if listener is not None:

@@ -63,7 +63,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store,
             redactor,
             seed=settings.rig_seed,
-            tick_overrun_s=settings.tick_overrun_limit_ms / 1000.0,
             housekeeping_period_s=settings.housekeeping_period_s,
             realtime=RealtimeOptions(
                 priority=settings.rt_priority,

@@ -50,7 +50,14 @@ from app.server.recorder import (
     finish_orphans,
 )
 from app.server.redaction import Redactor
-from app.server.rig_process.host import LoopStats, RigHost, RigUnavailable, exit_text, snapshot_from
+from app.server.rig_process.host import (
+    LoopStats,
+    RigHost,
+    RigUnavailable,
+    TimingStatus,
+    exit_text,
+    snapshot_from,
+)
 from app.server.rig_process.realtime import Obtained, RealtimeOptions
 from app.server.rig_process.shared import SLOT
 from app.server.virtual_guesser import VirtualGuesser
@@ -63,7 +70,7 @@ from exo_core.rig.controller import FrictionEstimate
 from exo_core.rig.feasibility import AUTO, Feasibility, Predictor, choose_intensity
 from exo_core.rig.plant import ExoParameters
 from exo_core.rig.rig import FAULT_KINDS, RigConfig, Snapshot, check_support, check_walking_speed
-from exo_core.rig.safety import SafetyEvent, SafetyLimits
+from exo_core.rig.safety import SafetyEvent
 
 log = logging.getLogger("exoworlds")
 # How long a soft-limit hit keeps render_limited on in the session view: longer than a
@@ -125,11 +132,10 @@ class Runtime:
         redactor: Redactor,
         *,
         seed: int = 0,
-        tick_overrun_s: float = 0.005,
         housekeeping_period_s: float = 0.02,
         realtime: RealtimeOptions = RealtimeOptions(),
         host_timeout_s: float = 0.1,
-        drive_timeout_s: float = 0.020,
+        drive_timeout_s: float = 0.050,
     ):
         self.store = store
         self.redactor = redactor
@@ -145,9 +151,8 @@ class Runtime:
                 else NOT_SEALED
             ),
         )
-        limits = SafetyLimits(tick_overrun_max_s=tick_overrun_s)
         exo = dataclasses.replace(ExoParameters(), command_timeout_s=drive_timeout_s)
-        self._config = RigConfig(seed=seed, limits=limits, exo=exo)
+        self._config = RigConfig(seed=seed, exo=exo)
         self._dose = DoseCounter(self._config.dt_s)
         self._realtime = realtime
         self._host_timeout_s = host_timeout_s
@@ -275,8 +280,21 @@ class Runtime:
         return {"rig_alive": host.alive, "fresh": host.fresh(host.latest())}
 
     def view(self) -> dict[str, Any]:
-        """The newest tick as every operator channel sends it: redacted, with its status."""
-        return {**self.redactor.snapshot(self.snapshot), **self.frame_status()}
+        """The newest tick as every operator channel sends it: redacted, with its status
+        and the loop's timing (whether it is degraded, a warning: never a stop)."""
+        timing = self._host.timing()
+        return {
+            **self.redactor.snapshot(self.snapshot),
+            **self.frame_status(),
+            "timing": {
+                "degraded": timing.degraded,
+                "since_s": timing.since_s,
+                "worst_stall_ms": timing.worst_stall_ms,
+                "late_share": timing.late_share,
+                "episodes": timing.episodes,
+                "hint": timing.hint,
+            },
+        }
 
     def subject_view(self) -> dict[str, Any]:
         """The newest tick as the subject's display needs it (see Redactor.subject_view)."""
@@ -284,6 +302,9 @@ class Runtime:
 
     def loop_stats(self) -> LoopStats:
         return self._host.stats()
+
+    def timing(self) -> TimingStatus:
+        return self._host.timing()
 
     def rig_status(self) -> dict[str, Any]:
         """The rig process: alive or how it ended, and the scheduling it obtained."""

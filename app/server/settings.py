@@ -5,16 +5,20 @@ above the environment, so a flag always wins over a variable and a variable over
 default.
 """
 
+import logging
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from app.server.persistence.models import RIG_ID_MAX_LEN
 from app.server.persistence.validation import RIG_ID_CHARS
 
 TELEMETRY_RATE_RANGE_HZ = (1.0, 100.0)
+DRIVE_TIMEOUT_RANGE_MS = (10.0, 100.0)
+
+log = logging.getLogger("exoworlds.settings")
 
 
 class Settings(BaseSettings):
@@ -46,18 +50,16 @@ class Settings(BaseSettings):
         le=TELEMETRY_RATE_RANGE_HZ[1],
         description="default rate of the telemetry WebSocket",
     )
-    tick_overrun_limit_ms: float = Field(
-        5.0,
-        gt=1.0,
-        le=1000.0,
-        description="a control tick this late is a safety FAULT (the watchdog); above 20 ms "
-        "only to simulate on a machine that stalls",
+    tick_overrun_limit_ms: float | None = Field(
+        None,
+        deprecated=True,
+        description="deprecated, no effect: a late tick is no longer a fault; control lost "
+        "is (drive_timeout_ms, and a loop below half its rate for a second)",
     )
     drive_timeout_ms: float = Field(
-        20.0,
-        ge=5.0,
-        le=1000.0,
-        description="the simulated drives cut their torque after this long without a command",
+        50.0,
+        description="the drives cut their torque after this long without a command, and "
+        "the supervisor latches a protective stop: control was lost",
     )
     rt_priority: int = Field(
         80, ge=1, le=99, description="SCHED_FIFO priority of the rig process, where permitted"
@@ -71,7 +73,7 @@ class Settings(BaseSettings):
         ge=20.0,
         le=10_000.0,
         description="the rig stops itself (torque ramped to zero) when the server's "
-        "heartbeat is this old",
+        "heartbeat is this old; above drive_timeout_ms",
     )
     housekeeping_period_s: float = Field(
         0.02,
@@ -79,3 +81,39 @@ class Settings(BaseSettings):
         le=1.0,
         description="how often safety events are stored, recordings flushed, trials timed",
     )
+
+    @field_validator("drive_timeout_ms")
+    @classmethod
+    def _drive_timeout_in_range(cls, value: float) -> float:
+        low, high = DRIVE_TIMEOUT_RANGE_MS
+        if not low <= value <= high:  # NaN too
+            raise ValueError(f"must be {low:g}-{high:g} ms, got {value:g}")
+        return value
+
+    @model_validator(mode="after")
+    def _timeouts_nest(self) -> "Settings":
+        """The rig must notice a lost server after its drives would notice a lost rig."""
+        if self.host_timeout_ms <= self.drive_timeout_ms:
+            raise ValueError(
+                f"host_timeout_ms ({self.host_timeout_ms:g}) must be above drive_timeout_ms "
+                f"({self.drive_timeout_ms:g}); allowed drive timeouts: "
+                f"{DRIVE_TIMEOUT_RANGE_MS[0]:g}-{DRIVE_TIMEOUT_RANGE_MS[1]:g} ms"
+            )
+        if self.tick_overrun_limit_ms is not None:
+            log.warning(
+                "tick_overrun_limit_ms is deprecated and has no effect: a late tick is "
+                "counted, not a fault; a protective stop comes when control is lost "
+                "(drive_timeout_ms, now %g ms)",
+                self.drive_timeout_ms,
+            )
+        return self
+
+
+def describe(error: ValidationError) -> str:
+    """A settings error as one line: each field, what was wrong and what is allowed."""
+    parts = []
+    for problem in error.errors():
+        field = ".".join(str(part) for part in problem["loc"])
+        message = problem["msg"].removeprefix("Value error, ")
+        parts.append(f"{field}: {message}" if field else message)
+    return "; ".join(parts)

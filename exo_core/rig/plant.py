@@ -88,7 +88,9 @@ class ExoParameters:
     substeps: int = 2
     # Servo drives disable their torque when no fresh command arrives for this long (a
     # communication timeout), so a stalled control loop cannot hold torque on a leg.
-    command_timeout_s: float = 0.020
+    # 50 ms as Project March's EtherCAT drives (their sync-manager watchdog); the
+    # server's setting drive_timeout_ms allows 10-100 ms.
+    command_timeout_s: float = 0.050
     # An ideal transmission: a massless, rigid, frictionless frame whose motor torque
     # reaches the leg whole. Not hardware: the check that Eq. 6 in Eq. 4 gives Eq. 2.
     transparent: bool = False
@@ -349,7 +351,7 @@ def measure(s, k, noise, cuff1, cuff2, force):
     s[S.F_T], s[S.F_TH1], s[S.F_TH2] = s[S.T], s[S.ENC1], s[S.ENC2]
     s[S.F_OM1], s[S.F_OM2], s[S.F_TI1], s[S.F_TI2] = s[S.VEL1], s[S.VEL2], lc1, lc2
     s[S.F_GRF], s[S.F_ENC_SEQ], s[S.F_LC_SEQ] = insole, s[S.ENC_SEQ], s[S.LC_SEQ]
-    s[S.F_TM1], s[S.F_TM2] = s[S.MOTOR1], s[S.MOTOR2]
+    s[S.F_TM1], s[S.F_TM2], s[S.F_TIMED_OUT] = s[S.MOTOR1], s[S.MOTOR2], s[S.TIMED_OUT]
 
 
 @stage
@@ -499,6 +501,7 @@ def frame_of(s) -> SensorFrame:
     """The sensor frame the next tick reads, from a state (array or list)."""
     values = [float(s[i]) for i in _FRAME]
     values[8], values[9] = int(values[8]), int(values[9])  # the sample counters
+    values[12] = bool(values[12])  # the drives' timed-out flag
     return SensorFrame(*values)
 
 
@@ -509,4 +512,4 @@ _TRUTH = tuple(
         *(S.CUFF1, S.CUFF2, S.MOTOR1, S.MOTOR2, S.FORCE),
     )
 )
-_FRAME = tuple(range(int(S.F_T), int(S.F_TM2) + 1))
+_FRAME = tuple(range(int(S.F_T), int(S.F_TIMED_OUT) + 1))

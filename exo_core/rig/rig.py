@@ -300,7 +300,7 @@ class Rig:
         operator action: that takes from a tenth of a second to many, far past a tick's
         deadline. Each compiled function the rig calls runs once, on a copy of the state."""
         s, noise = self._s.copy(), self._robot.noise.copy()
-        _tick(s, self._k, self.legs, noise, 0.0)
+        _tick(s, self._k, self.legs, noise)
         _coast(s, self._k, self.legs, noise)
         transition(s, self._k, s[S.SAFETY])
         deactivate(s)
@@ -384,6 +384,13 @@ class Rig:
         self._safety.estop(self.t_s, cause)
         self._robot.subject.walking = False
 
+    def lose_control(self, cause: str) -> None:
+        """The loop found it can no longer control the robot (see
+        :mod:`exo_core.rig.safety.timing`): while rendering, a protective stop (FAULT);
+        standing or stopped, there is no torque to lose."""
+        if self._safety.state is SafetyState.ACTIVE:
+            self._safety.fault(self.t_s, cause)
+
     def reset(self) -> None:
         """Leave FAULT or ESTOP (see SafetySupervisor.reset); refused while a simulated
         fault is still injected, since the drives would be re-armed onto it. The subject
@@ -463,13 +470,13 @@ class Rig:
 
     # -- the tick ------------------------------------------------------------------
 
-    def tick(self, tick_late_s: float = 0.0) -> None:
+    def tick(self) -> None:
         """Read, control, supervise, write, step: one tick of ``dt_s``."""
         self._snapshot = None
         s = self._s
         if s[_NOISE_AT] > self._refill_at:
             self._robot.refill_noise()
-        _tick(s, self._k, self.legs, self._robot.noise, tick_late_s)
+        _tick(s, self._k, self.legs, self._robot.noise)
         if s[_EVENT]:
             self._safety.take_events()
 

@@ -22,6 +22,8 @@ class SensorFrame:
     alone cannot be told from a leg held still).
     tau_motor1/tau_motor2: the torque the drives report producing (from motor current,
     Nm), so a drive that does not follow its command can be caught.
+    drives_timed_out: the drives report that they disabled their torque because no
+    command came within their command timeout (a CiA 402 drive's status word shows it).
     """
 
     t_s: float
@@ -36,6 +38,7 @@ class SensorFrame:
     loadcell_seq: int
     tau_motor1: float = 0.0
     tau_motor2: float = 0.0
+    drives_timed_out: bool = False
 
 
 @dataclass(frozen=True, slots=True)

@@ -23,10 +23,10 @@ from exo_core.rig.safety import predict_drives, supervise
 
 
 @numba.njit(**JIT)
-def tick(s, k, legs, noise, tick_late_s):
-    """One tick of ``k[K.DT]`` on the state ``s``; ``tick_late_s``: how late it started."""
+def tick(s, k, legs, noise):
+    """One tick of ``k[K.DT]`` on the state ``s``."""
     u1, u2 = controller_stage(s, k, legs)
-    supervise(s, k, u1, u2, tick_late_s)
+    supervise(s, k, u1, u2)
     if s[S.POWER_OFF] != 0.0 and s[S.DRIVES_ON] != 0.0:
         deactivate(s)
     s[S.CMD1], s[S.CMD2] = s[S.OUT1], s[S.OUT2]
@@ -45,7 +45,7 @@ def coast(s, k, legs, noise):
 
 @numba.njit(**JIT)
 def tick_rows(states, k, legs, noises, first, end):
-    """:func:`tick` for rows ``first`` to ``end - 1``, none of them late. It holds no
-    GIL, so threads may run disjoint rows at once."""
+    """:func:`tick` for rows ``first`` to ``end - 1``. It holds no GIL, so threads may
+    run disjoint rows at once."""
     for i in range(first, end):
-        tick(states[i], k, legs[i], noises[i], 0.0)
+        tick(states[i], k, legs[i], noises[i])

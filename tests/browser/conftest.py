@@ -26,19 +26,23 @@ def server(tmp_path_factory) -> Iterator[Server]:
 
 
 @pytest.fixture(autouse=True)
-def no_watchdog_fault(request) -> Iterator[None]:
-    """No test here injects a late tick: with the console, the viewer and the subject
-    display open, the rig must never fault (watchdog or drives)."""
+def no_lost_control(request) -> Iterator[None]:
+    """No test here stalls the loop past the drives' timeout: with the console, the
+    viewer and the subject display open, the rig must never lose control. A stop the
+    machine caused (the rig measured that it was not scheduled through the stall) was
+    the product doing right: it is reported with its figures, not failed; a stall in
+    which the rig was busy is ours, and fails."""
     if "server" not in request.fixturenames:
         yield
         return
     server = request.getfixturevalue("server")
-    _, before = server.watchdog_record()
+    before = server.control_record()
     yield
-    overruns, after = server.watchdog_record()
-    assert after == before, (
-        f"watchdog faults: {after[len(before) :]} ({overruns} ticks > 1 ms late)"
-    )
+    after = server.control_record()
+    host, ours = after.since(before)
+    for stop in host:
+        request.node.user_properties.append(("host_stall_stop", stop))
+    assert not ours, f"protective stops: {ours} ({after.late_ticks} ticks > 1 ms late)"
 
 
 @pytest.fixture(scope="session")

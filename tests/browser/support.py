@@ -6,6 +6,7 @@ import re
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -14,7 +15,7 @@ import httpx
 import pytest
 from playwright.sync_api import BrowserContext, Page, Playwright, expect
 
-from tests.support import STALL_TOLERANT_ENV, free_port, server_up, stop_process, wait_for
+from tests.support import free_port, server_up, stop_process, wait_for
 
 TOKEN = "browser-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -38,6 +39,40 @@ VIEWER_VIEWPORT = {"width": 1100, "height": 620}
 EXPECTED_API_STATUS = re.compile(r"status of (401|404|409|422|503) ")
 
 
+# A protective stop for lost control (README, "Timing"), and the rig's measure of a stall.
+LOST_CONTROL = (
+    "no torque command for",
+    "control lost",
+    "host lost",
+    "hip drive does not follow",
+    "knee drive does not follow",
+)
+STALLS = ("host stall", "rig stall")
+
+
+@dataclass(frozen=True)
+class ControlRecord:
+    """What :meth:`Server.control_record` reads: late ticks, the stops for lost control
+    (robot time, cause) and the stalls the rig measured (by robot time)."""
+
+    late_ticks: int
+    stops: list[tuple[float, str]]
+    stalls: dict[float, str]
+
+    def since(self, before: "ControlRecord") -> tuple[list[str], list[str]]:
+        """The stops since ``before``: those the machine caused (the rig measured a host
+        stall at the stop's time: it was not scheduled, the product did right), with the
+        figures, and the others."""
+        host, ours = [], []
+        for t_s, cause in self.stops[len(before.stops) :]:
+            stall = self.stalls.get(t_s, "")
+            if cause.startswith("no torque command for") and stall.startswith("host stall"):
+                host.append(f"{cause} ({stall})")
+            else:
+                ours.append(f"{cause} ({stall or 'no stall measured'})")
+        return host, ours
+
+
 class Server:
     """``exoworlds serve`` on a free port of 127.0.0.1, with the viewer, in ``data_dir``;
     ``args``: more of its flags (``--rig-id NAME``, say)."""
@@ -54,11 +89,8 @@ class Server:
             *args,
         ]  # fmt: skip
         data_dir.parent.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, **STALL_TOLERANT_ENV}  # see tests/support.py
         with self.log.open("wb") as out:
-            self.process = subprocess.Popen(
-                command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env
-            )
+            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
         self.api = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
         wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
 
@@ -77,13 +109,14 @@ class Server:
     def safety_state(self) -> str:
         return self.get("/api/health")["safety"]["state"]
 
-    def watchdog_record(self) -> tuple[int, list[str]]:
-        """The loop's overruns so far and the watchdog faults in the safety log."""
-        overruns = self.get("/api/health")["loop"]["overruns"]
-        events = self.get("/api/safety-events?limit=1000")
-        stalled = ("tick overrun", "hip drive does not follow", "knee drive does not follow")
-        causes = [e["cause"] for e in events if e["cause"].startswith(stalled)]
-        return overruns, causes
+    def control_record(self) -> ControlRecord:
+        """The loop's late ticks so far, and the safety log's stops for lost control and
+        stall measurements (oldest first)."""
+        late = self.get("/api/health")["timing"]["late_ticks"]
+        events = self.get("/api/safety-events?limit=10000")[::-1]
+        stops = [(e["t_s"], e["cause"]) for e in events if e["cause"].startswith(LOST_CONTROL)]
+        stalls = {e["t_s"]: e["cause"] for e in events if e["cause"].startswith(STALLS)}
+        return ControlRecord(late, stops, stalls)
 
     def make_idle(self) -> None:
         """Repair the simulated robot and leave any fault or e-stop (a reset is refused

@@ -2,11 +2,8 @@
 
 import json
 import math
-import os
 import subprocess
 import sys
-
-from tests.support import STALL_TOLERANT_ENV
 
 
 def test_bench_tick_reports_the_tick_beside_mujoco():
@@ -36,7 +33,6 @@ def test_bench_server_reports_the_rig_under_a_console_tab():
         capture_output=True,
         text=True,
         timeout=300,
-        env={**os.environ, **STALL_TOLERANT_ENV},  # its server, as every test server
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout)

@@ -42,8 +42,8 @@ FRAME_FIELDS = (
 class Rig:
     """A supervisor fed with healthy frames whose sample counters advance every tick."""
 
-    def __init__(self, limits: SafetyLimits | None = None):
-        self.sup = SafetySupervisor(limits or TEST_LIMITS, dt_s=DT)
+    def __init__(self, limits: SafetyLimits | None = None, drive_timeout_s: float | None = None):
+        self.sup = SafetySupervisor(limits or TEST_LIMITS, dt_s=DT, drive_timeout_s=drive_timeout_s)
         self.k = 0
 
     @property
@@ -67,10 +67,8 @@ class Rig:
         values.update(overrides)
         return SensorFrame(**values)
 
-    def tick(self, tau1=0.0, tau2=0.0, *, tick_late_s=0.0, **overrides) -> CommandFrame:
-        return self.sup.filter(
-            self.frame(**overrides), CommandFrame(tau1, tau2), tick_late_s=tick_late_s
-        )
+    def tick(self, tau1=0.0, tau2=0.0, **overrides) -> CommandFrame:
+        return self.sup.filter(self.frame(**overrides), CommandFrame(tau1, tau2))
 
     def run(self, n: int, tau1=0.0, tau2=0.0, **overrides) -> list[CommandFrame]:
         return [self.tick(tau1, tau2, **overrides) for _ in range(n)]
@@ -113,7 +111,6 @@ def test_defaults_are_the_specified_limits():
     assert lim.loadcell_torque_plausible_max_nm == 200.0
     assert (lim.grf_plausible_min_n, lim.grf_plausible_max_n) == (-50.0, 5000.0)
     assert lim.sensor_stale_frames == 2
-    assert lim.tick_overrun_max_s == 0.005
     assert lim.ramp_time_s == 0.2
     assert lim.stop_mode == "zero"
     assert lim.damping_nm_s_rad == 2.0
@@ -134,7 +131,6 @@ def test_defaults_are_the_specified_limits():
         ({"sensor_stale_frames": 0}, "sensor_stale_frames", ">= 1"),
         ({"sensor_stale_frames": True}, "sensor_stale_frames", ">= 1"),
         ({"sensor_stale_frames": 1.5}, "sensor_stale_frames", ">= 1"),
-        ({"tick_overrun_max_s": 0.0}, "tick_overrun_max_s", "> 0 s"),
         ({"ramp_time_s": 0.01}, "ramp_time_s", ">= 0.0175 s"),
         ({"stop_mode": "brake"}, "stop_mode", "'zero' or 'damping'"),
         ({"damping_nm_s_rad": -1.0}, "damping_nm_s_rad", ">= 0 Nm s/rad"),
@@ -412,13 +408,6 @@ def test_non_finite_command_faults_on_that_tick(field, joint, bad):
     assert math.isfinite(out.tau1) and math.isfinite(out.tau2)
 
 
-def test_non_finite_tick_lateness_faults():
-    rig = Rig()
-    rig.sup.activate(0.0)
-    rig.tick(tick_late_s=math.nan)
-    assert rig.sup.cause == "non-finite tick_late_s"
-
-
 def test_nan_in_idle_faults_and_blocks_activation():
     rig = Rig()
     rig.tick(omega2=math.nan)
@@ -488,31 +477,47 @@ def test_implausible_reading_faults_and_a_plausible_one_does_not(field, bad, ok,
     assert (ev.joint, ev.t_s) == (joint, pytest.approx(rig.t))
 
 
-def test_tick_overrun_faults():
-    rig = Rig()
+def test_a_late_frame_is_no_fault_but_drives_that_timed_out_while_active_are():
+    """Control is lost only when the drives cut their torque for want of a command; the
+    cause gives the time without a command (the frames' clock) and the drives' timeout."""
+    rig = Rig(drive_timeout_s=0.05)
     rig.sup.activate(0.0)
-    rig.tick(tick_late_s=0.0049)
+    rig.tick()
+    rig.k += 11  # the next frame 12 ms after the last: a late loop, the drives held on
+    rig.tick()
     assert rig.sup.state is SafetyState.ACTIVE
-    rig.tick(tick_late_s=0.0051)
+    rig.k += 62
+    rig.tick(drives_timed_out=True)
     assert rig.sup.state is SafetyState.FAULT
-    assert rig.sup.cause == "tick overrun: 5.1 ms late (limit 5.0 ms)"
+    assert rig.sup.cause == "no torque command for 63 ms: drives disabled by their timeout (50 ms)"
     assert faults(rig.sup)[-1].joint is None
+
+
+def test_drives_that_timed_out_while_idle_are_off_not_a_fault():
+    """Standing, the supervisor renders nothing: drives that timed out are simply off
+    until the next activation re-arms them, and a reset is never undone by them."""
+    rig = Rig()
+    rig.run(5, drives_timed_out=True)
+    assert rig.sup.state is SafetyState.IDLE
+    assert faults(rig.sup) == []
 
 
 def test_a_fault_that_persists_is_logged_once_per_stop_and_each_new_kind_once():
     rig = Rig()
     rig.sup.activate(0.0)
-    for _ in range(50):  # a machine that keeps stalling: an overrun every tick
-        rig.tick(tick_late_s=0.010)
-    assert [e.cause for e in faults(rig.sup)] == ["tick overrun: 10.0 ms late (limit 5.0 ms)"]
-    rig.tick(tick_late_s=0.010, tau_int1=math.nan)  # another kind: logged, once
-    rig.tick(tick_late_s=0.010, tau_int1=math.nan)
+    for _ in range(50):  # a broken insole: the same implausible reading every tick
+        rig.tick(grf_n=-100.0)
+    assert [e.cause for e in faults(rig.sup)] == [
+        "implausible grf_n = -100 N (plausible -50..5000 N)"
+    ]
+    rig.tick(grf_n=-100.0, tau_int1=math.nan)  # another kind: logged, once
+    rig.tick(grf_n=-100.0, tau_int1=math.nan)
     kinds = [e.cause.split(":")[0] for e in faults(rig.sup)]
-    assert len(kinds) == 2 and kinds[0] == "tick overrun" and kinds[1] != kinds[0]
+    assert len(kinds) == 2 and kinds[0].startswith("implausible grf_n") and kinds[1] != kinds[0]
     rig.sup.fault(rig.t, "injected by the operator: x")  # from outside: always logged
     rig.sup.fault(rig.t, "injected by the operator: x")
     assert len(faults(rig.sup)) == 4
-    assert rig.sup.cause == "tick overrun: 10.0 ms late (limit 5.0 ms)"  # the first stays
+    assert rig.sup.cause.startswith("implausible grf_n")  # the first stays
 
 
 def test_through_a_stall_the_drives_expected_torque_follows_the_output_they_hold():

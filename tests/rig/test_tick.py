@@ -21,9 +21,9 @@ from exo_core.rig.tick import tick_rows
 def _scenario(rig: Rig):
     """Everything an operator and a broken sensor can do; yields after every tick."""
 
-    def ticks(n: int, late: float = 0.0):
+    def ticks(n: int):
         for _ in range(n):
-            rig.tick(tick_late_s=late)
+            rig.tick()
             yield
 
     rig.set_world(PRESETS["honey"])
@@ -41,7 +41,8 @@ def _scenario(rig: Rig):
     yield from ticks(1500)
     rig.start_walking()
     yield from ticks(1500)
-    yield from ticks(1, late=0.5)  # an overrun faults
+    rig.coast(60)  # a stall past the drives' timeout: control lost, a fault
+    yield from ticks(1)
     yield from ticks(400)
     rig.reset()
     rig.start_walking()
@@ -58,7 +59,7 @@ def _scenario(rig: Rig):
     rig.reset()
     rig.start_walking()
     yield from ticks(1000)
-    rig.coast(40)  # a stall past the drives' timeout
+    rig.coast(40)  # a stall within the drives' timeout: late, and no fault
     yield from ticks(300)
     rig.estop("test")
     yield from ticks(400)

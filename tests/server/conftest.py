@@ -14,9 +14,6 @@ from app.server.main import create_app
 from app.server.settings import Settings
 from exo_core.study.blind import make_schedule
 from tests.support import (
-    DRIVE_HOLD_MS,
-    STALL_TOLERANCE_MS,
-    STALL_TOLERANT_ENV,
     free_port,
     gone,
     rig_pid,
@@ -38,15 +35,9 @@ def database_url() -> str | None:
 
 @pytest.fixture
 def settings(tmp_path, database_url) -> Settings:
-    # The rig's timeouts sit above this machine's stalls (tests/support.py).
+    # The rig's timing at the product's defaults, as users run it.
     return Settings(
-        data_dir=tmp_path / "data",
-        database_url=database_url,
-        token=TOKEN,
-        viewer=False,
-        tick_overrun_limit_ms=STALL_TOLERANCE_MS,
-        drive_timeout_ms=DRIVE_HOLD_MS,
-        host_timeout_ms=STALL_TOLERANCE_MS,
+        data_dir=tmp_path / "data", database_url=database_url, token=TOKEN, viewer=False
     )
 
 
@@ -126,7 +117,7 @@ class Server:
         if token is not None:
             command += ["--token", token]
         data_dir.parent.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, **STALL_TOLERANT_ENV}
+        env = dict(os.environ)
         if database_url is not None:
             env["EXOWORLDS_DATABASE_URL"] = database_url
         with self.log.open("wb") as out:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 from app.server.runtime import Runtime
 from tests.server.conftest import make_subject, start_walking
-from tests.support import STALL_TOLERANCE_MS, wait_for
 from tests.support import gone as _gone
+from tests.support import wait_for
 
 CAP_IPC_LOCK, CAP_SYS_NICE = 14, 23  # bits of the capability sets (linux/capability.h)
 
@@ -40,7 +40,7 @@ def test_health_reports_the_rig_process_and_its_scheduling(client):
         assert rig["scheduler"] == "SCHED_OTHER"
     if _permitted(CAP_IPC_LOCK, resource.RLIMIT_MEMLOCK, None):  # the rig locks ~500 MB
         assert rig["memory_locked"] is True
-    assert rig["host_timeout_ms"] == STALL_TOLERANCE_MS  # as the fixture set it
+    assert rig["host_timeout_ms"] == 100.0  # the product's default
     for key in ("p99_tick_late_ms", "p999_tick_late_ms"):
         assert health["loop"][key] >= 0.0
 
@@ -188,7 +188,9 @@ def test_the_rig_stops_itself_when_the_heartbeat_stops(serve):
 def test_a_rig_stopped_for_seconds_drops_the_ticks_and_does_not_replay_them(client):
     """The catch-up logic of the docs: once the loop wakes 1.5 s late, the missed ticks
     are dropped and counted, the robot coasts through the first second of them (beyond
-    that the clock is rebased), the watchdog faults, and the loop is on time again."""
+    that the clock is rebased), the drives have timed out (control lost: a fault), the
+    stall is measured as the host's (a stopped process is on no CPU), and the loop is on
+    time again."""
     start_walking(client)
     pid = client.get("/api/health").json()["rig"]["pid"]
     before = client.get("/api/health").json()["loop"]
@@ -204,5 +206,12 @@ def test_a_rig_stopped_for_seconds_drops_the_ticks_and_does_not_replay_them(clie
     assert loop["worst_tick_late_ms"] >= 1400
     assert loop["sim_lag_ms"] < 5.0 and loop["running"]
     assert loop["rate_hz"] > 0
-    faults = [e for e in client.get("/api/safety-events").json() if e["to_state"] == "fault"]
-    assert faults[0]["cause"].startswith("tick overrun")
+    events = client.get("/api/safety-events").json()[::-1]  # oldest first
+    faults = [e for e in events if e["kind"] == "fault"]
+    assert re.fullmatch(
+        r"no torque command for 1\d{3} ms: drives disabled by their timeout \(50 ms\)",
+        faults[0]["cause"],
+    )
+    stalls = [e["cause"] for e in events if e["cause"].startswith(("host stall", "rig stall"))]
+    assert len(stalls) == 1 and stalls[0].startswith("host stall: no tick for 1"), stalls
+    assert client.get("/api/health").json()["timing"]["host_stalls"] == 1

@@ -1,7 +1,6 @@
 """A real ``exoworlds serve`` subprocess: telemetry over a socket, kill -9 and restart."""
 
 import json
-import os
 import re
 import socket
 import subprocess
@@ -13,7 +12,7 @@ from websockets.sync.client import connect
 
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule
 from tests.server.conftest import TOKEN, answer, wait_for
-from tests.support import STALL_TOLERANT_ENV, free_port, stop_process
+from tests.support import free_port, stop_process
 
 SEED = 3
 
@@ -56,8 +55,7 @@ def test_serve_listens_before_its_rig_starts_and_a_taken_port_is_one_line(tmp_pa
     port = free_port()
     command = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--no-viewer",
                "--data-dir", str(tmp_path / "data"), "--token", TOKEN]  # fmt: skip
-    env = {**os.environ, **STALL_TOLERANT_ENV}
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         lines = []
         for line in process.stdout:

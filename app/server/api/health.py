@@ -32,7 +32,7 @@ class LoopOut(BaseModel):
     worst_tick_late_ms: float
     p99_tick_late_ms: float = Field(description="99th percentile of tick lateness (10 us bins)")
     p999_tick_late_ms: float = Field(description="99.9th percentile of tick lateness")
-    overruns: int = Field(description="ticks started more than one period late")
+    overruns: int = Field(description="ticks started more than 1 ms late (counted, no fault)")
     dropped_ticks: int = Field(
         description="controller ticks skipped after a late wake-up (the robot coasted)"
     )
@@ -56,11 +56,36 @@ class RigOut(BaseModel):
     host_timeout_ms: float = Field(description="heartbeat age at which the rig stops itself")
 
 
+class TimingOut(BaseModel):
+    """The timing policy (README, "Timing"): late ticks are counted, degraded timing is a
+    warning, and only lost control is a protective stop."""
+
+    degraded: bool = Field(description="an episode of degraded timing is running (a warning)")
+    since_s: float | None = Field(description="seconds since the running episode began")
+    worst_stall_ms: float = Field(description="the worst loop stall in the last 10 s")
+    late_share: float = Field(description="share of the last 10 s's ticks more than 1 ms late")
+    episodes: int = Field(description="degraded episodes since the rig started")
+    degraded_s: float = Field(description="seconds degraded since the rig started")
+    late_ticks: int = Field(description="ticks more than 1 ms late since the rig started")
+    host_stalls: int = Field(
+        description="stalls past the drive timeout in which the machine did not run the rig"
+    )
+    rig_stalls: int = Field(
+        description="stalls past the drive timeout in which the rig itself was busy (a bug)"
+    )
+    drive_timeout_ms: float = Field(
+        description="the drives cut their torque after this long without a command: a "
+        "protective stop (a start-up setting)"
+    )
+    hint: str | None = Field(description="what to do about degraded timing, while it lasts")
+
+
 class HealthOut(BaseModel):
     status: Literal["ok", "rig_stopped"]
     rig_id: str = Field(description="this console's rig, on a database several rigs may share")
     rig: RigOut
     loop: LoopOut
+    timing: TimingOut
     safety: SafetyOut
     blinded: bool
 
@@ -111,6 +136,7 @@ def health(
         rig_id=runtime.store.rig_id,
         rig=RigOut(**rig),
         loop=LoopOut(**asdict(runtime.loop_stats())),
+        timing=TimingOut(**asdict(runtime.timing())),
         safety=safety_view(runtime, redactor),
         blinded=redactor.blinded,
     )

@@ -14,15 +14,19 @@ The loop, each period:
    ``sleep_until``: no drift). If it wakes one or more whole periods late, the ticks
    it missed are *dropped* (counted): the controller did not run for them, so the robot
    and the subject coast through them with the drives holding their last command, which
-   they disable after their 20 ms command timeout. The tick then runs, told how late it
-   started, which is the watchdog's input (a stall of 60 ms reads as 60 ms late).
-   Beyond ``MAX_COAST_S`` the rest is dropped without simulating it (the clock is
-   rebased), so a process stopped for minutes does not replay them;
+   they disable after their command timeout (50 ms by default): then the tick's
+   supervisor latches the loss of control. Beyond ``MAX_COAST_S`` the rest is dropped
+   without simulating it (the clock is rebased), so a process stopped for minutes does
+   not replay them;
 2. apply a requested e-stop (a shared counter the server raises; it needs no channel);
 3. check the server's heartbeat (a counter it advances every 10 ms): unchanged for
    longer than the host timeout, or the command pipe closed, and the rig stops as an
    e-stop does (cause "host lost"), then exits;
-4. tick, publish the tick into the shared ring, update the statistics;
+4. tick, publish the tick into the shared ring, update the statistics and the timing
+   policy (:mod:`exo_core.rig.safety.timing`: late ticks counted, degraded episodes
+   logged, a loop below half its rate a protective stop); a stall past the drives'
+   timeout is measured (the rig's own CPU time over it, the machine's steal) and logged,
+   so a stop the host caused is told from one the rig's own work caused;
 5. send the replies to the commands applied before this tick (so a reply is seen only
    once a published tick shows its effect), then apply the commands waiting, a few per
    tick, between two ticks.
@@ -49,6 +53,7 @@ from typing import Any
 
 from app.server.rig_process import realtime
 from app.server.rig_process.shared import HEADER, SAFETY_STATES, SharedRig, lateness_bin
+from app.server.rig_process.stalls import Stall, StallMeter
 from exo_core.calibration import CalibrationRun, Phase
 from exo_core.calibration.protocol import Collected
 from exo_core.errors import ParameterError
@@ -58,6 +63,7 @@ from exo_core.rig.controller import FrictionEstimate
 from exo_core.rig.layout import S
 from exo_core.rig.rig import PUBLISHED_FIELDS, Rig, RigConfig
 from exo_core.rig.safety import SafetyEvent, SafetyState, SafetyTransitionError
+from exo_core.rig.safety.timing import LoopTiming
 
 log = logging.getLogger("exoworlds.rig")
 
@@ -159,7 +165,12 @@ class RigLoop:
         commands: Connection,
         outbox: Outbox,
         stop_asked: threading.Event,
+        *,
+        clock: Callable[[], int] = time.monotonic_ns,
+        sleep: Callable[[float], None] = time.sleep,
+        stalls: StallMeter | None = None,
     ):
+        self._clock, self._sleep = clock, sleep
         self._rig = rig
         self._shared = shared
         self._commands = commands
@@ -177,7 +188,10 @@ class RigLoop:
         self._estop_unacked = False
         self._stall_s = 0.0
         self._worst_heartbeat_age = 0
-        self._beats, self._beat_at = shared["heartbeats"], time.monotonic_ns()
+        self._beats, self._beat_at = shared["heartbeats"], clock()
+        self._stalls = StallMeter() if stalls is None else stalls
+        self._injected_stall = False
+        self.timing: LoopTiming | None = None  # made when the loop starts, on its clock
         self._replies: list[tuple] = []
         self._stopping: tuple[str, int, int] | None = None  # (why, exit code, since ns)
         self._calibration: CalibrationRun | None = None
@@ -202,22 +216,27 @@ class RigLoop:
     # -- the loop ---------------------------------------------------------------------
 
     def run(self) -> int:
-        shared, clock, sleep = self._shared, time.monotonic_ns, time.sleep
+        shared, clock, sleep = self._shared, self._clock, self._sleep
         header, lateness = shared.header, shared.lateness
         period = self._period_ns
         max_coast = round(MAX_COAST_S * 1e9) // period
+        stall_limit = round(self._rig.config.exo.command_timeout_s * 1e9)
+        stalls = self._stalls
         self._rig.published()  # the first of each path's calls is not on the clock
         gc.collect()
         gc.freeze()
         gc.disable()
         start = clock()
+        timing = self.timing = LoopTiming(period, start)
         shared["start_ns"] = start
         shared["period_ns"] = period
+        shared["drive_timeout_ns"] = stall_limit
         shared["phase"] = 1  # running
         n = 0  # the next deadline's index, and the next slot (coasted ticks have theirs)
-        ticks = overruns = dropped = cost_sum = worst_late = 0
+        ticks = dropped = cost_sum = worst_late = 0
         window_start, window_ticks = start, 0
-        last_gc = start
+        last_gc = finished = start
+        stalls.ran()
         while True:
             rig = self._rig  # a command may have loaded another subject's rig
             deadline = start + n * period
@@ -226,6 +245,8 @@ class RigLoop:
                 sleep((deadline - now) / 1e9)
                 now = clock()
             late = now - deadline
+            # Measured at once: the coasting below is the rig's own CPU time.
+            stall = self._measure_stall(now - finished) if late > stall_limit else None
             missed = late // period
             if missed:
                 coasted = min(missed, max_coast)
@@ -241,9 +262,15 @@ class RigLoop:
                 self._apply_estop()
             if self._stopping is None:
                 self._check_host(now)
-            rig.tick(tick_late_s=late / 1e9)
+            rig.tick()
             if self._calibration is not None:
                 self._calibration.step()
+            if timing.tick(now, late):
+                self._timing_changed(timing)
+            if stall is not None:
+                self._log_stall(stall)
+            if (lost := timing.control_lost(now)) is not None:
+                rig.lose_control(lost)
             self._publish(n, now)
             if self._estop_unacked:  # once a published slot shows it
                 shared["estop_applied"] = self._estop_seen
@@ -251,9 +278,8 @@ class RigLoop:
             n += 1
             ticks += 1
             finished = clock()
+            stalls.ran()
             cost_sum += finished - now
-            if late > period:
-                overruns += 1
             if late > worst_late:
                 worst_late = late
                 shared["worst_late_ns"] = late
@@ -261,8 +287,9 @@ class RigLoop:
             if finished - window_start >= RATE_WINDOW_NS:
                 shared["rate_mhz"] = (ticks - window_ticks) * 10**12 // (finished - window_start)
                 window_start, window_ticks = finished, ticks
+                self._publish_timing(timing)
             shared["ticks"] = ticks
-            shared["overruns"] = overruns
+            shared["overruns"] = timing.late_ticks
             shared["dropped"] = dropped
             shared["cost_sum_ns"] = cost_sum
             self._after_tick(start + n * period)
@@ -270,10 +297,45 @@ class RigLoop:
                 return self._stopping[1]
             if self._stall_s:
                 stall, self._stall_s = self._stall_s, 0.0
+                self._injected_stall = True
                 sleep(stall)
             elif finished - last_gc > GC_EVERY_NS and start + n * period - clock() > GC_SLACK_NS:
                 gc.collect(1)
+                stalls.sample_steal()
                 last_gc = finished
+
+    # -- timing -----------------------------------------------------------------------
+
+    def _timing_changed(self, timing: LoopTiming) -> None:
+        """An episode of degraded timing began or ended: logged once each way."""
+        change = timing.change
+        state = self._rig.safety_state[0]
+        event = SafetyEvent(self._rig.t_s, "timing", state, state, None, change.cause)
+        self._outbox.put(("events", [*self._rig.drain_safety_events(), event]))
+        self._publish_timing(timing)
+
+    def _publish_timing(self, timing: LoopTiming) -> None:
+        shared = self._shared
+        since = timing.degraded_since_ns
+        shared["degraded_since_ns"] = -1 if since is None else since
+        shared["degraded_episodes"] = timing.episodes
+        shared["degraded_ns"] = timing.degraded_ns
+        shared["window_worst_stall_ns"] = timing.window_worst_stall_ns
+        shared["window_late_ppm"] = round(timing.window_late_share * 1e6)
+
+    def _measure_stall(self, stalled_ns: int) -> Stall | None:
+        """A stall past the drives' command timeout: who caused it, with the figures (None
+        for the operator's loop_stall, logged when it was injected)."""
+        injected, self._injected_stall = self._injected_stall, False
+        return None if injected else self._stalls.measure(stalled_ns)
+
+    def _log_stall(self, stall: Stall) -> None:
+        shared = self._shared
+        key = "host_stalls" if stall.host else "rig_stalls"
+        shared[key] = shared[key] + 1
+        state = self._rig.safety_state[0]
+        event = SafetyEvent(self._rig.t_s, "timing", state, state, None, stall.cause)
+        self._outbox.put(("events", [*self._rig.drain_safety_events(), event]))
 
     def _publish(self, tick: int, now: int) -> None:
         rig = self._rig
@@ -315,8 +377,9 @@ class RigLoop:
         if self._stop_asked.is_set() and self._stopping is None:
             self._begin_stop("stopped by SIGTERM", EXIT_STOPPED)
         commands = self._commands
+        clock = self._clock
         for _ in range(MAX_COMMANDS_PER_TICK):
-            if next_deadline - time.monotonic_ns() < COMMAND_SLACK_NS:
+            if next_deadline - clock() < COMMAND_SLACK_NS:
                 return
             try:
                 if not self._poller.poll(0):
@@ -346,7 +409,7 @@ class RigLoop:
         self._rig.estop(shared.estop_cause())
         self._estop_seen = number
         self._estop_unacked = True
-        shared["estop_applied_ns"] = time.monotonic_ns()
+        shared["estop_applied_ns"] = self._clock()
         # Controller ticks, not slots: ticks the robot coasted through ran no controller.
         shared["estop_applied_ticks"] = shared["ticks"] + 1
 
@@ -370,7 +433,7 @@ class RigLoop:
     def _begin_stop(self, why: str, code: int) -> None:
         """Stop as an e-stop does: the supervisor ramps the torque to zero."""
         self._rig.estop(why)
-        self._stopping = (why, code, time.monotonic_ns())
+        self._stopping = (why, code, self._clock())
         if code == EXIT_STOPPED:
             self._shared["phase"] = 3  # stopping
 

@@ -45,6 +45,7 @@ from exo_core.errors import ParameterError
 from exo_core.model.environments import World
 from exo_core.rig.rig import PUBLISHED_FIELDS, RigConfig, Snapshot, snapshot_of
 from exo_core.rig.safety import SafetyEvent, SafetyTransitionError
+from exo_core.rig.safety.timing import DEGRADED_HINT
 
 log = logging.getLogger("exoworlds")
 
@@ -67,9 +68,10 @@ class LoopStats:
     """Timing of the rig's loop, as ``GET /api/health`` reports it.
 
     sim_lag_ms: wall time elapsed minus simulated time elapsed, now. worst_sim_lag_ms:
-    the largest lag at any wake-up. overruns: ticks that started more than one period
-    after their deadline. dropped_ticks: controller ticks skipped after a late wake-up
-    (the robot coasted through them). p99/p999: quantiles of every tick's lateness.
+    the largest lag at any wake-up. overruns: ticks that started more than 1 ms (the
+    timing policy's ``late_s``) after their deadline. dropped_ticks: controller ticks
+    skipped after a late wake-up (the robot coasted through them). p99/p999: quantiles
+    of every tick's lateness.
     """
 
     running: bool
@@ -85,6 +87,27 @@ class LoopStats:
     dropped_ticks: int
     tick_cost_us: float
     worst_heartbeat_age_ms: float
+
+
+@dataclass(frozen=True, slots=True)
+class TimingStatus:
+    """The timing policy's view of the loop (:mod:`exo_core.rig.safety.timing`), as the
+    health route and every telemetry frame carry it: whether an episode of degraded
+    timing is running and since when (s ago), the worst stall and the share of late
+    ticks in the policy's window, the episodes and time degraded so far, and the stalls
+    past the drives' timeout by who caused them."""
+
+    degraded: bool
+    since_s: float | None
+    worst_stall_ms: float
+    late_share: float
+    episodes: int
+    degraded_s: float
+    late_ticks: int
+    host_stalls: int
+    rig_stalls: int
+    drive_timeout_ms: float
+    hint: str | None
 
 
 @dataclass(frozen=True, slots=True)
@@ -363,6 +386,28 @@ class RigHost:
             dropped_ticks=shared["dropped"],
             tick_cost_us=shared["cost_sum_ns"] / ticks / 1e3 if ticks else 0.0,
             worst_heartbeat_age_ms=shared["worst_heartbeat_age_ns"] / 1e6,
+        )
+
+    def timing(self) -> TimingStatus:
+        shared = self._shared
+        if shared is None:
+            return TimingStatus(False, None, 0.0, 0.0, 0, 0.0, 0, 0, 0, 0.0, None)
+        now = time.monotonic_ns()
+        since = shared["degraded_since_ns"]
+        degraded = since >= 0
+        running = now - since if degraded else 0
+        return TimingStatus(
+            degraded=degraded,
+            since_s=running / 1e9 if degraded else None,
+            worst_stall_ms=shared["window_worst_stall_ns"] / 1e6,
+            late_share=shared["window_late_ppm"] / 1e6,
+            episodes=shared["degraded_episodes"],
+            degraded_s=(shared["degraded_ns"] + running) / 1e9,
+            late_ticks=shared["overruns"],
+            host_stalls=shared["host_stalls"],
+            rig_stalls=shared["rig_stalls"],
+            drive_timeout_ms=shared["drive_timeout_ns"] / 1e6,
+            hint=DEGRADED_HINT if degraded else None,
         )
 
     # -- threads ----------------------------------------------------------------------

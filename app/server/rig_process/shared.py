@@ -65,7 +65,7 @@ HEADER_FIELDS: tuple[str, ...] = (
     "estop_applied_ns",  # rig: start of the tick that applied the latest
     "estop_applied_ticks",  # rig: controller ticks run, the applying one included
     "ticks",  # rig: controller ticks run
-    "overruns",  # rig: ticks started more than one period late
+    "overruns",  # rig: ticks started more than the timing policy's late_s late
     "dropped",  # rig: controller ticks skipped (the plant coasted through them)
     "worst_late_ns",  # also the worst lag at a wake-up: the loop wakes for every tick
     "cost_sum_ns",  # rig: time spent in ticks, for the mean cost
@@ -82,9 +82,17 @@ HEADER_FIELDS: tuple[str, ...] = (
     "estop_cause_len",  # server: bytes of the requested e-stop's cause
     "host_timeout_ns",  # server: how stale a heartbeat the rig tolerates
     "worst_heartbeat_age_ns",  # rig: the stalest heartbeat it has seen
+    "degraded_since_ns",  # rig: start of the degraded-timing episode running, -1 for none
+    "degraded_episodes",  # rig: degraded-timing episodes so far
+    "degraded_ns",  # rig: time degraded in the episodes that ended
+    "window_worst_stall_ns",  # rig: the worst stall in the policy's window
+    "window_late_ppm",  # rig: late ticks in the window, per million ticks
+    "host_stalls",  # rig: stalls past the drive timeout in which the host did not run it
+    "rig_stalls",  # rig: stalls past the drive timeout in which the rig was busy
+    "drive_timeout_ns",  # rig: its drives' command timeout
 )
 HEADER = {name: i for i, name in enumerate(HEADER_FIELDS)}
-HEADER_WORDS = 32
+HEADER_WORDS = 48
 PHASES = ("starting", "running", "host_lost", "stopping", "stopped")
 
 # Lateness histogram: 10 us bins up to 5 ms, 1 ms bins up to 100 ms, one bin beyond.
@@ -169,6 +177,7 @@ class SharedRig:
         os.ftruncate(fd, SIZE)
         shared = cls(Path(name), fd)
         shared.header[HEADER["cause_len"]] = -1
+        shared.header[HEADER["degraded_since_ns"]] = -1
         return shared
 
     @classmethod

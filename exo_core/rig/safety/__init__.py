@@ -9,9 +9,11 @@ leg is made here, in one place:
   through every transition (a torque step into a leg is itself a hazard),
 - torque that pushes a joint further past its range-of-motion or velocity soft limit is
   removed (at the rate limit, for the reason above),
-- non-finite or implausible readings, frozen sensors and late ticks latch a FAULT; an
-  e-stop latches ESTOP; both stop the controller's contribution on the very next call
-  and only an explicit :meth:`SafetySupervisor.reset` leaves them.
+- non-finite or implausible readings, frozen sensors and lost control (drives that cut
+  their torque for want of a command, a loop below half its rate: :mod:`.timing`) latch
+  a FAULT, while a late tick is only counted; an e-stop latches ESTOP; both stop the
+  controller's contribution on the very next call and only an explicit
+  :meth:`SafetySupervisor.reset` leaves them.
 
 States (CORC-style, with a stop reachable from any state)::
 

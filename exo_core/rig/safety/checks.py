@@ -80,12 +80,12 @@ FINDING_KEYS = (
     ("loadcell_seq", None, ""),
     ("tau1", "hip", ""),
     ("tau2", "knee", ""),
-    ("tick_late_s", None, ""),
+    ("drive_timeout", None, "s"),
     ("drive_hip", "hip", ""),
     ("drive_knee", "knee", ""),
 )
 NONFINITE, IMPLAUSIBLE, STALLED = 1, 2, 3
-ENC_KEY, LC_KEY, LATE_KEY, DRIVE_KEY = 8, 9, 12, 13
+ENC_KEY, LC_KEY, TIMEOUT_KEY, DRIVE_KEY = 8, 9, 12, 13
 
 
 def safety_constants(k: np.ndarray, limits: SafetyLimits, dt_s: float) -> None:
@@ -112,7 +112,6 @@ def safety_constants(k: np.ndarray, limits: SafetyLimits, dt_s: float) -> None:
         K.PGRF_MIN: lim.grf_plausible_min_n,
         K.PGRF_MAX: lim.grf_plausible_max_n,
         K.STALE: lim.sensor_stale_frames,
-        K.OVERRUN: lim.tick_overrun_max_s,
         K.DRIVE_TOL: math.inf if lim.actuator_tolerance_nm is None else lim.actuator_tolerance_nm,
         K.A_DRIVE: 1.0 - math.exp(-2.0 * math.pi * lim.actuator_bandwidth_hz * dt_s),
         # ceil so a ramp is never shorter than ramp_time_s; round first so 0.2/0.001 stays 200.
@@ -139,12 +138,12 @@ def transition(s, k, to):
 
 
 @stage
-def _find_fault(s, k, u1, u2, tick_late_s):
-    """The first failed check on the frame in ``s``, the command and the tick's lateness,
-    as (code, the value that failed, what was expected of it); code 0: none."""
+def _find_fault(s, k, u1, u2):
+    """The first failed check on the frame in ``s`` and the command, as (code, the value
+    that failed, what was expected of it); code 0: none."""
     values = (
         s[S.F_T], s[S.F_TH1], s[S.F_TH2], s[S.F_OM1], s[S.F_OM2], s[S.F_TI1], s[S.F_TI2],
-        s[S.F_GRF], s[S.F_ENC_SEQ], s[S.F_LC_SEQ], u1, u2, tick_late_s,
+        s[S.F_GRF], s[S.F_ENC_SEQ], s[S.F_LC_SEQ], u1, u2,
     )  # fmt: skip
     total = 0.0
     for v in values:
@@ -167,8 +166,12 @@ def _find_fault(s, k, u1, u2, tick_late_s):
         return 4 * ENC_KEY + STALLED, s[S.ENC_STILL], 0.0
     if s[S.LC_STILL] >= k[K.STALE]:
         return 4 * LC_KEY + STALLED, s[S.LC_STILL], 0.0
-    if tick_late_s > k[K.OVERRUN]:
-        return 4 * LATE_KEY + STALLED, tick_late_s, 0.0
+    # Control lost: the loop sent no command for longer than the drives' command timeout
+    # and they cut their torque. A late tick alone is no fault (the drives hold the last
+    # command meanwhile); only torque the supervisor was rendering can be lost, so IDLE
+    # drives that timed out are simply off until the next activation re-arms them.
+    if s[S.F_TIMED_OUT] != 0.0 and s[S.SAFETY] == layout.ACTIVE:
+        return 4 * TIMEOUT_KEY + STALLED, s[S.F_T] - s[S.CMD_T], k[K.CMD_TIMEOUT]
     # A drive whose reported torque strays from what it was sent, frame after frame (or
     # reports no number at all: "not within" catches a NaN, "beyond" would not). An
     # infinite tolerance is a robot whose drives report nothing: no check.
@@ -225,7 +228,7 @@ def _stopped_output(s, k, frame_ok):
 
 
 @stage
-def supervise(s, k, u1, u2, tick_late_s):
+def supervise(s, k, u1, u2):
     """The torque (Nm) that may go to the robot this tick, for the command ``u`` and the
     sensor frame in ``s``; faults latch FAULT here, limit onsets are noted for the log."""
     s[S.EVENT] = s[S.EV_CHECK] = s[S.EV_LIMIT1] = s[S.EV_LIMIT2] = 0.0
@@ -238,7 +241,8 @@ def supervise(s, k, u1, u2, tick_late_s):
         s[S.LC_STILL] += 1.0
     else:
         s[S.LC_PREV], s[S.LC_STILL] = s[S.F_LC_SEQ], 0.0
-    code, value, expected = _find_fault(s, k, u1, u2, tick_late_s)
+    code, value, expected = _find_fault(s, k, u1, u2)
+    s[S.CMD_T] = s[S.F_T]  # this tick sends a command, whatever it found
     frame_ok = code == 0
     if frame_ok:
         s[S.SAFETY_T] = s[S.F_T]

@@ -35,13 +35,15 @@ class SafetyEvent:
 
     t_s: time of the event (s; the frame's clock for events found in ``filter``).
     kind: "transition" (activate, deactivate, estop, reset), "fault" (detected or external;
-    from_state/to_state show whether it changed the state) or "limit" (a limit started
-    acting on a joint). joint: "hip", "knee" or None when not joint-specific.
+    from_state/to_state show whether it changed the state), "limit" (a limit started
+    acting on a joint) or "timing" (the loop's timing degraded or recovered, or a stall
+    measured: never a change of state, see :mod:`.timing`). joint: "hip", "knee" or None
+    when not joint-specific.
     cause: a sentence a person can act on.
     """
 
     t_s: float
-    kind: Literal["transition", "fault", "limit"]
+    kind: Literal["transition", "fault", "limit", "timing"]
     from_state: SafetyState
     to_state: SafetyState
     joint: Literal["hip", "knee"] | None
@@ -62,9 +64,12 @@ def describe_finding(
         return f"implausible {name} = {value:g} {unit} (plausible {lo:g}..{hi:g} {unit})", joint
     if key in (checks.ENC_KEY, checks.LC_KEY):
         return f"frozen {name}: not advanced for {int(value)} frames", None
-    if key == checks.LATE_KEY:
-        limit = limits.tick_overrun_max_s
-        return f"tick overrun: {value * 1e3:.1f} ms late (limit {limit * 1e3:.1f} ms)", None
+    if key == checks.TIMEOUT_KEY:
+        return (
+            f"no torque command for {value * 1e3:.0f} ms: drives disabled by their timeout "
+            f"({expected * 1e3:.0f} ms)",
+            None,
+        )
     return (
         f"{joint} drive does not follow its command: reports {value:.1f} Nm, "
         f"expected {expected:.1f} Nm; drives powered off",

@@ -64,7 +64,6 @@ class SafetyLimits:
     grf_plausible_min_n: float = -50.0
     grf_plausible_max_n: float = 5000.0
     sensor_stale_frames: int = 2
-    tick_overrun_max_s: float = 0.005
     ramp_time_s: float = 0.2
     stop_mode: Literal["zero", "damping"] = "zero"
     damping_nm_s_rad: float = 2.0
@@ -135,7 +134,6 @@ class SafetyLimits:
             raise ParameterError(
                 "sensor_stale_frames", f"must be an integer >= 1, got {self.sensor_stale_frames!r}"
             )
-        _require("tick_overrun_max_s", self.tick_overrun_max_s, 0.0, inf, "s")
         # The ramp must never step faster than the rate limit allows from a full-torque start.
         ramp_min_s = max(
             self.hip_torque_max_nm / self.hip_torque_rate_max_nm_s,

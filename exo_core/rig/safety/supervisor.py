@@ -14,7 +14,7 @@ import numpy as np
 
 from exo_core.errors import ParameterError, check_number
 from exo_core.rig import layout
-from exo_core.rig.layout import SCALARS, S, Slot, new_constants
+from exo_core.rig.layout import SCALARS, K, S, Slot, new_constants
 from exo_core.rig.robot import CommandFrame, SensorFrame
 from exo_core.rig.safety.checks import (
     JOINTS,
@@ -49,6 +49,9 @@ class SafetySupervisor:
         Tick period (s); the rate limit per tick is ``torque_rate_max * dt_s`` and the stop
         ramp lasts ``ceil(ramp_time_s / dt_s)`` ticks. Starts IDLE with zero output.
     state, constants : the rig's arrays to live in; by default its own.
+    drive_timeout_s : float, optional
+        The drives' command timeout, which a frame's ``drives_timed_out`` reports passed
+        (for the log's sentence); a rig's simulated robot sets it in the constants.
     """
 
     def __init__(
@@ -57,6 +60,7 @@ class SafetySupervisor:
         dt_s: float = 0.001,
         state: np.ndarray | None = None,
         constants: np.ndarray | None = None,
+        drive_timeout_s: float | None = None,
     ):
         check_number("dt_s", dt_s, 0.0, 1.0, "s", open_low=True, open_high=True)
         self._limits = limits
@@ -65,8 +69,12 @@ class SafetySupervisor:
         self._k = new_constants(dt_s) if constants is None else constants
         s = self._s
         safety_constants(self._k, limits, dt_s)
+        if drive_timeout_s is not None:
+            check_number("drive_timeout_s", drive_timeout_s, 0.0, 1.0, "s", open_low=True)
+            self._k[K.CMD_TIMEOUT] = drive_timeout_s
         s[S.SAFETY] = layout.IDLE
         s[S.ENC_PREV] = s[S.LC_PREV] = math.nan  # no frame seen yet
+        s[S.CMD_T] = math.nan  # no command sent yet
         s[S.FAULT_KEY_PREV] = -1.0
         self._cause: str | None = None
         self._stop_faults: set[str] = set()  # kinds of fault recorded in this stop
@@ -183,21 +191,17 @@ class SafetySupervisor:
         self._s[S.POWER_OFF] = 0.0
         self._transition(t_s, "transition", SafetyState.IDLE, "reset", None)
 
-    def filter(
-        self, frame: SensorFrame, cmd: CommandFrame, *, tick_late_s: float = 0.0
-    ) -> CommandFrame:
+    def filter(self, frame: SensorFrame, cmd: CommandFrame) -> CommandFrame:
         """Return the torque command (Nm) that may go to the robot for ``frame`` and the
         controller's request ``cmd`` (used only in ACTIVE); what the rig's tick does, for
-        a supervisor on its own.
-
-        ``tick_late_s`` is how late this tick started against its deadline (s); above
-        ``tick_overrun_max_s`` it is a FAULT.
+        a supervisor on its own. A frame whose drives report they timed out while ACTIVE
+        is a FAULT: control was lost.
         """
         s = self._s
         # The frame slots are SensorFrame's fields, in its order.
-        for slot, name in zip(range(S.F_T, S.F_TM2 + 1), _FRAME_FIELDS, strict=True):
+        for slot, name in zip(range(S.F_T, S.F_TIMED_OUT + 1), _FRAME_FIELDS, strict=True):
             s[slot] = _as_float(getattr(frame, name))
-        supervise(s, self._k, _as_float(cmd.tau1), _as_float(cmd.tau2), _as_float(tick_late_s))
+        supervise(s, self._k, _as_float(cmd.tau1), _as_float(cmd.tau2))
         self.take_events()
         return self.last_output
 
