@@ -1,6 +1,7 @@
 """A real ``exoworlds serve`` subprocess: telemetry over a socket, kill -9 and restart."""
 
 import json
+import os
 import re
 import socket
 import subprocess
@@ -8,6 +9,7 @@ import sys
 import time
 
 import httpx
+import pytest
 from websockets.sync.client import connect
 
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule
@@ -47,6 +49,43 @@ def test_an_unusable_data_directory_stops_the_start_with_one_line(tmp_path):
         f"exoworlds serve: error: data directory {not_a_dir} is unusable (File exists); "
         "fix it or pass --data-dir"
     ]
+
+
+@pytest.mark.parametrize(
+    ("args", "env", "line"),
+    [
+        (
+            ["--drive-timeout-ms", "5"],
+            {},
+            "drive_timeout_ms: must be 10-100 ms, got 5",
+        ),
+        (
+            [],
+            {"EXOWORLDS_DRIVE_TIMEOUT_MS": "250"},
+            "drive_timeout_ms: must be 10-100 ms, got 250",
+        ),
+        (
+            ["--drive-timeout-ms", "80", "--host-timeout-ms", "80"],
+            {},
+            "host_timeout_ms (80) must be above drive_timeout_ms (80); allowed drive "
+            "timeouts: 10-100 ms",
+        ),
+    ],
+)
+def test_timeouts_out_of_range_stop_the_start_with_one_line(tmp_path, args, env, line):
+    """A safety limit is a start-up setting: a wrong one starts nothing (no data dir)."""
+    data_dir = tmp_path / "data"
+    result = subprocess.run(
+        [sys.executable, "-m", "app.cli", "serve", "--port", "0", "--data-dir", str(data_dir),
+         *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, **env},
+    )  # fmt: skip
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr.strip().splitlines() == [f"exoworlds serve: error: {line}"]
+    assert not data_dir.exists()
 
 
 def test_serve_listens_before_its_rig_starts_and_a_taken_port_is_one_line(tmp_path):

@@ -65,7 +65,7 @@ class TimingChange:
         """The sentence the safety log keeps."""
         figures = (
             f"worst stall {self.worst_stall_s * 1e3:.1f} ms, "
-            f"{100 * self.late_share:.1f} % of ticks late"
+            f"{100 * self.late_share:.2f} % of ticks late"
         )
         if self.degraded:
             return f"timing degraded: {figures}; {DEGRADED_HINT}"
@@ -153,22 +153,18 @@ class LoopTiming:
     # -- the window ---------------------------------------------------------------------
 
     def _rotate(self, now_ns: int) -> bool:
-        """A bucket is full: judge the window, then start the next bucket (those the loop
-        slept through are empty)."""
-        self._evaluate()
-        changed = False
-        if self.degraded_since_ns is None:
-            if self._is_degraded():
-                changed = self._begin(now_ns)
-        elif not self._is_degraded():
-            changed = self._end(now_ns)
+        """A bucket is full: start the next one (those the loop slept through are empty,
+        and the oldest drops out), then judge the window."""
         n = len(self._ticks)
         while self._bucket_end <= now_ns:
             self._bucket = (self._bucket + 1) % n
             b = self._bucket
             self._ticks[b] = self._late[b] = self._worst[b] = 0
             self._bucket_end += self._bucket_ns
-        return changed
+        self._evaluate()
+        if self.degraded_since_ns is None:
+            return self._is_degraded() and self._begin(now_ns)
+        return not self._is_degraded() and self._end(now_ns)
 
     def _evaluate(self) -> None:
         ticks = sum(self._ticks)
