@@ -5,10 +5,13 @@ on), starts walking in honey, opens ``--browsers`` headless Chromium tabs on the
 with its 3D view showing (as a therapist leaves it), connects a telemetry WebSocket at
 50 Hz, sends 100 ``GET /api/state`` a second on absolute deadlines for ``--duration``
 seconds, then presses the e-stop 20 times (reset and walk again between them). It
-reports the rig's timing from ``/api/health`` (its lateness histogram), the faults the
-supervisor logged, the e-stop's latency as the server measured it (request received to
-the first tick that applied it), the telemetry and viewer rates, the REST latency and
-the resident memory of each process.
+reports the rig's timing from ``/api/health``: its lateness histogram, and the timing
+policy's counters (README, "Timing"), which the rig keeps for every event since it
+started: protective stops (those on waking from a host stall apart, each with the
+stall's figures from the safety log), degraded episodes and seconds degraded, late
+ticks, the worst stall; and the e-stop's latency as the server measured it (request
+received to the first tick that applied it), the machine's steal time, the telemetry
+and viewer rates, the REST latency and the resident memory of each process.
 """
 
 import json
@@ -171,7 +174,7 @@ def bench_server(
             cpus = _cpu_set(browser_cpus)
             result = _measure(server, port, token, duration_s, browsers, cpus, tmp)
             result["rt_cpus"], result["browser_cpus"] = rt_cpus, browser_cpus
-            if result["faults"] or not result["rig_alive_at_end"]:
+            if result["protective_stops"] or not result["rig_alive_at_end"]:
                 result["server_log_tail"] = (tmp / "server.log").read_text().splitlines()[-30:]
             return result
         finally:
@@ -204,8 +207,8 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
         browsers = Browsers(n_browsers, console, tmp / "chromium", browser_cpus)
         try:
             before = client.get("/api/health").json()
+            before_robot_t = client.get("/api/state").json()["t_s"]
             stolen_before = steal_s()
-            events_before = len(client.get("/api/safety-events", params={"limit": 1000}).json())
             stop, frames = threading.Event(), [0]
             ws_url = f"ws://127.0.0.1:{port}/api/telemetry?token={token}&rate_hz={TELEMETRY_HZ}"
             listener = threading.Thread(target=_telemetry, args=(ws_url, stop, frames))
@@ -230,7 +233,7 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
             listener.join(5.0)
             after = client.get("/api/health").json()
             stolen = steal_s() - stolen_before
-            events = client.get("/api/safety-events", params={"limit": 1000}).json()
+            events = client.get("/api/safety-events", params={"limit": 10_000}).json()
             rss = {
                 "server": rss_mb(server.pid),
                 "rig": rss_mb(rig_pid) if rig_pid else None,
@@ -239,8 +242,18 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
         finally:
             browsers.close()
         estops = _estops(client)
-    faults = [e for e in events[: len(events) - events_before] if e["to_state"] == "fault"]
-    loop = after["loop"]
+    start_t = before_robot_t
+    faults = [e for e in events if e["kind"] == "fault" and e["t_s"] >= start_t]
+    host_stalls = [
+        e["cause"] for e in events if e["cause"].startswith("host stall") and e["t_s"] >= start_t
+    ]
+    loop, timing, timing_before = after["loop"], after["timing"], before["timing"]
+
+    def counted(key: str) -> int:
+        return timing[key] - timing_before[key]
+
+    stops = counted("protective_stops")
+    host_stops = counted("host_stall_stops")
     latencies_ms.sort()
     return {
         "duration_s": round(elapsed, 1),
@@ -249,9 +262,15 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
         "rig_alive_at_end": after.get("rig", {}).get("alive", True),
         "rig_exit": after.get("rig", {}).get("exit"),
         "vm_steal_s": round(stolen, 2),
-        "faults": len(faults),
+        "protective_stops": stops,
+        "protective_stops_host_stall": host_stops,
+        "protective_stops_other": stops - host_stops,
+        "host_stalls": host_stalls,
         "fault_causes": sorted({e["cause"] for e in faults})[:5],
-        "overruns": loop["overruns"] - before["loop"]["overruns"],
+        "degraded_episodes": counted("episodes"),
+        "degraded_s": round(timing["degraded_s"] - timing_before["degraded_s"], 1),
+        "late_ticks": counted("late_ticks"),
+        "worst_stall_ms": loop["worst_tick_late_ms"],
         "dropped_ticks": loop["dropped_ticks"] - before["loop"]["dropped_ticks"],
         "tick_rate_hz": (loop["ticks"] - before["loop"]["ticks"]) / elapsed,
         "worst_tick_late_ms": loop["worst_tick_late_ms"],

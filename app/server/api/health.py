@@ -73,6 +73,10 @@ class TimingOut(BaseModel):
     rig_stalls: int = Field(
         description="stalls past the drive timeout in which the rig itself was busy (a bug)"
     )
+    protective_stops: int = Field(description="entries into FAULT since the rig started")
+    host_stall_stops: int = Field(
+        description="of them, on waking from a host stall: the machine, not the rig, lost control"
+    )
     drive_timeout_ms: float = Field(
         description="the drives cut their torque after this long without a command: a "
         "protective stop (a start-up setting)"

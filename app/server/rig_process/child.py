@@ -191,6 +191,8 @@ class RigLoop:
         self._beats, self._beat_at = shared["heartbeats"], clock()
         self._stalls = StallMeter() if stalls is None else stalls
         self._injected_stall = False
+        self._host_stall = False  # the stall measured before this tick was the host's
+        self._faulted = False  # the last published tick was in FAULT
         self.timing: LoopTiming | None = None  # made when the loop starts, on its clock
         self._replies: list[tuple] = []
         self._stopping: tuple[str, int, int] | None = None  # (why, exit code, since ns)
@@ -269,9 +271,11 @@ class RigLoop:
                 self._timing_changed(timing)
             if stall is not None:
                 self._log_stall(stall)
+                self._host_stall = stall.host
             if (lost := timing.control_lost(now)) is not None:
                 rig.lose_control(lost)
             self._publish(n, now)
+            self._host_stall = False
             if self._estop_unacked:  # once a published slot shows it
                 shared["estop_applied"] = self._estop_seen
                 self._estop_unacked = False
@@ -343,6 +347,13 @@ class RigLoop:
         if values[_LIMITED]:
             self._limited_at = values[0]
         state, cause = rig.safety_state
+        faulted = state is SafetyState.FAULT
+        if faulted and not self._faulted:
+            shared = self._shared
+            shared["protective_stops"] += 1
+            if self._host_stall:
+                shared["host_stall_stops"] += 1
+        self._faulted = faulted
         if cause is not self._cause:
             self._cause = cause
             self._status_gen = self._shared.write_cause(cause)

@@ -94,8 +94,9 @@ class TimingStatus:
     """The timing policy's view of the loop (:mod:`exo_core.rig.safety.timing`), as the
     health route and every telemetry frame carry it: whether an episode of degraded
     timing is running and since when (s ago), the worst stall and the share of late
-    ticks in the policy's window, the episodes and time degraded so far, and the stalls
-    past the drives' timeout by who caused them."""
+    ticks in the policy's window, the episodes and time degraded so far, the stalls past
+    the drives' timeout by who caused them, and the protective stops (entries into
+    FAULT), those on waking from a host stall among them."""
 
     degraded: bool
     since_s: float | None
@@ -106,6 +107,8 @@ class TimingStatus:
     late_ticks: int
     host_stalls: int
     rig_stalls: int
+    protective_stops: int
+    host_stall_stops: int
     drive_timeout_ms: float
     hint: str | None
 
@@ -391,7 +394,7 @@ class RigHost:
     def timing(self) -> TimingStatus:
         shared = self._shared
         if shared is None:
-            return TimingStatus(False, None, 0.0, 0.0, 0, 0.0, 0, 0, 0, 0.0, None)
+            return TimingStatus(False, None, 0.0, 0.0, 0, 0.0, 0, 0, 0, 0, 0, 0.0, None)
         now = time.monotonic_ns()
         since = shared["degraded_since_ns"]
         degraded = since >= 0
@@ -406,6 +409,8 @@ class RigHost:
             late_ticks=shared["overruns"],
             host_stalls=shared["host_stalls"],
             rig_stalls=shared["rig_stalls"],
+            protective_stops=shared["protective_stops"],
+            host_stall_stops=shared["host_stall_stops"],
             drive_timeout_ms=shared["drive_timeout_ns"] / 1e6,
             hint=DEGRADED_HINT if degraded else None,
         )

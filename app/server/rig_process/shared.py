@@ -90,6 +90,8 @@ HEADER_FIELDS: tuple[str, ...] = (
     "host_stalls",  # rig: stalls past the drive timeout in which the host did not run it
     "rig_stalls",  # rig: stalls past the drive timeout in which the rig was busy
     "drive_timeout_ns",  # rig: its drives' command timeout
+    "protective_stops",  # rig: entries into FAULT
+    "host_stall_stops",  # rig: of them, on waking from a host stall
 )
 HEADER = {name: i for i, name in enumerate(HEADER_FIELDS)}
 HEADER_WORDS = 48
