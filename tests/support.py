@@ -70,7 +70,7 @@ def gone(pid: int) -> bool:
     """Whether process ``pid`` has exited (a zombie nobody reaped yet counts as exited)."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
-    except FileNotFoundError:
+    except (FileNotFoundError, ProcessLookupError):  # gone before, or while, it was read
         return True
     return "State:\tZ" in status
 

@@ -388,15 +388,20 @@ class Runtime:
 
     def presenting(self) -> str | None:
         """None while the subject walks with the drives active (a world is felt), else
-        why not, in words for the operator."""
-        state, cause = self.safety_state()
+        why not, in words for the operator: the cause before its consequences (an e-stop
+        or a fault stops the subject too), all read from one tick, so a tick that shows
+        the consequence never hides the cause that came with it."""
+        if not self._host.alive:
+            return f"the rig is in a fault ({self._host.unavailable()})"
+        snap = self.snapshot
+        state = snap.safety_state.lower()
         if state == "fault":
-            return f"the rig is in a fault ({cause})"
+            return f"the rig is in a fault ({snap.safety_cause})"
         if state == "estop":
             return "the e-stop is engaged"
         if state != "active":
             return "the drives are off"
-        if not self.walking:
+        if not snap.walking:
             return "the subject is not walking"
         return None
 

@@ -37,10 +37,15 @@ def test_bench_server_reports_the_rig_under_a_console_tab():
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout)
     keys = {
-        "faults", "overruns", "worst_tick_late_ms", "p99_tick_late_ms", "p999_tick_late_ms",
+        "protective_stops", "protective_stops_host_stall", "protective_stops_other",
+        "host_stalls", "degraded_episodes", "degraded_s", "late_ticks", "worst_stall_ms",
+        "worst_tick_late_ms", "p99_tick_late_ms", "p999_tick_late_ms", "vm_steal_s",
         "estop_latency_ms", "estop_latency_ticks", "telemetry_hz", "viewer_hz", "rest_p99_ms",
     }  # fmt: skip
     assert keys <= set(result)
+    stops = result["protective_stops"]
+    assert stops == result["protective_stops_host_stall"] + result["protective_stops_other"]
+    assert len(result["host_stalls"]) >= result["protective_stops_host_stall"]
     assert result["browsers"] == 1 and result["requests"] >= 400
     assert result["estop_latency_ticks"] >= 1 and result["estop_latency_ms"] >= 0.0
     assert result["p999_tick_late_ms"] >= result["p99_tick_late_ms"] >= 0.0

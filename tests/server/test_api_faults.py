@@ -4,6 +4,7 @@ keeps serving. Each fault is recorded at 1 kHz so the ramp is checked tick by ti
 import csv
 import io
 import itertools
+import re
 
 import pytest
 
@@ -97,18 +98,10 @@ def test_fault_latches_within_two_ticks_and_ramps_down(client, fault, ticks, ram
     start_walking(client)
 
 
-@pytest.fixture
-def drives_quicker_than_the_watchdog(settings):
-    """The drives' command timeout well below the watchdog's limit, as in the product
-    (20 ms and 5 ms there; both are raised here above this machine's stalls)."""
-    settings.drive_timeout_ms = 500.0
-    return settings
-
-
-def test_a_stalled_loop_cannot_hold_torque(drives_quicker_than_the_watchdog, client):
-    """The drives' command timeout: no fresh command for 500 ms and the torque is off,
-    well before the 1.5 s stall ends and the watchdog can act."""
-    settings = drives_quicker_than_the_watchdog
+def test_a_stalled_loop_cannot_hold_torque(client, settings):
+    """The drives' command timeout (50 ms, the product's): the first ticks of a 1.5 s
+    stall hold the last command, then the drives cut the torque themselves, and the
+    first tick after the stall latches the loss of control."""
     start_walking(client)
     wait_for(lambda: max(map(abs, client.get("/api/state").json()["tau_motor"])) > 1.0)
     recording = client.post(
@@ -123,16 +116,24 @@ def test_a_stalled_loop_cannot_hold_torque(drives_quicker_than_the_watchdog, cli
     held = [r for r in rows if t_injected < float(r["t_s"]) <= t_injected + 1.0]
     assert len(held) >= 990  # the coasted ticks are published too
     timeout_s = settings.drive_timeout_ms / 1e3
+    assert timeout_s == 0.05
     for row in held:
         torque = max(abs(float(row["tau_motor_hip_nm"])), abs(float(row["tau_motor_knee_nm"])))
         if float(row["t_s"]) > t_injected + timeout_s + 2 * TICK_S:
             assert torque == 0.0, row
     first = held[:10]  # the drives still hold their last command
     assert max(abs(float(r[f"tau_motor_{j}_nm"])) for r in first for j in ("hip", "knee")) > 0.1
-    faults = [e for e in client.get("/api/safety-events").json() if e["to_state"] == "fault"]
-    assert "tick overrun" in faults[0]["cause"]
-    health = client.get("/api/health").json()["loop"]
-    assert health["dropped_ticks"] >= 1490 and health["worst_tick_late_ms"] >= 1490
+    faults = [e for e in client.get("/api/safety-events").json() if e["kind"] == "fault"]
+    # The robot's clock coasts through the first second of a stall (README, "The rig
+    # process"): that is the time without a command it saw.
+    assert re.fullmatch(
+        r"no torque command for 1\d{3} ms: drives disabled by their timeout \(50 ms\)",
+        faults[0]["cause"],
+    )
+    health = client.get("/api/health").json()
+    assert health["loop"]["dropped_ticks"] >= 1490
+    assert health["loop"]["worst_tick_late_ms"] >= 1490
+    assert health["timing"]["protective_stops"] >= 1
 
 
 def test_a_load_cell_bias_the_supervisor_cannot_see_is_still_logged(client):

@@ -177,3 +177,16 @@ def test_a_loop_below_half_its_rate_for_a_second_is_a_protective_stop(harness):
     faults = harness.causes("fault")
     assert len(faults) == 1 and faults[0].startswith("control lost: the loop ran 500 ticks")
     assert harness.causes("timing")[0].startswith("timing degraded")  # 100 % late
+
+
+def test_the_operators_loop_stall_is_logged_as_injected_not_measured(harness):
+    harness.at(2000, lambda: harness.loop._inject_fault("loop_stall", "hip", 70.0))
+    harness.run(2400)
+    # Only the loss of control: drives that cut their torque are not drives that fail to
+    # follow their command.
+    assert harness.causes("fault") == [
+        "injected by the operator: loop_stall (70)",
+        "no torque command for 70 ms: drives disabled by their timeout (50 ms)",
+    ]
+    assert not [c for c in harness.causes("timing") if c.startswith(("host", "rig"))]
+    assert harness.shared["host_stalls"] == harness.shared["rig_stalls"] == 0

@@ -241,6 +241,8 @@ def supervise(s, k, u1, u2):
         s[S.LC_STILL] += 1.0
     else:
         s[S.LC_PREV], s[S.LC_STILL] = s[S.F_LC_SEQ], 0.0
+    if s[S.F_TIMED_OUT] != 0.0:  # drives that cut their torque produce none, as they report
+        s[S.PRED1] = s[S.PRED2] = 0.0
     code, value, expected = _find_fault(s, k, u1, u2)
     s[S.CMD_T] = s[S.F_T]  # this tick sends a command, whatever it found
     frame_ok = code == 0
