@@ -15,6 +15,7 @@ and viewer rates, the REST latency and the resident memory of each process.
 """
 
 import json
+import math
 import os
 import secrets
 import signal
@@ -207,6 +208,7 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
         browsers = Browsers(n_browsers, console, tmp / "chromium", browser_cpus)
         try:
             before = client.get("/api/health").json()
+            lateness_before = client.get("/api/health/lateness").json()["ticks"]
             before_robot_t = client.get("/api/state").json()["t_s"]
             stolen_before = steal_s()
             stop, frames = threading.Event(), [0]
@@ -232,6 +234,7 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
             stop.set()
             listener.join(5.0)
             after = client.get("/api/health").json()
+            lateness = client.get("/api/health/lateness").json()
             stolen = steal_s() - stolen_before
             events = client.get("/api/safety-events", params={"limit": 10_000}).json()
             rss = {
@@ -270,13 +273,13 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
         "degraded_episodes": counted("episodes"),
         "degraded_s": round(timing["degraded_s"] - timing_before["degraded_s"], 1),
         "late_ticks": counted("late_ticks"),
-        "worst_stall_ms": loop["worst_tick_late_ms"],
+        "worst_stall_ms": _quantile_ms(lateness, lateness_before, 1.0),
         "dropped_ticks": loop["dropped_ticks"] - before["loop"]["dropped_ticks"],
         "tick_rate_hz": (loop["ticks"] - before["loop"]["ticks"]) / elapsed,
         "worst_tick_late_ms": loop["worst_tick_late_ms"],
         "worst_heartbeat_age_ms": loop.get("worst_heartbeat_age_ms"),
-        "p99_tick_late_ms": loop.get("p99_tick_late_ms"),
-        "p999_tick_late_ms": loop.get("p999_tick_late_ms"),
+        "p99_tick_late_ms": _quantile_ms(lateness, lateness_before, 0.99),
+        "p999_tick_late_ms": _quantile_ms(lateness, lateness_before, 0.999),
         "estop_latency_ms": estops["latency_ms"],
         "estop_latency_ticks": estops["ticks"],
         "telemetry_hz": frames[0] / elapsed,
@@ -289,6 +292,21 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
         "rss_mb": rss,
         "cpu_count": os.cpu_count(),
     }
+
+
+def _quantile_ms(after: dict, before: list[int], q: float) -> float | None:
+    """The ``q`` quantile of the run's tick lateness (ms, a bin's upper edge; None for the
+    open last bin): the histogram after the run less the one before it."""
+    counts = [a - b for a, b in zip(after["ticks"], before, strict=True)]
+    total = sum(counts)
+    if total == 0:
+        return 0.0
+    rank, seen = max(1, math.ceil(q * total)), 0
+    for edge, count in zip(after["upper_edge_ms"], counts, strict=True):
+        seen += count
+        if seen >= rank:
+            return edge
+    return None
 
 
 def _estops(client: httpx.Client) -> dict:

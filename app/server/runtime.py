@@ -306,6 +306,9 @@ class Runtime:
     def timing(self) -> TimingStatus:
         return self._host.timing()
 
+    def lateness(self) -> tuple[list[float], list[int]]:
+        return self._host.lateness()
+
     def rig_status(self) -> dict[str, Any]:
         """The rig process: alive or how it ended, and the scheduling it obtained."""
         host = self._host

@@ -6,6 +6,7 @@ liveness alone; with the token it has the rig, the loop and the safety state, wh
 reveal nothing a blinded trial hides (causes pass the redactor).
 """
 
+import math
 from dataclasses import asdict
 from typing import Annotated, Literal
 
@@ -15,7 +16,7 @@ from pydantic import BaseModel, Field
 
 from app.server.api.schemas import SafetyEventOut, SafetyOut
 from app.server.auth import token_matches
-from app.server.deps import RuntimeDep, bearer
+from app.server.deps import RuntimeDep, bearer, require_token
 from app.server.redaction import Redactor
 from app.server.runtime import Runtime
 
@@ -94,6 +95,14 @@ class HealthOut(BaseModel):
     blinded: bool
 
 
+class LatenessOut(BaseModel):
+    upper_edge_ms: list[float | None] = Field(
+        description="each bin's upper edge: 10 us bins to 5 ms, 1 ms bins to 100 ms, then "
+        "one open bin (null)"
+    )
+    ticks: list[int] = Field(description="ticks that started that late, since the rig started")
+
+
 def safety_view(runtime: Runtime, redactor: Redactor) -> SafetyOut:
     """The supervisor's state now, and the latest event stored."""
     state, cause = runtime.safety_state()
@@ -143,4 +152,16 @@ def health(
         timing=TimingOut(**asdict(runtime.timing())),
         safety=safety_view(runtime, redactor),
         blinded=redactor.blinded,
+    )
+
+
+@router.get(
+    "/api/health/lateness", response_model=LatenessOut, dependencies=[Depends(require_token)]
+)
+def lateness(runtime: RuntimeDep) -> LatenessOut:
+    """The histogram of every tick's lateness since the rig started, for a benchmark or
+    a monitor to take quantiles over its own window (two reads, subtracted)."""
+    edges, counts = runtime.lateness()
+    return LatenessOut(
+        upper_edge_ms=[edge if math.isfinite(edge) else None for edge in edges], ticks=counts
     )

@@ -39,6 +39,7 @@ from app.server.rig_process.shared import (
     SLOT,
     RingRead,
     SharedRig,
+    lateness_bin_edges_ms,
     lateness_quantile_ms,
 )
 from exo_core.errors import ParameterError
@@ -390,6 +391,12 @@ class RigHost:
             tick_cost_us=shared["cost_sum_ns"] / ticks / 1e3 if ticks else 0.0,
             worst_heartbeat_age_ms=shared["worst_heartbeat_age_ns"] / 1e6,
         )
+
+    def lateness(self) -> tuple[list[float], list[int]]:
+        """The tick-lateness histogram since the rig started: each bin's upper edge (ms)
+        and its count."""
+        counts = [] if self._shared is None else self._shared.lateness.tolist()
+        return lateness_bin_edges_ms()[: len(counts)], counts
 
     def timing(self) -> TimingStatus:
         shared = self._shared

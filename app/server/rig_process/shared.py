@@ -128,6 +128,11 @@ def _bin_upper_ms(b: int) -> float:
     return math.inf
 
 
+def lateness_bin_edges_ms() -> list[float]:
+    """The upper edge of every histogram bin (ms), the last one infinite."""
+    return [_bin_upper_ms(b) for b in range(LATENESS_BINS)]
+
+
 def lateness_quantile_ms(histogram: np.ndarray, q: float) -> float:
     """The ``q`` quantile of tick lateness (ms), as the upper edge of its bin (so an
     over-estimate by at most one bin: 10 us below 5 ms)."""
