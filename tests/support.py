@@ -79,3 +79,23 @@ def rig_pid(base: str, token: str) -> int:
     """The pid of a running server's rig process (from its health)."""
     auth = {"Authorization": f"Bearer {token}"}
     return httpx.get(f"{base}/api/health", headers=auth, timeout=5.0).json()["rig"]["pid"]
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live process below ``pid`` (children, theirs, ...), from /proc."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        parent = int(stat.rsplit(")", 1)[1].split()[1])
+        children.setdefault(parent, []).append(int(entry.name))
+    found, stack = [], [pid]
+    while stack:
+        for child in children.get(stack.pop(), []):
+            found.append(child)
+            stack.append(child)
+    return [child for child in found if not gone(child)]

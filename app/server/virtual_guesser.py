@@ -18,6 +18,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from app.server.lifeline import end_with_parent
 from exo_core.model.environments import PRESETS, Environment
 from exo_core.model.gait import normal_gait
 from exo_core.rig.batch import BatchRig
@@ -47,12 +48,13 @@ class VirtualGuesser:
 
         Familiarization is seconds of numpy: in this process it would hold the GIL away
         from the requests and the heartbeat the rig watches, and starting a process later
-        (forking a large server) would stall them too. So one worker is started up front.
+        (forking a large server) would stall them too. So one worker is started up front,
+        here, from the thread that runs the server's start-up and lives as long as it:
+        the worker ends when the server dies (:mod:`app.server.lifeline`).
         """
         context = multiprocessing.get_context("spawn")
-        # At the lowest priority, so it never takes a core from the control loop.
         self._pool = ProcessPoolExecutor(
-            max_workers=1, mp_context=context, initializer=os.nice, initargs=(19,)
+            max_workers=1, mp_context=context, initializer=_worker_start, initargs=(os.getpid(),)
         )
         self._worker_pid = self._pool.submit(os.getpid).result()  # up and importable
         # Compiling (or loading) the batch rig's kernel takes seconds: done now, not
@@ -113,6 +115,13 @@ class VirtualGuesser:
         alpha = (np.roll(omega, -1, axis=0) - np.roll(omega, 1, axis=0)) / (2.0 * step_s)
         loads = felt_loads([leg], theta[None], omega[None], alpha[None], tau[None])
         return self._perceiver.judge_labels(loads, [0])[0]
+
+
+def _worker_start(server_pid: int) -> None:
+    """The worker's first act: end with the server, and run at the lowest priority, so it
+    never takes a core from the control loop."""
+    end_with_parent(server_pid)
+    os.nice(19)
 
 
 def _warm_up(config: RigConfig) -> None:

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -14,7 +15,7 @@ from websockets.sync.client import connect
 
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule
 from tests.server.conftest import TOKEN, answer, wait_for
-from tests.support import free_port, stop_process
+from tests.support import descendants, free_port, gone, stop_process
 
 SEED = 3
 
@@ -242,3 +243,34 @@ def test_example_script_runs_a_blinded_session(serve):
     assert "accuracy" in done.stdout and "kappa" in done.stdout
     session = server.client.get("/api/blind-sessions").json()[0]
     assert session["status"] == "complete" and session["guesser"] == "human"  # random, scripted
+
+
+def test_a_server_killed_mid_walk_with_the_guesser_working_leaves_no_process(serve):
+    """SIGKILL runs none of the server's code: each process it started (the rig's fork
+    server and rig, the guesser's worker and multiprocessing's resource tracker) ends by
+    itself, the rig after ramping its torque to zero."""
+    server = serve()
+    api = server.client
+    subject = api.post("/api/subjects", json={"code": "K9", "body_mass_kg": 70, "height_m": 1.75})
+    assert api.put("/api/rig/subject", json={"subject_id": subject.json()["id"]}).status_code == 200
+    assert api.post("/api/session/start").status_code == 200
+    body = {
+        "subject_id": subject.json()["id"],
+        "environments": ["water", "jupiter"],
+        "seed": 4,
+        "reproducible": True,
+        "trial_duration_s": 30.0,
+        "guesser": "virtual",
+    }
+    sid = api.post("/api/blind-sessions", json=body).json()["id"]
+    assert api.post(f"/api/blind-sessions/{sid}/next").status_code == 200  # familiarized
+    children = descendants(server.process.pid)
+    commands = {pid: Path(f"/proc/{pid}/cmdline").read_bytes() for pid in children}
+    assert any(b"spawn_main" in line for line in commands.values()), commands  # the worker
+    assert server.rig_pid in children
+    server.kill()
+    wait_for(
+        lambda: all(gone(pid) for pid in children),
+        timeout_s=5.0,
+        what=f"the server's processes to end: {[p for p in children if not gone(p)]}",
+    )
