@@ -1,8 +1,14 @@
 """Shared fixtures: the reference data in ../shared, which the product itself never reads,
-and the databases the store's tests run on."""
+and the databases the store's tests run on; and the suite's guard against processes
+that outlive it."""
 
+import contextlib
+import os
 import re
+import signal
 import subprocess
+import time
+import uuid
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -11,6 +17,7 @@ import pytest
 
 from app.server.persistence.base import default_url
 from tests.postgres import PostgresCluster, server_bindir
+from tests.support import gone
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 OPENSIM = SHARED / "reference" / "opensim"
@@ -91,3 +98,55 @@ def _report_host_stalls(terminalreporter) -> None:
     )
     for nodeid, stop in stops:
         terminalreporter.write_line(f"  {nodeid}: {stop}")
+
+
+# Every process the suite starts inherits this variable (servers, rigs, workers,
+# Chromium, PostgreSQL clusters, commands), so one that outlives the suite is found by
+# it, even orphaned; the part after ":" is the pytest process that set it.
+RUN_MARKER = "EXOWORLDS_TEST_RUN"
+LEFTOVER_GRACE_S = 10.0  # a server's processes end within a second of it
+
+
+def pytest_configure(config) -> None:
+    inherited = os.environ.get(RUN_MARKER, "")
+    run = inherited.split(":")[0] if hasattr(config, "workerinput") and inherited else None
+    os.environ[RUN_MARKER] = f"{run or uuid.uuid4().hex}:{os.getpid()}"
+
+
+@pytest.hookimpl(trylast=True)  # after xdist has stopped its workers
+def pytest_sessionfinish(session) -> None:
+    """Fail the run, naming them, if any process it started is still alive; stop them."""
+    if hasattr(session.config, "workerinput"):
+        return  # the controller checks once every worker has ended
+    run = os.environ[RUN_MARKER].split(":")[0]
+    deadline = time.monotonic() + LEFTOVER_GRACE_S
+    while (left := _started_by(run)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    if not left:
+        return
+    for pid in left:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    reporter.write_line(
+        f"processes the suite started outlived it ({len(left)}; now killed):", red=True
+    )
+    for pid, command in left.items():
+        reporter.write_line(f"  {pid}: {command}", red=True)
+    session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def _started_by(run: str) -> dict[int, str]:
+    """The live processes carrying this run's marker, but this one: pid -> command."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            environ = (entry / "environ").read_bytes()
+            command = (entry / "cmdline").read_bytes()
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
+            continue
+        if f"{RUN_MARKER}={run}:".encode() in environ and not gone(int(entry.name)):
+            found[int(entry.name)] = command.replace(b"\0", b" ").decode(errors="replace")[:160]
+    return found
