@@ -302,10 +302,10 @@ def _quantile_ms(after: dict, before: list[int], q: float) -> float | None:
     if total == 0:
         return 0.0
     rank, seen = max(1, math.ceil(q * total)), 0
-    for edge, count in zip(after["upper_edge_ms"], counts, strict=True):
+    for edge_us, count in zip(after["upper_edge_us"], counts, strict=True):
         seen += count
         if seen >= rank:
-            return edge
+            return None if edge_us is None else edge_us / 1e3
     return None
 
 

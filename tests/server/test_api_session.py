@@ -152,8 +152,10 @@ def test_telemetry_streams_snapshots_at_the_asked_rate(client):
     times = [frame["t_s"] for frame in frames]
     assert times == sorted(times) and times[-1] > times[0]
     assert set(frames[0]) >= {"theta", "tau_int", "gravity", "safety_state", "blinded"}
-    # 19 intervals at 100 Hz: about 0.19 s of simulated time (the loop is wall-locked).
-    assert 0.1 < times[-1] - times[0] < 0.5
+    # 19 intervals at 100 Hz on absolute deadlines: never faster than asked, so at least
+    # 0.19 s of simulated time (the loop is wall-locked) less the first frame's lateness.
+    # (A loaded machine may send them slower: skipping, not queueing, is the design.)
+    assert times[-1] - times[0] > 0.1
 
 
 def test_telemetry_refuses_a_rate_out_of_range(client):

@@ -202,15 +202,19 @@ def test_a_recording_through_a_blinded_trial_keeps_the_world_out_of_its_files(cl
     body = {"subject_id": subject, "seed": SEED, "reproducible": True, "trial_duration_s": 1.5}
     sid = client.post("/api/blind-sessions", json=body).json()["id"]
     client.post(f"/api/blind-sessions/{sid}/next")  # honey, hidden
-    wait_for(lambda: client.get("/api/state").json()["t_s"] > 0, what="a tick")
-    time.sleep(1.0)
     sealed_path = settings.data_dir / "recordings" / f"{recording['id']}.sealed.csv"
+
+    def sealed_rows(text: str) -> list[dict]:
+        return [r for r in csv.DictReader(io.StringIO(text)) if r["sealed"] == "1"]
+
+    # What a `tail` on the server shows during the trial, once 150 sealed rows are in.
+    on_disk = wait_for(
+        lambda: len(sealed_rows(text := csv_path.read_text())) >= 150 and text,
+        what="150 sealed rows on disk",
+    )
     assert client.get(f"/api/recordings/{recording['id']}.csv").status_code == 409
-    on_disk = csv_path.read_text()  # what a `tail` on the server shows during the trial
     assert "honey" not in on_disk
-    rows = list(csv.DictReader(io.StringIO(on_disk)))
-    sealed = [r for r in rows if r["sealed"] == "1"]
-    assert len(sealed) >= 150
+    sealed = sealed_rows(on_disk)
     for row in sealed:
         assert row["environment"] == row["gravity_hip_nm"] == row["drag_knee_nm"] == ""
         assert row["render_limited"] == row["blend"] == row["intensity"] == ""
@@ -280,12 +284,12 @@ def test_an_operator_blind_session_withholds_every_torque_and_angle_until_it_end
     assert refused.value.code == 1008 and "view: must be one of operator, subject" in (
         refused.value.reason
     )
-    time.sleep(0.3)
-    on_disk = list(
-        csv.DictReader((settings.data_dir / "recordings" / f"{recording['id']}.csv").open())
-    )
-    sealed = [row for row in on_disk if row["sealed"] == "2"]
-    assert len(sealed) >= 100, [(r["t_s"], r["sealed"]) for r in on_disk[::25]]
+    path = settings.data_dir / "recordings" / f"{recording['id']}.csv"
+
+    def fully_sealed() -> list[dict]:
+        return [row for row in csv.DictReader(path.open()) if row["sealed"] == "2"]
+
+    sealed = wait_for(lambda: len(rows := fully_sealed()) >= 100 and rows, what="100 rows")
     assert all(row["tau_motor_hip_nm"] == row["theta_knee_rad"] == "" for row in sealed)
 
     client.post(f"/api/blind-sessions/{sid}/abort")

@@ -96,9 +96,9 @@ class HealthOut(BaseModel):
 
 
 class LatenessOut(BaseModel):
-    upper_edge_ms: list[float | None] = Field(
-        description="each bin's upper edge: 10 us bins to 5 ms, 1 ms bins to 100 ms, then "
-        "one open bin (null)"
+    upper_edge_us: list[int | None] = Field(
+        description="each bin's upper edge (us): 10 us bins to 5 ms, 1 ms bins to 100 ms, "
+        "then one open bin (null)"
     )
     ticks: list[int] = Field(description="ticks that started that late, since the rig started")
 
@@ -163,5 +163,6 @@ def lateness(runtime: RuntimeDep) -> LatenessOut:
     a monitor to take quantiles over its own window (two reads, subtracted)."""
     edges, counts = runtime.lateness()
     return LatenessOut(
-        upper_edge_ms=[edge if math.isfinite(edge) else None for edge in edges], ticks=counts
+        upper_edge_us=[round(edge * 1e3) if math.isfinite(edge) else None for edge in edges],
+        ticks=counts,
     )

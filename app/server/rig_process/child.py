@@ -195,7 +195,8 @@ class RigLoop:
         self._faulted = False  # the last published tick was in FAULT
         self.timing: LoopTiming | None = None  # made when the loop starts, on its clock
         self._replies: list[tuple] = []
-        self._stopping: tuple[str, int, int] | None = None  # (why, exit code, since ns)
+        # (why, exit code, since when: the loop's clock in ns and the robot's in s)
+        self._stopping: tuple[str, int, int, float] | None = None
         self._calibration: CalibrationRun | None = None
         self._ops: dict[str, Callable[..., Any]] = {
             "set_world": self._set_world,
@@ -444,14 +445,14 @@ class RigLoop:
     def _begin_stop(self, why: str, code: int) -> None:
         """Stop as an e-stop does: the supervisor ramps the torque to zero."""
         self._rig.estop(why)
-        self._stopping = (why, code, self._clock())
+        self._stopping = (why, code, self._clock(), self._rig.t_s)
         if code == EXIT_STOPPED:
             self._shared["phase"] = 3  # stopping
 
     def _stopped(self, now: int) -> bool:
         """Once the torque is zero (or the stop took too long), power the drives off."""
         rig = self._rig
-        why, code, since = self._stopping
+        why, code, since, since_t = self._stopping
         truth = rig.truth
         zero = (
             not rig.safety.ramping
@@ -464,7 +465,8 @@ class RigLoop:
         self._shared["phase"] = 4  # stopped
         print(
             f"exoworlds rig: {why}; torque {truth.tau_motor1:.6f} / {truth.tau_motor2:.6f} Nm "
-            f"after {(now - since) / 1e6:.0f} ms, drives off; rig process exits ({code})",
+            f"after {(now - since) / 1e6:.0f} ms ({(rig.t_s - since_t) * 1e3:.0f} ms of robot "
+            f"time), drives off; rig process exits ({code})",
             file=sys.stderr,
             flush=True,
         )
