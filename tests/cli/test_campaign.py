@@ -37,11 +37,15 @@ def test_campaign_text_shows_table_iii_and_a_progress_bar():
     assert "#] 100.0 %" in out.stderr  # the progress bar, on stderr
 
 
-@pytest.mark.parametrize("bad", [["--subjects", "0"], ["--repeats", "-1"], ["--subjects", "x"]])
-def test_campaign_rejects_bad_arguments_with_the_reason(bad):
+@pytest.mark.parametrize(
+    ("bad", "field"),
+    [(["--subjects", "0"], "subjects"), (["--repeats", "-1"], "repeats"),
+     (["--subjects", "x"], "subjects")],
+)  # fmt: skip
+def test_campaign_rejects_bad_arguments_with_the_reason(bad, field):
     out = subprocess.run(
         [sys.executable, "-m", "app.cli", "campaign", *bad],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert out.returncode == 2
-    assert "campaign" in out.stderr and ("subjects" in out.stderr or "repeats" in out.stderr)
+    assert "campaign" in out.stderr and field in out.stderr

@@ -78,7 +78,8 @@ def test_plan_study_prints_json_and_draws_the_power_curves(in_process, tmp_path)
     assert out.returncode == 0, out.stderr
     assert "Power of a blind test of 3 worlds" in out.stdout
     assert "subjects" in out.stdout and "2 rep." in out.stdout
-    assert "Smallest design" in out.stdout or "No design reaches" in out.stdout
+    reached = any(d["power_all"] >= data["target_power"] for d in data["designs"])
+    assert ("Smallest design" if reached else "No design reaches") in out.stdout
     assert "campaigns        [" in out.stderr and "100.0 %" in out.stderr  # progress bar
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -178,11 +178,11 @@ def test_stride_time_is_plausible_at_the_ends_of_the_range():
 
 @given(a=speeds, b=speeds)
 def test_stride_time_decreases_with_speed(a, b):
-    if a < b:
-        assert stride_time_for_speed(a) >= stride_time_for_speed(b)
-        # Strictly so beyond rounding: speeds a few ulps apart may round to one time.
-        if b - a > 1e-9:
-            assert stride_time_for_speed(a) > stride_time_for_speed(b)
+    slow, fast = sorted((a, b))  # every example checks, whichever comes first
+    assert stride_time_for_speed(slow) >= stride_time_for_speed(fast)
+    # Strictly so beyond rounding: speeds a few ulps apart may round to one time.
+    if fast - slow > 1e-9:
+        assert stride_time_for_speed(slow) > stride_time_for_speed(fast)
 
 
 @pytest.mark.parametrize("speed", [0.29, 1.51, 0.0, -1.0, math.nan, "1.0", None])

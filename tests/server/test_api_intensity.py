@@ -10,6 +10,9 @@ from exo_core.rig.rig import RigConfig
 from tests.server.conftest import make_subject, start_walking, wait_for
 
 PB_A_MAX = predict(PRESETS["peanut_butter"], RigConfig()).a_max
+# The figure the README's closed-loop table gives (peanut butter at 0.56 m/s and 90 %
+# support, the paper's mean subject), at which the simulated rig reached no limit.
+PB_A_MAX_DOCUMENTED = 0.108
 
 
 @pytest.fixture
@@ -75,6 +78,8 @@ def test_an_intensity_above_a_max_is_refused_with_the_number(client):
 
 
 def test_auto_renders_peanut_butter_within_the_actuators(client):
+    predicted = PB_A_MAX
+    assert predicted == pytest.approx(PB_A_MAX_DOCUMENTED, abs=5e-4)
     start_walking(client)
     session = client.put("/api/session/environment", json={"environment": "peanut_butter"}).json()
     assert session["intensity"] == {"value": PB_A_MAX, "requested": "auto", "a_max": PB_A_MAX}

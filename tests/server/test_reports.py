@@ -16,6 +16,7 @@ import numpy as np
 import pypdfium2 as pdfium
 
 from app.server.reports.csv import _write as write_csv
+from app.server.reports.text import NOT_RECORDED
 from exo_core.model.environments import PRESET_ORDER, PRESETS
 from exo_core.study.blind import make_schedule
 from tests.server.conftest import make_subject, start_walking, wait_for
@@ -235,7 +236,8 @@ def test_a_finished_session_has_its_report_and_exports(client):
     assert counts == _confusion(done)
     correct = sum(counts[i][i] for i in range(len(counts)))
     assert f"{100 * correct / answered:.1f} % ({correct} of {answered})" in html
-    assert "Walking time" in html or "not recorded" in html
+    # The subject walked through the session: its dose is counted, not "not recorded".
+    assert "Walking time" in html and NOT_RECORDED not in html
 
     # The e-stop during trial 2 is in the safety summary; nothing from before the
     # first trial or after the end is.

@@ -21,15 +21,15 @@ def test_campaign_scores_every_trial(result):
     assert matrix.shape == (8, 8)
     assert matrix.sum() == data["n_trials"] == 2 * 8
     assert np.all(matrix.sum(axis=1) == 2)  # each world presented once per subject
-    assert 0.0 <= data["accuracy"] <= 1.0
+    assert data["accuracy"] == np.trace(matrix) / matrix.sum()  # the diagonal's share
 
 
 def test_emg_follows_the_estimated_force(result):
     r = result.to_dict()["emg_r"]
     assert set(r) == set(PRESET_ORDER)
     assert r["earth"]["ham"] >= 0.9  # the paper reports 0.91
-    for slug in PRESET_ORDER:
-        assert -1.0 <= r[slug]["ham"] <= 1.0 and -1.0 <= r[slug]["rf"] <= 1.0
+    for slug in PRESET_ORDER:  # the muscles follow Eq. 2's forces in every world
+        assert r[slug]["ham"] >= 0.9 and r[slug]["rf"] >= 0.9, (slug, r[slug])
 
 
 def test_same_seed_same_campaign(result):
