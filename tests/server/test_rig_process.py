@@ -9,6 +9,8 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 from app.server.runtime import Runtime
 from exo_core.rig.safety import SafetyTransitionError
 from tests.server.conftest import make_subject, start_walking
@@ -44,6 +46,28 @@ def test_health_reports_the_rig_process_and_its_scheduling(client):
     assert rig["host_timeout_ms"] == 100.0  # the product's default
     for key in ("p99_tick_late_ms", "p999_tick_late_ms"):
         assert health["loop"][key] >= 0.0
+
+
+@pytest.fixture
+def realtime_asked(settings):
+    """The real-time settings a user gives: another priority, one CPU, no memory lock."""
+    settings.rt_priority, settings.rt_cpus, settings.rt_lock_memory = 42, [0], False
+    return settings
+
+
+def test_the_rig_runs_with_the_real_time_settings_asked(realtime_asked, client):
+    rig = client.get("/api/health").json()["rig"]
+    assert rig["cpus"] == [0]
+    assert rig["memory_locked"] is False  # not asked for, so not done
+    with open(f"/proc/{rig['pid']}/status") as status:
+        allowed = re.search(r"^Cpus_allowed_list:\s*(\S+)", status.read(), re.M).group(1)
+    assert allowed == "0"  # the kernel's own word
+    if _permitted(CAP_SYS_NICE, resource.RLIMIT_RTPRIO, 42):
+        assert rig["scheduler"] == "SCHED_FIFO" and rig["priority"] == 42
+        assert os.sched_getscheduler(rig["pid"]) == os.SCHED_FIFO
+        assert os.sched_getparam(rig["pid"]).sched_priority == 42
+    else:
+        assert rig["scheduler"] == "SCHED_OTHER"
 
 
 def test_a_killed_rig_is_reported_at_once_refuses_motion_and_a_reset_starts_a_fresh_one(client):
