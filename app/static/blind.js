@@ -182,8 +182,14 @@ export class BlindPanel {
     this.render();
   }
 
+  /** Back in view: the session as it is now (its timer skipped it while hidden). */
+  resume() {
+    if (this.timer !== null) this.refresh();
+  }
+
   async refresh() {
-    if (!this.session) return;
+    // A tab out of view asks nothing; resume() catches up when it is back.
+    if (!this.session || document.hidden) return;
     // Requests overlap (the timer's and the one after an action); only the answer to
     // the latest may be shown, or an older one would undo what an action just did.
     const ask = ++this.asked;

@@ -19,6 +19,7 @@ const app = {
   session: null,
   health: null,
   polling: null,
+  live: false, // signed in: polling whenever the tab is in view
   offline: false,
   operatorBlind: false,
 };
@@ -226,6 +227,9 @@ async function poll() {
     stateChip($("st-safety"), app.state);
     return;
   }
+  // An answer that arrives once the tab is out of view is shown to no one: the tab's
+  // return polls afresh.
+  if (document.hidden) return;
   if (app.offline) showMessage("The server answers again.", "info");
   app.offline = false;
   app.health = health.value;
@@ -233,13 +237,24 @@ async function poll() {
   renderStatus();
 }
 
+/** Poll the status while signed in and in view: a hidden tab (another tab in front, the
+ * window minimised) is read by no one, and what the browser spends on it is CPU the rig
+ * may share. Back in view it polls at once. */
 function startPolling() {
   stopPolling();
+  app.live = true;
+  if (document.hidden) return; // the tab's return starts it
   poll();
   app.polling = setInterval(poll, POLL_MS);
 }
 
 function stopPolling() {
+  app.live = false;
+  clearInterval(app.polling);
+  app.polling = null;
+}
+
+function pausePolling() {
   clearInterval(app.polling);
   app.polling = null;
 }
@@ -379,8 +394,16 @@ function showViewer(on) {
   frame.hidden = !on;
   note.hidden = on;
   note.textContent = "The 3D view is hidden.";
-  if (on && frame.getAttribute("src") !== viewer.url) frame.src = viewer.url;
-  if (!on) frame.removeAttribute("src");
+  loadViewerPage(on);
+}
+
+/** The viewer's page loaded in its frame only while it is shown and the tab is in view:
+ * unloaded, it neither receives the scene nor draws it. */
+function loadViewerPage(shown) {
+  const frame = $("viewer");
+  const load = shown && viewer.url !== null && !document.hidden;
+  if (load && frame.getAttribute("src") !== viewer.url) frame.src = viewer.url;
+  if (!load && frame.hasAttribute("src")) frame.removeAttribute("src");
 }
 
 async function loadViewer() {
@@ -413,6 +436,20 @@ window.addEventListener("blur", () => {
   setTimeout(() => {
     if (document.activeElement === $("viewer")) $("estop").focus();
   }, 0);
+});
+
+// A tab out of view costs nothing: no status polls, no 3D view (its page is unloaded and
+// reloaded on return, where the operator left it), no blind-session polls.
+document.addEventListener("visibilitychange", () => {
+  const shown = !app.operatorBlind && $("viewer-toggle").getAttribute("aria-pressed") === "true";
+  if (document.hidden) {
+    pausePolling();
+    loadViewerPage(false);
+    return;
+  }
+  if (app.live && app.polling === null) startPolling();
+  loadViewerPage(shown);
+  blind.resume();
 });
 
 $("subject-open").addEventListener("click", () => {

@@ -24,6 +24,7 @@ const page = {
   status: null, // the latest GET /api/calibration
   watching: false, // following a run of this subject's: its outcome is shown when it ends
   polling: null,
+  following: false, // the rig is followed (after sign-in), whenever the tab is in view
   open: new Set(), // the stored calibrations expanded (kept over a reload)
 };
 
@@ -603,6 +604,7 @@ async function showStatus(status) {
 /** Poll the rig (and a routine while one runs): fast while one runs, slowly otherwise. */
 async function follow() {
   // One chain of polls: a call after a click replaces the one that was waiting.
+  page.following = true;
   clearTimeout(page.polling);
   const chain = (page.chain ?? 0) + 1;
   page.chain = chain;
@@ -612,14 +614,27 @@ async function follow() {
       await showStatus(await api("GET", "/api/calibration"));
     }
   } catch (error) {
-    if (error.status === 401) return; // the sign-in form says so
+    if (error.status === 401) { // the sign-in form says so
+      page.following = false;
+      return;
+    }
     page.session = null;
   }
   if (chain !== page.chain) return;
   renderGates();
   if (rigKey() !== page.listKey) renderCalibrations(page.history.calibrations);
-  page.polling = setTimeout(follow, page.watching || page.session?.calibrating ? FAST_MS : SLOW_MS);
+  // Out of view nothing is asked; the tab's return follows again at once.
+  page.polling = document.hidden ? null : setTimeout(follow, page.watching || page.session?.calibrating ? FAST_MS : SLOW_MS);
 }
+
+document.addEventListener("visibilitychange", () => {
+  if (document.hidden) {
+    clearTimeout(page.polling);
+    page.polling = null;
+  } else if (page.following) {
+    follow();
+  }
+});
 
 $("cal-start").addEventListener("click", async () => {
   $("cal-start").disabled = true;

@@ -36,7 +36,7 @@ function resize() {
   const ratio = window.devicePixelRatio || 1;
   canvas.width = Math.round(canvas.clientWidth * ratio);
   canvas.height = Math.round(canvas.clientHeight * ratio);
-  dirty = true;
+  redraw();
 }
 
 function project() {
@@ -61,14 +61,18 @@ function dot(at, radius, colour, ring) {
   }
 }
 
-let dirty = true;
+let drawing = false; // a redraw is requested for the next animation frame
+
+/** Draw once, at the next animation frame: only a new telemetry frame (or a resize)
+ * changes the picture, and the browser gives a hidden tab no animation frames. */
+function redraw() {
+  if (drawing) return;
+  drawing = true;
+  requestAnimationFrame(draw);
+}
 
 function draw() {
-  requestAnimationFrame(draw);
-  // Only a new frame (or a resize) changes the picture; redrawing 60 times a second
-  // for 50 frames would only cost the display's machine.
-  if (!dirty) return;
-  dirty = false;
+  drawing = false;
   const h = canvas.height;
   context.fillStyle = "#0b0f14";
   context.fillRect(0, 0, canvas.width, h);
@@ -103,16 +107,26 @@ function draw() {
   }
 }
 
+let socket = null; // the telemetry socket while one is open or opening
+let retry = null;
+
 function connect(token) {
+  clearTimeout(retry);
+  retry = null;
+  // A display out of view (minimised, another tab in front) takes no telemetry: no one
+  // follows it, and its machine may be the rig's. Shown again, it connects at once.
+  if (socket !== null || document.hidden) return;
   const scheme = location.protocol === "https:" ? "wss" : "ws";
   const url = `${scheme}://${location.host}/api/telemetry?token=${encodeURIComponent(token)}&rate_hz=${RATE_HZ}&view=subject`;
-  const socket = new WebSocket(url);
+  const ws = new WebSocket(url);
+  socket = ws;
   let opened = false;
-  socket.addEventListener("open", () => {
+  ws.addEventListener("open", () => {
     opened = true;
     note.textContent = "";
   });
-  socket.addEventListener("message", (event) => {
+  ws.addEventListener("message", (event) => {
+    if (socket !== ws) return; // a frame that was on its way when the display went out of view
     const frame = JSON.parse(event.data);
     halt = haltOf(frame);
     if (!halt && note.dataset.stale) {
@@ -127,16 +141,37 @@ function connect(token) {
     if (!halt && !target.includes(null)) trail.push(target);
     if (halt) trail.length = 0;
     while (trail.length > TRAIL_S * RATE_HZ) trail.shift();
-    dirty = true;
+    redraw();
   });
-  socket.addEventListener("close", () => {
+  ws.addEventListener("close", () => {
+    if (socket !== ws) return; // closed on purpose: the display went out of view
+    socket = null;
     // A refused token fails the handshake itself, so "never opened" is the hint to give.
     note.textContent = opened
       ? "Connection lost; reconnecting…"
       : "Cannot connect: is the server running, and was this display opened from the console? Retrying…";
-    setTimeout(() => connect(token), RETRY_MS);
+    retry = setTimeout(() => connect(token), RETRY_MS);
   });
 }
+
+document.addEventListener("visibilitychange", () => {
+  if (!token) return;
+  if (!document.hidden) {
+    connect(token);
+    return;
+  }
+  clearTimeout(retry);
+  retry = null;
+  if (socket !== null) {
+    const closing = socket;
+    socket = null;
+    closing.close(1000, "the display is out of view");
+  }
+  // What was drawn is stale by the time the display is seen again: it starts afresh.
+  latest = null;
+  trail.length = 0;
+  redraw();
+});
 
 function toggleFullScreen() {
   if (document.fullscreenElement) document.exitFullscreen();
@@ -168,7 +203,6 @@ document.addEventListener("fullscreenchange", () => { full.hidden = Boolean(docu
 window.addEventListener("resize", resize);
 
 resize();
-requestAnimationFrame(draw);
 const token = takeToken();
 if (token) connect(token);
 else note.textContent = "Open this display from the console (the “Open subject display” button).";
