@@ -13,6 +13,7 @@ process's secret (:class:`ViserLock`); browsers reach it only through this gate:
 """
 
 import asyncio
+import functools
 import logging
 import secrets
 import socket
@@ -39,6 +40,50 @@ CLIENT_PAGE = Path(viser.__file__).parent / "client" / "build" / "index.html"
 ALLOWED_FROM_BROWSER = frozenset({"ViewerCameraMessage"})
 PROTOCOL_PREFIX = "viser-v"
 POLICY_VIOLATION = 1008
+# viser's client draws on demand, but every scene update keeps it drawing for 250 ms, so
+# a leg that moves at the viewer's 30 Hz is drawn at the display's rate (60 Hz and up),
+# each update twice or more: in software WebGL that is most of what a console costs.
+# Its page is served with animation frames held to the scene's own rate.
+DRAW_RATE_HZ = 30.0
+FRAME_CAP_SCRIPT = b"""<script>
+(() => {
+  // Animation frames at most DRAW_RATE_HZ: callbacks wait for the first display frame a
+  // whole period after the last batch ran (a few ms early counts: frames jitter).
+  const period = 1000 / %(rate)g - 4;
+  const nativeFrame = window.requestAnimationFrame.bind(window);
+  let waiting = new Map();
+  let nextId = 1;
+  let last = -Infinity;
+  let scheduled = false;
+  function run(now) {
+    if (now - last < period) {
+      nativeFrame(run);
+      return;
+    }
+    scheduled = false;
+    last = now;
+    const batch = waiting;
+    waiting = new Map();
+    for (const callback of batch.values()) {
+      try {
+        callback(now);
+      } catch (error) {
+        setTimeout(() => { throw error; });
+      }
+    }
+  }
+  window.requestAnimationFrame = (callback) => {
+    const id = nextId++;
+    waiting.set(id, callback);
+    if (!scheduled) {
+      scheduled = true;
+      nativeFrame(run);
+    }
+    return id;
+  };
+  window.cancelAnimationFrame = (id) => { waiting.delete(id); };
+})();
+</script>""" % {b"rate": DRAW_RATE_HZ}
 
 
 class GateError(RuntimeError):
@@ -112,10 +157,22 @@ def viewer_page(request: Request, token: str | None = Query(None)) -> Response:
             401,
         )
     return Response(
-        CLIENT_PAGE.read_bytes(),
+        _client_page(),
         media_type="text/html; charset=utf-8",
         headers={"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"},
     )
+
+
+@functools.cache
+def _client_page() -> bytes:
+    """viser's client page with its animation frames held to :data:`DRAW_RATE_HZ` (the
+    script runs first in its head, before viser's own)."""
+    page = CLIENT_PAGE.read_bytes()
+    head = page.find(b"<head>")
+    if head < 0:
+        raise GateError(f"viser {viser.__version__}'s client page has no <head>")
+    at = head + len(b"<head>")
+    return page[:at] + FRAME_CAP_SCRIPT + page[at:]
 
 
 @router.websocket("/viewer/ws")

@@ -67,6 +67,14 @@ _UNIT_BOX_FACES = np.array(
 )
 # Label text changes every frame; at 30 Hz the digits only flicker, at 5 Hz they read.
 LABEL_EVERY_N_UPDATES = 6
+# Changes smaller than these are not sent: none shows at the viewer's scale (a 0.1 degree
+# turn moves the ankle under 2 mm, a pixel is about 3 mm), and a leg at rest, whose
+# sensors' noise moves every number a little, then sends nothing, so viser's client
+# draws nothing either. A label shows one decimal.
+ANGLE_STEP_RAD = math.radians(0.1)
+POSITION_STEP_M = 0.001
+BAR_STEP_NM = 0.1
+LABEL_STEP_NM = 0.1
 
 SKIN: RGB = (226, 176, 146)
 FRAME_METAL: RGB = (120, 128, 140)
@@ -96,6 +104,9 @@ class Scene:
         self._server = server
         self._look: WorldLook | None = None
         self._updates = 0
+        # What was last sent of each moving part (angles, marker positions, bar and label
+        # values), to leave out what would not show.
+        self._sent: dict[Any, Any] = {}
         l1, l2 = leg.thigh_length_m, leg.shank_length_m
         self.hip_z = l1 + l2 + FOOT[2] + 0.04
         # The hip's rows centred at the hip; the knee's below them, near the knee but
@@ -382,13 +393,15 @@ class Scene:
         """Move the leg and markers and size the bars from one (redacted) snapshot."""
         hip, knee = view["theta"]
         if hip is not None and knee is not None:
-            self._thigh.wxyz = _about_y(hip)
-            self._knee.wxyz = _about_y(knee)
+            if self._moved("hip", (hip,), ANGLE_STEP_RAD):
+                self._thigh.wxyz = _about_y(hip)
+            if self._moved("knee", (knee,), ANGLE_STEP_RAD):
+                self._knee.wxyz = _about_y(knee)
         markers = (self._target, self._actual)
         keys = ("ankle_target_m", "ankle_actual_m")
         for marker, key, y in zip(markers, keys, self._marker_y, strict=True):
             x, up = view[key]
-            if x is not None and up is not None:
+            if x is not None and up is not None and self._moved(key, (x, up), POSITION_STEP_M):
                 marker.position = (x, y, self.hip_z + up)
         values = {}
         for j, joint in enumerate(("hip", "knee")):
@@ -412,9 +425,22 @@ class Scene:
         if self._status.content != status:
             self._status.content = status
 
+    def _moved(self, key: Any, value: tuple[float, ...], step: float) -> bool:
+        """Whether ``value`` is at least ``step`` from what was last sent under ``key`` (or
+        nothing was); if so it counts as sent."""
+        sent = self._sent.get(key)
+        if (
+            sent is not None
+            and len(sent) == len(value)
+            and all(abs(a - b) < step for a, b in zip(value, sent, strict=True))
+        ):
+            return False
+        self._sent[key] = value
+        return True
+
     def _show_bars(self, values: dict[tuple[str, str], float], *, relabel: bool) -> None:
         """Size the bars; a group the view withholds (the parts, while blinded) is hidden."""
-        for node, keys in self._bar_nodes.values():
+        for name, (node, keys) in self._bar_nodes.items():
             shown = any(key in values for key in keys)
             if node.visible != shown:
                 node.visible = shown
@@ -422,11 +448,18 @@ class Scene:
                     self._labels[key].visible = shown
                     if not shown:  # no former value stays behind in a hidden label
                         self._labels[key].text = _BAR_SHORT[key[1]]
-            if shown:
+                        self._sent.pop(("label", key), None)
+            if not shown:
+                continue
+            row = tuple(values.get(key, 0.0) for key in keys)
+            if self._moved(("bars", name), row, BAR_STEP_NM):
                 node.batched_positions, node.batched_scales = self._bar_transforms(keys, values)
         if relabel:
             for (joint, key), value in values.items():
-                self._labels[(joint, key)].text = f"{_BAR_SHORT[key]} {value:+.1f}"
+                if self._moved(("label", (joint, key)), (value,), LABEL_STEP_NM):
+                    # Rounded first, so that -0.04 Nm reads +0.0, not -0.0.
+                    shown = round(value, 1) + 0.0
+                    self._labels[(joint, key)].text = f"{_BAR_SHORT[key]} {shown:+.1f}"
 
     def plot(self, history: np.ndarray) -> None:
         """Redraw the plots from rows (t, hip, hip target, knee, knee target, tau_int hip,
