@@ -20,6 +20,7 @@ const app = {
   health: null,
   polling: null,
   live: false, // signed in: polling whenever the tab is in view
+  timingShown: false, // the degraded-timing warning is in the bar
   offline: false,
   operatorBlind: false,
 };
@@ -87,6 +88,26 @@ function renderWalk(session) {
   $("ws-tracking").textContent = hip === null ? (session.operator_blind ? "withheld (operator blind)" : "–")
     : `${hip.toFixed(1)}° / ${knee.toFixed(1)}°`;
   $("st-walking").textContent = `${clockTime(dose.walking_time_s)} · ${dose.strides} ${dose.strides === 1 ? "stride" : "strides"}`;
+  $("st-walking").title = $("st-walking").textContent; // in full where the bar cuts it
+}
+
+/** Degraded loop timing beside the state, in amber: a warning, not a stop (the chip keeps
+ * saying what the rig does). Nothing is shown while the timing is good. */
+function renderTiming(timing) {
+  const wrap = $("st-timing-wrap");
+  wrap.hidden = timing === null;
+  if (timing === null) {
+    app.timingShown = false;
+    return;
+  }
+  $("st-timing").textContent = timing.figures;
+  $("st-timing-hint").textContent = timing.hint;
+  const lasting = timing.sinceS === null ? "" : ` for ${Math.round(timing.sinceS)} s`;
+  wrap.title = `${timing.words}${lasting}: ${timing.figures} (of the ticks in the last 10 s, more than 1 ms late). `
+    + `${timing.hint ? `${timing.hint}. ` : ""}A warning: the rig keeps running.`;
+  // Said once as it begins (a screen reader hears it), not at every poll.
+  if (!app.timingShown) $("st-announce").textContent = `${timing.words}: ${timing.figures}. ${timing.hint}`;
+  app.timingShown = true;
 }
 
 /** When a calibration was made: its time today ("14:03"), else its date. */
@@ -142,6 +163,7 @@ function renderStatus() {
       : "";
   }
   stateChip($("st-safety"), state);
+  renderTiming(state.timing);
   if (app.announcedState !== undefined && app.announcedState !== state.key) {
     // Polled changes (a fault the server found) are read out, not only coloured.
     $("st-announce").textContent = `${state.words}${state.cause ? `: ${state.cause}` : ""}`;
@@ -225,6 +247,7 @@ async function poll() {
     $("st-rate").classList.add("bad");
     app.state = deriveState(null, null, true);
     stateChip($("st-safety"), app.state);
+    renderTiming(null); // unknown while offline
     return;
   }
   // An answer that arrives once the tab is out of view is shown to no one: the tab's

@@ -45,10 +45,30 @@ const NEXT_STEP = {
 };
 
 /**
+ * Degraded loop timing from /api/health's `timing`: a warning, never a stop (the rig
+ * keeps running and the state stays what it is). Null while the timing is good.
+ * words: the bar's label; figures: the worst stall (ms) and the share of late ticks (%)
+ * in the last 10 s; hint: what to do, as the server says it.
+ */
+export function timingWarning(health) {
+  const timing = health?.timing;
+  if (!timing?.degraded) return null;
+  // Two significant digits or whole units: "11 ms", "4.2 ms"; "0.12 %", "5.3 %", "12 %".
+  const short = (x) => (x < 1 ? x.toFixed(2) : x < 10 ? x.toFixed(1) : x.toFixed(0));
+  return {
+    words: "Timing degraded",
+    figures: `worst stall ${short(timing.worst_stall_ms)} ms · ${short(100 * timing.late_share)} % late`,
+    hint: timing.hint ?? "",
+    sinceS: timing.since_s,
+  };
+}
+
+/**
  * The console's state from the latest /api/health and /api/session.
  *
  * key: offline | rig_down | estop | fault | stopping | walking | standing | idle
  * trial: null | "presenting" | "awaiting" (a blinded trial's phase)
+ * timing: null, or degraded loop timing (timingWarning): beside the state, never in it
  * why: for each action, null when it can act, else the reason it cannot (shown on hover).
  */
 export function deriveState(health, session, offline = false) {
@@ -56,7 +76,7 @@ export function deriveState(health, session, offline = false) {
     const reason = "the server cannot be reached";
     return {
       key: "offline", words: "Offline", tone: "bad", cause: "", next: "",
-      trial: null, answersIn: null,
+      trial: null, answersIn: null, timing: null,
       why: { start: reason, stop: reason, reset: reason, next: reason, answer: reason, settings: reason, worlds: reason },
     };
   }
@@ -115,7 +135,9 @@ export function deriveState(health, session, offline = false) {
     settings: session.blind ? "a blind session fixed the speed and the support until it ends" : calibrating,
     worlds: session.blinded ? "a blind session hides the world until it ends" : calibrating,
   };
-  return { key, words, tone, cause, next: NEXT_STEP[key] ?? "", trial, answersIn, why };
+  // Degraded timing with the rig stopped says nothing the stop does not say louder.
+  const timing = key === "rig_down" ? null : timingWarning(health);
+  return { key, words, tone, cause, next: NEXT_STEP[key] ?? "", trial, answersIn, timing, why };
 }
 
 /** Enable `button` if `reason` is null; else disable it and say why on hover. */
