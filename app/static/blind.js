@@ -4,7 +4,9 @@
 // Several rigs may share one database: the list holds every rig's sessions, and another
 // rig's is shown read-only (tagged with its rig, none of its controls live), never driven.
 
-import { api, clearFormErrors, el, failed, fmt, numberOrText, renderHeatMap, showFormErrors, showMessage } from "/lib.js";
+import {
+  api, clearFormErrors, el, failed, fmt, numberOrText, renderHeatMap, setHidden, setText, showFormErrors, showMessage,
+} from "/lib.js";
 import { wireReports } from "/reports.js";
 import { gate } from "/state.js";
 
@@ -24,6 +26,7 @@ export class BlindPanel {
     this.resultsFor = null;
     this.correcting = null; // the trial whose answer the next choice corrects
     this.rigId = null; // this console's rig (GET /api/health): only its sessions are driven
+    this.trialsShown = null; // the trial table's words as last drawn
     panels.onSubjects((subjects) => this.fillSubjects(subjects));
     panels.onWorlds((envs) => this.fillWorlds(envs));
     $("blind-form").addEventListener("submit", (event) => this.create(event));
@@ -67,12 +70,20 @@ export class BlindPanel {
     if (id !== undefined) await this.open(id);
   }
 
-  /** Called after every status poll: the countdown comes from the session view. */
+  /** Called after every status poll: the countdown comes from the session view. A panel
+   * out of sight is not drawn; its tab's opening draws it (shown). */
   update(app) {
     if (app.health?.rig_id) this.rigId = app.health.rig_id;
     this.status = app.session;
     this.state = app.state;
-    if (this.session) this.render();
+    if (this.session && !$("panel-blind").hidden) this.render();
+  }
+
+  /** Its tab is opened: drawn as it was, then as the session is now. */
+  shown() {
+    if (!this.session) return;
+    this.render();
+    if (this.timer !== null) this.refresh();
   }
 
   fillSubjects(subjects) {
@@ -188,8 +199,9 @@ export class BlindPanel {
   }
 
   async refresh() {
-    // A tab out of view asks nothing; resume() catches up when it is back.
-    if (!this.session || document.hidden) return;
+    // A tab out of view, or this panel out of sight, asks nothing; resume() and shown()
+    // catch up when it is back.
+    if (!this.session || document.hidden || $("panel-blind").hidden) return;
     // Requests overlap (the timer's and the one after an action); only the answer to
     // the latest may be shown, or an older one would undo what an action just did.
     const ask = ++this.asked;
@@ -223,17 +235,20 @@ export class BlindPanel {
     // Another rig's session: shown as the API gives it, and nothing here can change it.
     const elsewhere = this.readOnly(s);
     const foreign = elsewhere !== null && this.rigId !== null;
-    $("blind-session").hidden = false;
+    setHidden($("blind-session"), false);
     $("blind-session").classList.toggle("read-only", elsewhere !== null);
-    $("blind-title").replaceChildren(
-      `Session #${s.id} · ${subject} · ${s.status}${s.operator_blind ? " · operator blind" : ""}` +
-      (s.reproducible ? " · reproducible, not blind" : ""),
-      foreign ? el("span", { class: "rig-tag", id: "blind-rig-tag", title: `Read-only here: ${elsewhere}` }, `on ${s.rig_id}`) : null);
-    $("blind-progress").max = total;
-    $("blind-progress").value = answered + interrupted;
-    $("blind-progress-text").textContent =
-      `${answered} of ${total} answered${interrupted ? `, ${interrupted} interrupted` : ""}`;
-    $("blind-state").textContent = this.describe(s, active, pending);
+    const title = `Session #${s.id} · ${subject} · ${s.status}${s.operator_blind ? " · operator blind" : ""}` +
+      (s.reproducible ? " · reproducible, not blind" : "");
+    const tag = foreign ? `on ${s.rig_id}|Read-only here: ${elsewhere}` : "";
+    if ($("blind-title").dataset.shown !== `${title}|${tag}`) { // rebuilt only when it changes
+      $("blind-title").replaceChildren(title,
+        foreign ? el("span", { class: "rig-tag", id: "blind-rig-tag", title: `Read-only here: ${elsewhere}` }, `on ${s.rig_id}`) : null);
+      $("blind-title").dataset.shown = `${title}|${tag}`;
+    }
+    if ($("blind-progress").max !== total) $("blind-progress").max = total;
+    if ($("blind-progress").value !== answered + interrupted) $("blind-progress").value = answered + interrupted;
+    setText($("blind-progress-text"), `${answered} of ${total} answered${interrupted ? `, ${interrupted} interrupted` : ""}`);
+    setText($("blind-state"), this.describe(s, active, pending));
     const finished = FINISHED.has(s.status);
     const why = this.state?.why ?? {};
     const owns = this.status?.blind?.session_id === s.id || !this.status?.blind;
@@ -242,25 +257,25 @@ export class BlindPanel {
       : !pending ? "no trials are left"
       : !owns ? `session #${this.status.blind.session_id} owns the rig`
       : why.next ?? null));
-    $("blind-next").textContent = pending ? `Run trial ${pending.n + 1} of ${total}` : "No trials left";
+    setText($("blind-next"), pending ? `Run trial ${pending.n + 1} of ${total}` : "No trials left");
     // Another rig's session has no controls here (and each stays disabled, saying why).
-    for (const id of ["blind-actions", "guess-set", "blind-abort"]) $(id).hidden = finished || elsewhere !== null;
+    for (const id of ["blind-actions", "guess-set", "blind-abort"]) setHidden($(id), finished || elsewhere !== null);
     gate($("blind-abort"), elsewhere);
     const answerWhy = elsewhere ?? (this.correcting !== null ? null
       : this.busy ? "the last request is still under way"
       : active === null ? "no trial is waiting for an answer"
       : why.answer ?? null);
-    $("guess-set").disabled = answerWhy !== null;
+    if ($("guess-set").disabled !== (answerWhy !== null)) $("guess-set").disabled = answerWhy !== null;
     for (const button of $("guess-buttons").children) gate(button, answerWhy);
-    $("guess-lock").textContent = answerWhy && active ? `Answers are locked: ${answerWhy}.` : "";
-    $("guess-legend").textContent = this.correcting !== null
+    setText($("guess-lock"), answerWhy && active ? `Answers are locked: ${answerWhy}.` : "");
+    setText($("guess-legend"), this.correcting !== null
       ? `Correcting trial ${this.correcting + 1}'s answer: which world did the subject mean? (keys 1–${s.worlds.length})`
-      : `The subject's answer: which world did they feel? (keys 1–${s.worlds.length})`;
+      : `The subject's answer: which world did they feel? (keys 1–${s.worlds.length})`);
     const correctable = this.correctable(s);
-    $("blind-correct").hidden = correctable === null || this.correcting !== null;
-    if (correctable !== null) $("blind-correct").textContent = `Correct trial ${correctable.n + 1}'s answer (${this.panels.worldName(correctable.guess)})`;
+    setHidden($("blind-correct"), correctable === null || this.correcting !== null);
+    if (correctable !== null) setText($("blind-correct"), `Correct trial ${correctable.n + 1}'s answer (${this.panels.worldName(correctable.guess)})`);
     this.renderTrials(s);
-    $("blind-results").hidden = !finished;
+    setHidden($("blind-results"), !finished);
     if (finished && this.resultsFor !== s.id) {
       this.resultsFor = s.id;
       $("blind-new").open = true;
@@ -316,13 +331,23 @@ export class BlindPanel {
 
   renderTrials(s) {
     const name = (slug) => (slug ? this.panels.worldName(slug) : "hidden");
-    const rows = s.trials.map((t) => el("tr", { class: t.status === "interrupted" ? "muted" : undefined },
-      el("td", { class: "num" }, String(t.n + 1)),
-      el("td", {}, t.status.replace("_", " ") + (t.requeued_from !== null ? ` (again for #${t.requeued_from + 1})` : "")),
-      el("td", {}, t.started_at ? name(t.world) : "–"),
-      el("td", { class: "num" }, t.exposure_s === null ? "–" : t.exposure_s.toFixed(1)),
-      el("td", {}, t.guess ? (t.first_guess ? `${name(t.guess)} (first: ${name(t.first_guess)})` : name(t.guess)) : "–"),
-      el("td", {}, t.events === null ? (t.status === "pending" ? "" : "hidden") : t.events.length ? t.events.join("; ") : "none")));
+    const cells = s.trials.map((t) => [
+      t.status === "interrupted",
+      String(t.n + 1),
+      t.status.replace("_", " ") + (t.requeued_from !== null ? ` (again for #${t.requeued_from + 1})` : ""),
+      t.started_at ? name(t.world) : "–",
+      t.exposure_s === null ? "–" : t.exposure_s.toFixed(1),
+      t.guess ? (t.first_guess ? `${name(t.guess)} (first: ${name(t.first_guess)})` : name(t.guess)) : "–",
+      t.events === null ? (t.status === "pending" ? "" : "hidden") : t.events.length ? t.events.join("; ") : "none",
+    ]);
+    // Redrawn at every poll: the rows are rebuilt only when a word of them changed.
+    const key = JSON.stringify(cells);
+    if (key === this.trialsShown) return;
+    this.trialsShown = key;
+    const rows = cells.map(([muted, n, status, world, exposure, answer, events]) =>
+      el("tr", { class: muted ? "muted" : undefined },
+        el("td", { class: "num" }, n), el("td", {}, status), el("td", {}, world),
+        el("td", { class: "num" }, exposure), el("td", {}, answer), el("td", {}, events)));
     $("blind-trials").tBodies[0].replaceChildren(...rows);
   }
 

@@ -3,7 +3,8 @@
 // blind.js (the blind test). Everything goes through the REST API with the token.
 
 import {
-  api, clearFormErrors, currentToken, el, failed, keepToken, numberOrText, setToken, showFormErrors, showMessage, takeToken,
+  api, clearFormErrors, currentToken, el, failed, keepToken, numberOrText, setClass, setHidden, setText, setTitle, setToken,
+  showFormErrors, showMessage, takeToken,
 } from "/lib.js";
 import { Panels, percent } from "/panels.js";
 import { BlindPanel } from "/blind.js";
@@ -67,9 +68,9 @@ $("login-form").addEventListener("submit", async (event) => {
 // -- status bar --------------------------------------------------------------------------
 
 function stateChip(node, state) {
-  node.textContent = state.words;
-  node.className = `v chip tone-${state.tone} state-${state.key}`;
-  node.title = state.cause ? `${state.cause}. ${state.next}` : state.next;
+  setText(node, state.words);
+  setClass(node, `v chip tone-${state.tone} state-${state.key}`);
+  setTitle(node, state.cause ? `${state.cause}. ${state.next}` : state.next);
 }
 
 function clockTime(seconds) {
@@ -81,30 +82,31 @@ function clockTime(seconds) {
 
 function renderWalk(session) {
   const dose = session.dose;
-  $("ws-time").textContent = clockTime(dose.walking_time_s);
-  $("ws-strides").textContent = String(dose.strides);
-  $("ws-distance").textContent = `${dose.distance_m.toFixed(0)} m`;
+  setText($("ws-time"), clockTime(dose.walking_time_s));
+  setText($("ws-strides"), String(dose.strides));
+  setText($("ws-distance"), `${dose.distance_m.toFixed(0)} m`);
   const [hip, knee] = session.tracking_error_deg;
-  $("ws-tracking").textContent = hip === null ? (session.operator_blind ? "withheld (operator blind)" : "–")
-    : `${hip.toFixed(1)}° / ${knee.toFixed(1)}°`;
-  $("st-walking").textContent = `${clockTime(dose.walking_time_s)} · ${dose.strides} ${dose.strides === 1 ? "stride" : "strides"}`;
-  $("st-walking").title = $("st-walking").textContent; // in full where the bar cuts it
+  setText($("ws-tracking"), hip === null ? (session.operator_blind ? "withheld (operator blind)" : "–")
+    : `${hip.toFixed(1)}° / ${knee.toFixed(1)}°`);
+  const walked = `${clockTime(dose.walking_time_s)} · ${dose.strides} ${dose.strides === 1 ? "stride" : "strides"}`;
+  setText($("st-walking"), walked);
+  setTitle($("st-walking"), walked); // in full where the bar cuts it
 }
 
 /** Degraded loop timing beside the state, in amber: a warning, not a stop (the chip keeps
  * saying what the rig does). Nothing is shown while the timing is good. */
 function renderTiming(timing) {
   const wrap = $("st-timing-wrap");
-  wrap.hidden = timing === null;
+  setHidden(wrap, timing === null);
   if (timing === null) {
     app.timingShown = false;
     return;
   }
-  $("st-timing").textContent = timing.figures;
-  $("st-timing-hint").textContent = timing.hint;
+  setText($("st-timing"), timing.figures);
+  setText($("st-timing-hint"), timing.hint);
   const lasting = timing.sinceS === null ? "" : ` for ${Math.round(timing.sinceS)} s`;
-  wrap.title = `${timing.words}${lasting}: ${timing.figures} (of the ticks in the last 10 s, more than 1 ms late). `
-    + `${timing.hint ? `${timing.hint}. ` : ""}A warning: the rig keeps running.`;
+  setTitle(wrap, `${timing.words}${lasting}: ${timing.figures} (of the ticks in the last 10 s, more than 1 ms late). `
+    + `${timing.hint ? `${timing.hint}. ` : ""}A warning: the rig keeps running.`);
   // Said once as it begins (a screen reader hears it), not at every poll.
   if (!app.timingShown) $("st-announce").textContent = `${timing.words}: ${timing.figures}. ${timing.hint}`;
   app.timingShown = true;
@@ -129,12 +131,15 @@ function renderRig(session) {
     : rig.subject_id === null ? ["no subject", " (paper's mean subject)"]
     : rig.calibration_id === null ? [`${rig.code},`, " anthropometric estimate"]
     : [`${rig.code},`, ` calibrated ${calibratedWhen(rig.calibrated_at)}`];
-  node.replaceChildren(el("strong", {}, who), what);
-  node.title = session.calibrating
+  if (node.dataset.shown !== `${who}|${what}`) { // rebuilt only when it changes
+    node.replaceChildren(el("strong", {}, who), what);
+    node.dataset.shown = `${who}|${what}`;
+  }
+  setTitle(node, session.calibrating
     ? `the robot is calibrating ${rig.code}'s leg; follow it on the subject's page (Stop or the e-stop ends it)`
     : rig.subject_id === null ? "the leg is the paper's mean subject (70.2 kg, 1.746 m)"
     : rig.calibration_id === null ? `the controller uses the anthropometric estimate of ${rig.code}'s leg${rig.stale ? `: ${rig.stale}` : ""}`
-    : `the controller uses calibration #${rig.calibration_id} of ${rig.code}, made ${new Date(rig.calibrated_at).toLocaleString()}`;
+    : `the controller uses calibration #${rig.calibration_id} of ${rig.code}, made ${new Date(rig.calibrated_at).toLocaleString()}`);
   node.classList.toggle("warn", Boolean(rig.stale) || session.calibrating);
 }
 
@@ -148,19 +153,19 @@ function renderStatus() {
     const rigDown = !health.rig.alive;
     // A stop is said in full under the bar: what happened, in plain words, and what next.
     const banner = $("rig-banner");
-    banner.hidden = !["rig_down", "fault", "estop"].includes(state.key);
-    banner.textContent = rigDown
+    setHidden(banner, !["rig_down", "fault", "estop"].includes(state.key));
+    setText(banner, rigDown
       ? `The rig process has stopped (${health.rig.exit}). Its drives are off: no torque reaches the leg. Press “Reset” to start a fresh rig.`
-      : `${state.words}: ${state.cause}. ${health.safety.ramping ? "The torque ramps to zero. " : "No torque reaches the leg. "}${state.next}`;
-    rate.textContent = rigDown ? "stopped" : `${health.loop.rate_hz.toFixed(0)} Hz`;
+      : `${state.words}: ${state.cause}. ${health.safety.ramping ? "The torque ramps to zero. " : "No torque reaches the leg. "}${state.next}`);
+    setText(rate, rigDown ? "stopped" : `${health.loop.rate_hz.toFixed(0)} Hz`);
     rate.classList.toggle("bad", rigDown || health.loop.rate_hz < 0.98 * health.loop.target_rate_hz);
-    lag.textContent = `${health.loop.sim_lag_ms.toFixed(1)} ms`;
+    setText(lag, `${health.loop.sim_lag_ms.toFixed(1)} ms`);
     lag.classList.toggle("bad", health.loop.sim_lag_ms > 10);
     // Several rigs may share one database: this console drives only its own rig's sessions.
-    $("st-rig-id").textContent = health.rig_id ?? "–";
-    $("st-rig-id-wrap").title = health.rig_id
+    setText($("st-rig-id"), health.rig_id ?? "–");
+    setTitle($("st-rig-id-wrap"), health.rig_id
       ? `This console drives rig ${health.rig_id}. Blind sessions of other rigs on the same database are listed read-only.`
-      : "";
+      : "");
   }
   stateChip($("st-safety"), state);
   renderTiming(state.timing);
@@ -181,13 +186,13 @@ function renderStatus() {
   if (session) {
     const world = session.environment;
     const dose = session.intensity;
-    $("st-world").textContent = session.operator_blind
+    setText($("st-world"), session.operator_blind
       ? "hidden · operator blind"
-      : session.blinded ? "hidden" : world ? `${world.name} · ${percent(dose.value)}` : "–";
-    $("st-world").title = session.operator_blind
+      : session.blinded ? "hidden" : world ? `${world.name} · ${percent(dose.value)}` : "–");
+    setTitle($("st-world"), session.operator_blind
       ? "an operator-blind session runs: the world, the torques and the angles are not shown"
       : session.blinded ? "a blinded trial is on: the world is not shown"
-      : world ? `${world.name} at intensity ${percent(dose.value)}${dose.requested === "auto" ? " (auto)" : ""}; at most ${percent(dose.a_max)} at ${session.settings.walking_speed_m_s.toFixed(2)} m/s` : "";
+      : world ? `${world.name} at intensity ${percent(dose.value)}${dose.requested === "auto" ? " (auto)" : ""}; at most ${percent(dose.a_max)} at ${session.settings.walking_speed_m_s.toFixed(2)} m/s` : "");
     renderWalk(session);
     renderRig(session);
     describeSettings();
@@ -206,9 +211,9 @@ function renderStatus() {
       extra.push("Beyond the actuators: capped");
     }
     if (session.recording_id !== null) extra.push(`● Recording #${session.recording_id}`);
-    $("st-extra").textContent = extra.join(" · ");
-    $("st-extra").title = extra.join("\n");
-    $("st-extra-wrap").hidden = extra.length === 0;
+    setText($("st-extra"), extra.join(" · "));
+    setTitle($("st-extra"), extra.join("\n"));
+    setHidden($("st-extra-wrap"), extra.length === 0);
     $("st-extra-wrap").classList.toggle("bad", state.tone === "bad");
   }
   applyOperatorBlind(Boolean(session?.operator_blind));
@@ -370,11 +375,11 @@ function describeSettings() {
   if (applied && typeof bws === "number" && Math.abs(bws - applied.body_weight_support) > 0.005) {
     pending.push(`support ${bws} (now ${applied.body_weight_support.toFixed(2)})`);
   }
-  $("settings-pending").hidden = pending.length === 0;
-  $("settings-pending").textContent = pending.length ? `Not applied yet: ${pending.join(", ")}. Press Apply.` : "";
-  $("set-speed-hint").textContent = Number.isFinite(speed) ? `0.3–1.5 · ${(speed * 3.6).toFixed(1)} km/h` : "0.3–1.5";
+  setHidden($("settings-pending"), pending.length === 0);
+  setText($("settings-pending"), pending.length ? `Not applied yet: ${pending.join(", ")}. Press Apply.` : "");
+  setText($("set-speed-hint"), Number.isFinite(speed) ? `0.3–1.5 · ${(speed * 3.6).toFixed(1)} km/h` : "0.3–1.5");
   const inRange = Number.isFinite(bws) && bws >= 0.85 && bws <= 1;
-  $("set-bws-hint").textContent = inRange ? `0.85–1 · ${(bws * 100).toFixed(0)} % carried` : "0.85–1";
+  setText($("set-bws-hint"), inRange ? `0.85–1 · ${(bws * 100).toFixed(0)} % carried` : "0.85–1");
 }
 
 $("set-speed").addEventListener("input", describeSettings);
@@ -494,6 +499,7 @@ function selectTab(tab, focus) {
   sessionStorage.setItem(TAB_PREF, tab.id);
   if (focus) tab.focus();
   panels.shown(tab.id);
+  if (tab.id === "tab-blind") blind.shown();
 }
 
 for (const tab of tabs) {

@@ -120,6 +120,26 @@ export function failed(what, error, hint = "", topic = "error") {
 
 // -- DOM --------------------------------------------------------------------------------
 
+// The status is drawn again at every poll, twice a second. A write of what a node already
+// shows still costs the page a style and layout pass (most of what an open console
+// costs), so what is drawn at every poll goes through these, which write only a change.
+
+export function setText(node, text) {
+  if (node.textContent !== text) node.textContent = text;
+}
+
+export function setTitle(node, title) {
+  if (node.title !== title) node.title = title;
+}
+
+export function setHidden(node, hidden) {
+  if (node.hidden !== hidden) node.hidden = hidden;
+}
+
+export function setClass(node, name) {
+  if (node.className !== name) node.className = name;
+}
+
 /** createElement with attributes and children (strings become text, never HTML). */
 export function el(tag, attrs = {}, ...children) {
   const node = document.createElement(tag);

@@ -2,7 +2,10 @@
 // the API's answers; none keeps state the server does not have.
 
 import { gate, plainCause } from "/state.js";
-import { api, clearFormErrors, clock, currentToken, el, failed, fmt, numberOrText, showFormErrors, showMessage, sig } from "/lib.js";
+import {
+  api, clearFormErrors, clock, currentToken, el, failed, fmt, numberOrText, setClass, setHidden, setText, setTitle, showFormErrors,
+  showMessage, sig,
+} from "/lib.js";
 
 const BLINDED = "a blind session hides the world until it ends";
 const $ = (id) => document.getElementById(id);
@@ -84,19 +87,19 @@ export class Panels {
     this.markCurrentWorld(session, app.state?.why.worlds ?? (session.blinded ? BLINDED : null));
     this.showIntensity(session);
     const rec = session.recording_id;
-    $("rec-state").textContent = rec === null ? "Not recording." : `Recording #${rec} is running.`;
+    setText($("rec-state"), rec === null ? "Not recording." : `Recording #${rec} is running.`);
     gate($("rec-start"), rec !== null ? `recording #${rec} is running; stop it first` : null);
     gate($("rec-stop"), rec === null ? "no recording is running" : null);
     const { state, cause, last_event: last } = health.safety;
     const chip = $("safety-state");
-    chip.textContent = state;
-    chip.className = `chip state-${state}`;
-    $("safety-cause").textContent = plainCause(cause);
-    $("safety-cause").title = cause || "";
+    setText(chip, state);
+    setClass(chip, `chip state-${state}`);
+    setText($("safety-cause"), plainCause(cause));
+    setTitle($("safety-cause"), cause || "");
     const badge = $("safety-badge");
-    badge.hidden = state !== "fault" && state !== "estop";
-    badge.textContent = "!";
-    badge.setAttribute("aria-label", state);
+    setHidden(badge, state !== "fault" && state !== "estop");
+    setText(badge, "!");
+    if (badge.getAttribute("aria-label") !== state) badge.setAttribute("aria-label", state);
     const key = last ? `${last.t_s}|${last.cause}` : null;
     if (key !== this.lastEvent) {
       this.lastEvent = key;
@@ -160,8 +163,8 @@ export class Panels {
     const off = session.blinded || !session.environment;
     for (const control of form.elements) gate(control, off ? BLINDED : null);
     if (off) {
-      input.value = "";
-      $("intensity-hint").textContent = session.blinded ? "hidden during the blind session" : "";
+      if (input.value !== "") input.value = "";
+      setText($("intensity-hint"), session.blinded ? "hidden during the blind session" : "");
       return;
     }
     const { value, requested, a_max: aMax } = session.intensity;
@@ -169,11 +172,10 @@ export class Panels {
     // refused value can be read beside its error.
     const slug = session.environment.slug;
     if (this.intensityTyped && this.intensityTyped !== slug) this.intensityTyped = null;
-    if (document.activeElement !== input && !this.intensityTyped) {
-      input.value = requested === "auto" ? "auto" : String(Number(requested.toFixed(3)));
-    }
+    const shown = requested === "auto" ? "auto" : String(Number(requested.toFixed(3)));
+    if (document.activeElement !== input && !this.intensityTyped && input.value !== shown) input.value = shown;
     const speed = session.settings.walking_speed_m_s.toFixed(2);
-    $("intensity-hint").textContent = `${session.environment.name} at ${percent(value)}${requested === "auto" ? " (auto)" : ""} · at most ${fractionDown(aMax)} (${percentDown(aMax)}) at ${speed} m/s · or auto (also when empty)`;
+    setText($("intensity-hint"), `${session.environment.name} at ${percent(value)}${requested === "auto" ? " (auto)" : ""} · at most ${fractionDown(aMax)} (${percentDown(aMax)}) at ${speed} m/s · or auto (also when empty)`);
   }
 
   async setIntensity(event) {
@@ -246,8 +248,8 @@ export class Panels {
     const current = session.blinded ? null : session.environment?.slug;
     for (const card of document.querySelectorAll(".world-card")) {
       const on = card.dataset.slug === current;
-      card.setAttribute("aria-pressed", String(on));
-      card.querySelector(".on").hidden = !on;
+      if (card.getAttribute("aria-pressed") !== String(on)) card.setAttribute("aria-pressed", String(on));
+      setHidden(card.querySelector(".on"), !on);
       gate(card, why); // blinded, or a calibration runs
     }
   }

@@ -142,7 +142,12 @@ export function deriveState(health, session, offline = false) {
 
 /** Enable `button` if `reason` is null; else disable it and say why on hover. */
 export function gate(button, reason) {
-  button.disabled = reason !== null;
-  if (reason === null) button.removeAttribute("title");
-  else button.title = `Not now: ${reason}`;
+  const disabled = reason !== null;
+  // Only a change is written: gates are set again at every poll.
+  if (button.disabled !== disabled) button.disabled = disabled;
+  if (reason === null) {
+    if (button.hasAttribute("title")) button.removeAttribute("title");
+  } else if (button.title !== `Not now: ${reason}`) {
+    button.title = `Not now: ${reason}`;
+  }
 }
