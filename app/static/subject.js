@@ -6,7 +6,9 @@
 
 import { takeToken } from "/lib.js";
 
-const RATE_HZ = 50;
+// 30 frames a second move the dots smoothly (the 3D view's rate); each frame more is a
+// whole screen redrawn on a machine that may be the rig's.
+const RATE_HZ = 30;
 const TRAIL_S = 2.5; // about one stride of the target's path, fading
 const RETRY_MS = 1000;
 // The region drawn (metres, relative to the hip): an adult ankle's range in walking.

@@ -25,7 +25,7 @@ from tests.browser.cdp import Chromium, Tab
 from tests.browser.support import TOKEN, open_console, wait_for
 
 # A stretch in which a live console would poll six times and its 3D view get about 90
-# scene frames, and a live subject display about 150 telemetry frames.
+# scene frames, and a live subject display about 90 telemetry frames.
 QUIET_S = 3.0
 # Messages that change the 3D scene (and so make viser's client draw); the plots' are
 # GUI messages, which it applies without drawing the scene.
