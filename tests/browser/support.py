@@ -323,9 +323,13 @@ class ViserProbe:
                 return
             for message in body["messages"]:
                 self.kinds[message["type"]] = self.kinds.get(message["type"], 0) + 1
-                if message["type"] in ("SetOrientationMessage", "SetPositionMessage"):
-                    self.updates.setdefault(message["name"], []).append(sent)
+                self.take(message, sent)
         pytest.fail(f"the viewer sent less than {seconds:g} s of frames in {3 * seconds + 10:g} s")
+
+    def take(self, message: dict, sent: float) -> None:
+        """Keep what a message says (here: when each pose update was sent)."""
+        if message["type"] in ("SetOrientationMessage", "SetPositionMessage"):
+            self.updates.setdefault(message["name"], []).append(sent)
 
     def rate_hz(self, name: str) -> float:
         """Updates of ``name`` per second of the server's clock."""

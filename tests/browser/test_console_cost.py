@@ -12,17 +12,12 @@ import math
 import time
 from urllib.parse import quote
 
-import msgspec
-import pytest
-import viser
-import zstandard
 from playwright.sync_api import expect
-from websockets.sync.client import connect
 
 from app.viewer.gate import DRAW_RATE_HZ
 from app.viewer.scene import ANGLE_STEP_RAD, POSITION_STEP_M
 from tests.browser.cdp import Chromium, Tab
-from tests.browser.support import TOKEN, open_console, wait_for
+from tests.browser.support import TOKEN, ViserProbe, open_console, wait_for
 
 # A stretch in which a live console would poll six times and its 3D view get about 90
 # scene frames, and a live subject display about 90 telemetry frames.
@@ -155,45 +150,24 @@ def test_the_3d_view_draws_no_faster_than_its_scene_changes(server, browser):
     assert min(gaps) >= 1000 / DRAW_RATE_HZ - 5, sorted(gaps)[:5]
 
 
-class ScenePoses:
+class ScenePoses(ViserProbe):
     """A viser client that keeps each pose it is sent: the hip's and the knee's angle
-    (from their frames' quaternions) and the markers' positions, by the server's send
-    time. Wire format as :class:`tests.browser.support.ViserProbe` reads it."""
+    (from their frames' quaternions) and the markers' positions."""
 
     def __init__(self, url: str):
-        self._socket = connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None)
-        self._zstd = zstandard.ZstdDecompressor()
+        super().__init__(url)
         self.sent: dict[str, list[tuple[float, ...]]] = {}
-        self.kinds: dict[str, int] = {}
 
-    def receive_for(self, seconds: float) -> None:
-        """Read frames until one was sent ``seconds`` after the first read."""
-        first = None
-        deadline = time.monotonic() + 3 * seconds + 10
-        while time.monotonic() < deadline:
-            raw = self._socket.recv(timeout=max(0.1, deadline - time.monotonic()))
-            size, packed = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
-            data = self._zstd.decompress(raw[16 : 16 + packed], max_output_size=size)
-            body = msgspec.msgpack.decode(data)
-            first = body["timestampSec"] if first is None else first
-            if body["timestampSec"] - first > seconds:
-                return
-            for message in body["messages"]:
-                kind = message["type"]
-                self.kinds[kind] = self.kinds.get(kind, 0) + 1
-                if kind == "SetOrientationMessage":
-                    w, _, y, _ = message["wxyz"]  # a turn about y (app/viewer/scene.py)
-                    self.sent.setdefault(message["name"], []).append((-2 * math.atan2(y, w),))
-                elif kind == "SetPositionMessage":
-                    self.sent.setdefault(message["name"], []).append(tuple(message["position"]))
-        pytest.fail(f"the viewer sent less than {seconds:g} s of frames in {3 * seconds + 10:g} s")
+    def take(self, message: dict, sent: float) -> None:
+        if message["type"] == "SetOrientationMessage":
+            w, _, y, _ = message["wxyz"]  # a turn about y (app/viewer/scene.py)
+            self.sent.setdefault(message["name"], []).append((-2 * math.atan2(y, w),))
+        elif message["type"] == "SetPositionMessage":
+            self.sent.setdefault(message["name"], []).append(tuple(message["position"]))
 
     def clear(self) -> None:
         self.sent.clear()
         self.kinds.clear()
-
-    def close(self) -> None:
-        self._socket.close()
 
 
 def test_the_3d_view_is_sent_only_changes_that_show(server):

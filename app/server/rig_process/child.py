@@ -313,10 +313,7 @@ class RigLoop:
 
     def _timing_changed(self, timing: LoopTiming) -> None:
         """An episode of degraded timing began or ended: logged once each way."""
-        change = timing.change
-        state = self._rig.safety_state[0]
-        event = SafetyEvent(self._rig.t_s, "timing", state, state, None, change.cause)
-        self._outbox.put(("events", [*self._rig.drain_safety_events(), event]))
+        self._log_after_the_supervisor("timing", None, timing.change.cause)
         self._publish_timing(timing)
 
     def _publish_timing(self, timing: LoopTiming) -> None:
@@ -338,9 +335,15 @@ class RigLoop:
         shared = self._shared
         key = "host_stalls" if stall.host else "rig_stalls"
         shared[key] = shared[key] + 1
-        state = self._rig.safety_state[0]
-        event = SafetyEvent(self._rig.t_s, "timing", state, state, None, stall.cause)
-        self._outbox.put(("events", [*self._rig.drain_safety_events(), event]))
+        self._log_after_the_supervisor("timing", None, stall.cause)
+
+    def _log_after_the_supervisor(self, kind: str, joint: str | None, cause: str) -> None:
+        """An event of the loop's own, sent after what the supervisor logged before it, so
+        the log keeps the order things happened in; it changes no state."""
+        rig = self._rig
+        state = rig.safety_state[0]
+        event = SafetyEvent(rig.t_s, kind, state, state, joint, cause)
+        self._outbox.put(("events", [*rig.drain_safety_events(), event]))
 
     def _publish(self, tick: int, now: int) -> None:
         rig = self._rig
@@ -577,12 +580,8 @@ class RigLoop:
             self._stall_s = value / 1e3
         else:
             rig.inject_fault(kind, joint, value)
-        state = rig.safety_state[0]
         amount = "" if value is None else f" ({value:g})"
-        injected = SafetyEvent(
-            rig.t_s, "fault", state, state, joint, f"injected by the operator: {kind}{amount}"
-        )
-        self._outbox.put(("events", [*rig.drain_safety_events(), injected]))
+        self._log_after_the_supervisor("fault", joint, f"injected by the operator: {kind}{amount}")
         return rig.t_s
 
     def _flush_events(self) -> None:

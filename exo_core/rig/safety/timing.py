@@ -55,7 +55,6 @@ class TimingChange:
     whole episode) and, at its end, how long it lasted (s)."""
 
     degraded: bool
-    at_ns: int
     worst_stall_s: float
     late_share: float
     duration_s: float = 0.0
@@ -185,9 +184,7 @@ class LoopTiming:
         self.episodes += 1
         self._episode_worst_ns = self.window_worst_stall_ns
         self._episode_share = self.window_late_share
-        self.change = TimingChange(
-            True, now_ns, self.window_worst_stall_ns / 1e9, self.window_late_share
-        )
+        self.change = TimingChange(True, self.window_worst_stall_ns / 1e9, self.window_late_share)
         return True
 
     def _end(self, now_ns: int) -> bool:
@@ -195,6 +192,6 @@ class LoopTiming:
         self.degraded_since_ns = None
         self.degraded_ns += now_ns - since
         self.change = TimingChange(
-            False, now_ns, self._episode_worst_ns / 1e9, self._episode_share, (now_ns - since) / 1e9
+            False, self._episode_worst_ns / 1e9, self._episode_share, (now_ns - since) / 1e9
         )
         return True
