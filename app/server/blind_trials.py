@@ -107,6 +107,11 @@ class BlindTrials:
         self._settling: tuple[int, float] | None = None
         self._dose_at_start: dict[int, Dose] = {}  # per session, at its first trial
 
+    def prepare_virtual_subject(self) -> None:
+        """A session the virtual subject answers was made: start its worker now, so
+        that its first trial waits the least."""
+        self._virtual.prepare()
+
     @property
     def active_session_id(self) -> int | None:
         return self._active_session

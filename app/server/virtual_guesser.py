@@ -12,9 +12,8 @@ to (:func:`exo_core.study.perception.felt_loads`) are perceived and
 import contextlib
 import multiprocessing
 import os
-import signal
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 
 import numpy as np
 
@@ -40,34 +39,57 @@ class VirtualGuesser:
         self._sum = np.zeros((3, PHASE_BINS, 2))  # muscle torque, angle, velocity
         self._count = np.zeros(PHASE_BINS)
         self.collecting = False
+        self._launcher: ThreadPoolExecutor | None = None
         self._pool: ProcessPoolExecutor | None = None
-        self._worker_pid: int | None = None
 
     def start(self) -> None:
-        """Start the worker process, with the server.
+        """Ready to start the worker process when the first session needs it.
 
         Familiarization is seconds of numpy: in this process it would hold the GIL away
-        from the requests and the heartbeat the rig watches, and starting a process later
-        (forking a large server) would stall them too. So one worker is started up front,
-        here, from the thread that runs the server's start-up and lives as long as it:
-        the worker ends when the server dies (:mod:`app.server.lifeline`).
+        from the requests and the heartbeat the rig watches. So it runs in a worker
+        process, started only when a session with the virtual subject is made (a server
+        that never runs one spends neither the worker's start nor its 200 MB). The worker
+        ends when the server dies (:mod:`app.server.lifeline`), which the kernel tells it
+        when the *thread* that started it ends: so it is started from the launcher's
+        thread, which lives as long as the server, never from a request's.
         """
-        context = multiprocessing.get_context("spawn")
-        self._pool = ProcessPoolExecutor(
-            max_workers=1, mp_context=context, initializer=_worker_start, initargs=(os.getpid(),)
-        )
-        self._worker_pid = self._pool.submit(os.getpid).result()  # up and importable
-        # Compiling (or loading) the batch rig's kernel takes seconds: done now, not
-        # in the first session's "next trial" request. Not waited for.
-        self._pool.submit(_warm_up, self.config)
+        self._launcher = ThreadPoolExecutor(1, thread_name_prefix="exoworlds-guesser-launcher")
+
+    def prepare(self) -> None:
+        """Start the worker, if it is not running, without waiting for it (a session
+        with the virtual subject was made: its first trial will need it)."""
+        if self._launcher is None:
+            raise RuntimeError("the virtual guesser was not started")
+        self._launcher.submit(self._open_pool)
+
+    def _open_pool(self) -> ProcessPoolExecutor:
+        """The worker's pool, started by its first task (on the launcher's thread)."""
+        if self._pool is None:
+            context = multiprocessing.get_context("spawn")
+            self._pool = ProcessPoolExecutor(
+                max_workers=1,
+                mp_context=context,
+                initializer=_worker_start,
+                initargs=(os.getpid(),),
+            )
+            # Compiling (or loading) the batch rig's kernel takes seconds: done now, not
+            # in the first trial's request. Not waited for.
+            self._pool.submit(_warm_up, self.config)
+        return self._pool
 
     def stop(self) -> None:
         """End the worker at once: what it computes (the warm-up, a familiarisation) is of
         no use to a stopping server, and waiting for it would hold the stop for seconds."""
+        if self._launcher is not None:
+            self._launcher.shutdown(wait=True, cancel_futures=True)  # one opening is open
+            self._launcher = None
         if self._pool is not None:
+            # What Python 3.14's kill_workers() does: the pool's own record of its process.
+            workers = list(self._pool._processes.values())
             self._pool.shutdown(wait=False, cancel_futures=True)
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self._worker_pid, signal.SIGKILL)
+            for worker in workers:
+                with contextlib.suppress(ProcessLookupError):
+                    worker.kill()
             self._pool = None
 
     def familiarize(
@@ -78,10 +100,11 @@ class VirtualGuesser:
         remembered, noisily, as templates."""
         if self._session == session_id:
             return
-        if self._pool is None:
+        if self._launcher is None:
             raise RuntimeError("the virtual guesser was not started")
+        pool = self._launcher.submit(self._open_pool).result()
         config = config or self.config
-        loads = self._pool.submit(_familiar_loads, config, list(worlds), self.seed).result()
+        loads = pool.submit(_familiar_loads, config, list(worlds), self.seed).result()
         labels = [env.slug for env in worlds]
         self._perceiver = Perceiver(labels, loads[None], rng=self.seed + session_id)
         self._familiar = config

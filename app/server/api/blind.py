@@ -349,6 +349,8 @@ def create_session(body: BlindSessionIn, runtime: RuntimeDep):
         min_exposure_s=body.min_exposure_s,
         calibration_id=None if on_rig is None else on_rig.calibration_id,
     )
+    if body.guesser == "virtual":
+        runtime.blind.prepare_virtual_subject()
     return session_out(session, redactor)
 
 
