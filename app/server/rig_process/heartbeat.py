@@ -15,8 +15,6 @@ server whose interpreter hangs is lost too, a second later.
 """
 
 import contextlib
-import ctypes
-import ctypes.util
 import os
 import threading
 
@@ -27,10 +25,9 @@ PERIOD_S = 0.01
 PYTHON_GRACE_S = 1.0
 PRIORITY_BELOW_RIG = 10  # the beat's FIFO priority sits this far below the rig's
 
-_libc = ctypes.CDLL(ctypes.util.find_library("c"))
-_usleep = _libc.usleep
-_usleep.argtypes = [ctypes.c_uint]
-_usleep.restype = ctypes.c_int
+# libc's usleep by its name, not a ctypes pointer: a function that calls a pointer is
+# compiled anew by every process (numba cannot cache it), 3 s of each server's start.
+_usleep = numba.types.ExternalFunction("usleep", numba.types.int32(numba.types.uint32))
 
 
 @numba.njit(nogil=True, cache=True)
