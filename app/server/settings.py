@@ -99,7 +99,7 @@ class Settings(BaseSettings):
                 f"({self.drive_timeout_ms:g}); allowed drive timeouts: "
                 f"{DRIVE_TIMEOUT_RANGE_MS[0]:g}-{DRIVE_TIMEOUT_RANGE_MS[1]:g} ms"
             )
-        if self.tick_overrun_limit_ms is not None:
+        if "tick_overrun_limit_ms" in self.model_fields_set:  # reading it would warn
             log.warning(
                 "tick_overrun_limit_ms is deprecated and has no effect: a late tick is "
                 "counted, not a fault; a protective stop comes when control is lost "
