@@ -231,6 +231,8 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
                     viewer_hz.append(client.get("/api/viewer").json()["rate_hz"])
                     next_sample += 5.0
             elapsed = time.perf_counter() - started
+            # And once at the end, so that a run shorter than a sample's period has one.
+            viewer_hz.append(client.get("/api/viewer").json()["rate_hz"])
             stop.set()
             listener.join(5.0)
             after = client.get("/api/health").json()
@@ -283,8 +285,8 @@ def _measure(server, port, token, duration_s, n_browsers, browser_cpus, tmp: Pat
         "estop_latency_ms": estops["latency_ms"],
         "estop_latency_ticks": estops["ticks"],
         "telemetry_hz": frames[0] / elapsed,
-        "viewer_hz": statistics.mean(viewer_hz) if viewer_hz else None,
-        "viewer_hz_min": min(viewer_hz) if viewer_hz else None,
+        "viewer_hz": statistics.mean(viewer_hz),
+        "viewer_hz_min": min(viewer_hz),
         "requests": len(latencies_ms),
         "rest_p50_ms": statistics.median(latencies_ms),
         "rest_p99_ms": statistics.quantiles(latencies_ms, n=100)[98],
