@@ -27,7 +27,11 @@ export class BlindPanel {
     this.correcting = null; // the trial whose answer the next choice corrects
     this.rigId = null; // this console's rig (GET /api/health): only its sessions are driven
     this.trialsShown = null; // the trial table's words as last drawn
-    panels.onSubjects((subjects) => this.fillSubjects(subjects));
+    this.past = []; // the blind sessions last listed (GET /api/blind-sessions)
+    panels.onSubjects((subjects) => {
+      this.fillSubjects(subjects);
+      this.drawPast();
+    });
     panels.onWorlds((envs) => this.fillWorlds(envs));
     $("blind-form").addEventListener("submit", (event) => this.create(event));
     // The seed is the caller's only in a reproducible session; otherwise the server draws it.
@@ -129,6 +133,15 @@ export class BlindPanel {
       failed("Loading the blind sessions", error);
       return sessions;
     }
+    this.past = sessions;
+    this.drawPast();
+    return sessions;
+  }
+
+  /** The list of past sessions, each named by its subject's code: drawn again when the
+   * subjects arrive, which may be after the sessions did. */
+  drawPast() {
+    const sessions = this.past;
     const code = (id) => this.panels.subjects.find((s) => s.id === id)?.code ?? `subject ${id}`;
     const label = (s) => `#${s.id} · ${code(s.subject_id)} · ${s.status} · ${new Date(s.created_at).toLocaleString()}`;
     const own = sessions.filter((s) => this.readOnly(s) === null).map((s) => el("option", { value: s.id }, label(s)));
@@ -140,7 +153,6 @@ export class BlindPanel {
       el("optgroup", { label: "Other rigs (read-only here)" }, others),
     ].filter(Boolean);
     $("b-past").replaceChildren(el("option", { value: "" }, sessions.length ? "choose…" : "none yet"), ...options);
-    return sessions;
   }
 
   async create(event) {
