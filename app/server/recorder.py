@@ -159,9 +159,11 @@ class _CsvFile:
 
 def merged_rows(path, sealed_path) -> Iterator[list[str]]:
     """A recording's rows with the sealed values put back (for a download after the
-    reveal); a recording without a side file is its own file."""
-    with path.open(newline="", encoding="utf-8") as main_file:
-        rows = csv.reader(main_file)
+    reveal); a recording without a side file is its own file. A running recording gives
+    the rows written when this began: read to its end, a download could chase a
+    recorder that writes faster than the client reads, and never end."""
+    with path.open("rb") as main_file:
+        rows = csv.reader(_lines_within(main_file, os.fstat(main_file.fileno()).st_size))
         if not sealed_path.exists():
             yield from rows
             return
@@ -174,6 +176,16 @@ def merged_rows(path, sealed_path) -> Iterator[list[str]]:
                 for i, value in zip(columns, values, strict=True):
                     row[i] = value
             yield row
+
+
+def _lines_within(file, end: int) -> Iterator[str]:
+    """The complete lines of a binary ``file`` within its first ``end`` bytes."""
+    read = 0
+    for line in file:
+        read += len(line)
+        if read > end or not line.endswith(b"\n"):
+            return
+        yield line.decode("utf-8")
 
 
 ANTHROPOMETRIC = "anthropometric"  # a header's calibration when none was in force

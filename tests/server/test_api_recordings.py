@@ -9,7 +9,7 @@ from importlib import metadata
 import pytest
 
 from app.server.persistence import RecordingRecord, RecordingSetup
-from app.server.recorder import HIDDEN, comment_lines, recording_metadata
+from app.server.recorder import HIDDEN, comment_lines, merged_rows, recording_metadata
 from tests.server.conftest import make_subject, record_in_a_blinded_trial, start_walking, wait_for
 
 HEADER_KEYS = [
@@ -218,3 +218,16 @@ def test_a_recording_made_in_a_stop_says_it_holds_no_walk(client):
     assert stopped["all_stopped"] and stopped["stopped_samples"] == stopped["n_samples"] > 0
     listed = client.get("/api/recordings").json()
     assert [r["all_stopped"] for r in listed] == [True, False]
+
+
+def test_a_running_recordings_download_ends_at_the_rows_written_when_it_began(tmp_path):
+    """A recorder may write faster than a client reads: a download chasing it would
+    never end. It gives the complete rows there were when it began."""
+    path = tmp_path / "running.csv"
+    path.write_text("t_s,x\n0.000,1\n0.001,2\n0.002,")  # the last row is being written
+    rows = merged_rows(path, tmp_path / "none.sealed.csv")
+    assert next(rows) == ["t_s", "x"]
+    with path.open("a") as recorder:
+        recorder.write("3\n" + "".join(f"0.{n:03d},{n}\n" for n in range(3, 100)))
+    assert list(rows) == [["0.000", "1"], ["0.001", "2"]]
+    assert len(list(merged_rows(path, tmp_path / "none.sealed.csv"))) == 101

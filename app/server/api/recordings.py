@@ -296,12 +296,17 @@ def download_torques(recording_id: RecordId, runtime: RuntimeDep) -> StreamingRe
     return _streamed(torque_file(rows, metadata), recording_id, "sto")
 
 
+CSV_CHUNK_CHARS = 1 << 16  # each chunk is a hop to a worker thread: not one per row
+
+
 def _csv_lines(header: str, rows: Iterator[list[str]]) -> Iterator[str]:
     yield header
     buffer = io.StringIO()
     writer = csv.writer(buffer)
     for row in rows:
         writer.writerow(row)
-        yield buffer.getvalue()
-        buffer.seek(0)
-        buffer.truncate()
+        if buffer.tell() >= CSV_CHUNK_CHARS:
+            yield buffer.getvalue()
+            buffer.seek(0)
+            buffer.truncate()
+    yield buffer.getvalue()
