@@ -17,12 +17,14 @@ server whose interpreter hangs is lost too, a second later.
 import contextlib
 import os
 import threading
+import time
 
 import numba
 import numpy as np
 
 PERIOD_S = 0.01
 PYTHON_GRACE_S = 1.0
+FIRST_BEAT_TIMEOUT_S = 10.0
 PRIORITY_BELOW_RIG = 10  # the beat's FIFO priority sits this far below the rig's
 
 # libc's usleep by its name, not a ctypes pointer: a function that calls a pointer is
@@ -64,12 +66,21 @@ class Heartbeat:
 
     def start(self) -> None:
         compile_loop()  # here, not in the thread: compiling holds the interpreter's lock
+        first = self._beats[0]
         self._threads = [
             threading.Thread(target=self._native, name="exoworlds-heartbeat", daemon=True),
             threading.Thread(target=self._python, name="exoworlds-alive", daemon=True),
         ]
         for thread in self._threads:
             thread.start()
+        # Beating before the rig starts watching: entering the compiled loop takes the
+        # interpreter's lock once, which a busy server may hold past the rig's timeout.
+        deadline = time.monotonic() + FIRST_BEAT_TIMEOUT_S
+        while self._beats[0] == first and time.monotonic() < deadline:
+            time.sleep(0.001)
+        if self._beats[0] == first:
+            self.stop()
+            raise RuntimeError(f"the heartbeat did not start within {FIRST_BEAT_TIMEOUT_S:g} s")
 
     def stop(self) -> None:
         self._stop[0] = 1
