@@ -249,7 +249,9 @@ class Runtime:
         return self._world_ids[env]
 
     def _rig_exited(self, code: int) -> None:
-        if self._host.stopping:
+        # A rig that exits while it starts is not yet the runtime's (``_host`` is still
+        # None, or the rig it replaces): its start raises, which reports it.
+        if self._host is None or self._host.stopping:
             return
         log.error(
             "the rig process has stopped (%s): no torque reaches the leg; "
