@@ -92,7 +92,11 @@ class Server:
         with self.log.open("wb") as out:
             self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
         self.api = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
-        wait_for(self._up, timeout_s=30.0, what=f"the server on port {self.port}")
+        try:
+            wait_for(self._up, timeout_s=60.0, what=f"the server on port {self.port}")
+        except BaseException:  # a server too slow to start is not left running
+            stop_process(self.process)
+            raise
 
     def _up(self) -> bool:
         return server_up(self.process, self.base, self.log)
