@@ -1,7 +1,6 @@
 """The therapist's console in Chromium: sign-in, status bar, worlds, e-stop, forms, faults,
 subjects and recordings, against a real server."""
 
-import math
 import os
 import re
 import signal
@@ -10,8 +9,6 @@ from playwright.sync_api import expect
 
 from app.viewer.looks import look_for
 from exo_core.model.environments import PRESETS
-from exo_core.rig.feasibility import predict
-from exo_core.rig.rig import RigConfig
 from tests.browser.support import (
     ESTOP,
     FAULT,
@@ -94,11 +91,11 @@ def test_an_intensity_set_from_the_console_shows_in_the_status_bar_and_the_viewe
     server.make_idle()
     page = open_console(pages(), server)
     start_walking(page, server)
-    pb = predict(PRESETS["peanut_butter"], RigConfig())
-    shown = f"{100 * pb.a_max:.0f} %"
+    # Peanut butter's a_max for the paper's mean subject at 2 km/h is the README's
+    # 0.108 (its table of worlds): shown as 11 %, its maximum rounded down as 10 %.
+    shown = "11 %"
     card = page.locator('.world-card[data-slug="peanut_butter"]')
-    most = f"{math.floor(100 * pb.a_max)} %"  # a maximum is shown rounded down
-    expect(card.locator(".a-max")).to_have_text(f"max {most} at 0.56 m/s")
+    expect(card.locator(".a-max")).to_have_text("max 10 % at 0.56 m/s")
     expect(page.locator('.world-card[data-slug="water"] .a-max')).to_have_text(
         "max 100 % at 0.56 m/s"
     )
@@ -109,9 +106,7 @@ def test_an_intensity_set_from_the_console_shows_in_the_status_bar_and_the_viewe
     # Asking for more than a_max is refused beside the field, with the number.
     page.fill("#intensity", "0.9")
     page.click("#intensity-form button[type=submit]")
-    expect(page.locator("#intensity-err")).to_contain_text(
-        f"use at most {int(pb.a_max * 1000) / 1000:.3f}"
-    )
+    expect(page.locator("#intensity-err")).to_contain_text("use at most 0.108")
     expect(page.locator("#intensity")).to_have_attribute("aria-invalid", "true")
     expect(page.locator("#st-world")).to_have_text(f"Peanut butter · {shown}")
 
@@ -130,9 +125,12 @@ def test_an_intensity_set_from_the_console_shows_in_the_status_bar_and_the_viewe
     # A faster walk would take honey at 0.8 past its a_max there: lowered, with a notice.
     page.fill("#set-speed", "1.0")
     page.click("#settings-form button[type=submit]")
-    lowered = predict(PRESETS["honey"], RigConfig(), 1.0, 0.9).a_max
+    # At 1 m/s honey's a_max is 0.517 (the server's feasibility says so; the console
+    # shows the server's figure, not its own).
+    honey = server.get("/api/environments/honey/feasibility?speed_m_s=1.0")
+    assert round(honey["a_max"], 3) == 0.517, honey
     expect(page.locator(".message.warn")).to_contain_text("intensity lowered from 80.0 %")
-    expect(page.locator("#st-world")).to_have_text(f"Honey · {100 * lowered:.0f} %")
+    expect(page.locator("#st-world")).to_have_text("Honey · 52 %")
     for _ in range(6):  # the status bar never says the world was capped
         expect(page.locator("#st-extra")).not_to_contain_text("Beyond the actuators")
         page.wait_for_timeout(500)

@@ -1,5 +1,6 @@
-"""The 3D viewer: what its scene holds, that it is view-only, and that it keeps 30 Hz
-(and the control loop its 1 kHz) with two browsers connected."""
+"""The 3D viewer: what its scene holds, that it is view-only, and that it keeps serving
+two browsers while the control loop keeps control (its rates are measured by
+``exoworlds bench server``, not asserted here)."""
 
 import json
 import math
@@ -107,9 +108,12 @@ def test_two_browsers_are_served_by_the_viewer_while_the_loop_runs(
     (SCREENSHOTS.parent / "viewer-rates.json").write_text(json.dumps(figures, indent=2))
     print("measured with two browsers:", figures)
     # Rates are the benchmark's (`exoworlds bench server --browsers 2`); here: both
-    # browsers and a third client are served, and the loop runs on.
-    assert figures["browsers"] >= 2 and figures["viewer_updates_received_hz"] > 0, figures
-    assert figures["viewer_redraw_hz"] > 0 and figures["loop_rate_hz"] > 0, figures
+    # browsers and a third client are served, the pose at least once a second, and the
+    # loop keeps more than half its rate (at half, the rig stops: control is lost).
+    knee = probe.updates.get("/leg/thigh_frame/knee_frame", [])
+    assert figures["browsers"] >= 2 and len(knee) >= MEASURE_S, figures
+    assert figures["viewer_redraw_hz"] > 0, figures
+    assert figures["loop_rate_hz"] > 500.0, figures
 
 
 def test_the_viewer_is_served_only_with_the_token_and_only_to_its_own_origin(server):
