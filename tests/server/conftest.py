@@ -27,10 +27,17 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 @pytest.fixture
-def database_url() -> str | None:
+def database_url(request) -> str | None:
     """The app's database: None, the default (SQLite in the data dir). A module whose
-    routes should be tested on PostgreSQL too overrides this with ``fresh_database_url``."""
+    routes should be tested on PostgreSQL too overrides this with ``fresh_database_url``;
+    a test does so with ``@ON_BOTH_STORES``."""
+    if getattr(request, "param", "sqlite") == "postgresql":
+        return request.getfixturevalue("postgres_url")
     return None
+
+
+# A test that runs on SQLite, then on PostgreSQL (its app's database_url, above).
+ON_BOTH_STORES = pytest.mark.parametrize("database_url", ["sqlite", "postgresql"], indirect=True)
 
 
 @pytest.fixture

@@ -26,7 +26,14 @@ from starlette.websockets import WebSocketDisconnect
 
 from exo_core.model.environments import PRESETS
 from exo_core.study.blind import DEFAULT_WORLDS, make_schedule
-from tests.server.conftest import TOKEN, answer, make_subject, start_walking, wait_for
+from tests.server.conftest import (
+    ON_BOTH_STORES,
+    TOKEN,
+    answer,
+    make_subject,
+    start_walking,
+    wait_for,
+)
 
 SEED = 15
 SECRETS = [PRESETS["honey"], PRESETS["water"]]
@@ -134,6 +141,7 @@ def _read_everything(client, ids) -> list[str]:
     return found
 
 
+@ON_BOTH_STORES
 def test_a_blinded_trial_leaks_nothing(client, caplog):
     caplog.set_level(logging.INFO, logger="exoworlds")
     assert make_schedule(DEFAULT_WORLDS, 1, SEED)[:2] == ["honey", "water"]
@@ -154,21 +162,25 @@ def test_a_blinded_trial_leaks_nothing(client, caplog):
     found = _read_everything(client, ids)
     frames = []
     url = f"/api/telemetry?token={TOKEN}&rate_hz=100"
+
+    def presented() -> bool:
+        trial = client.get(f"/api/blind-sessions/{sid}").json()["trials"][1]
+        return trial["status"] == "awaiting_guess"
+
+    # 150 frames at least, and on until the presentation has ended (read as they come).
     with client.websocket_connect(url) as ws:
-        end = time.monotonic() + 2.0
-        while time.monotonic() < end:
+        deadline = time.monotonic() + 30.0
+        while len(frames) < 150 or len(frames) % 10 or not presented():
+            assert time.monotonic() < deadline, f"the presentation did not end: {len(frames)}"
             frames.append(ws.receive_json())
     for i, frame in enumerate(frames):
         found += leaks(frame, f"telemetry frame {i}")
-    status = client.get(f"/api/blind-sessions/{sid}").json()["trials"][1]["status"]
-    assert status == "awaiting_guess"  # the 2 s covered the presentation's end
     found += _read_everything(client, ids)
     lines = [record.getMessage() for record in caplog.records]
     for line in lines:
         found += leaks(line, "log line")
 
     assert not found, "\n".join(found[:20])
-    assert len(frames) >= 150
     assert frames[-1]["blinded"] is True and frames[-1]["gravity"] is None
     # Only peanut butter reaches the soft limit at the default speed: the flag would name it.
     assert all(frame["render_limited"] is None for frame in frames)
@@ -188,6 +200,7 @@ def _rows(download: str) -> list[dict[str, str]]:
     return list(csv.DictReader(line for line in io.StringIO(download) if not line.startswith("#")))
 
 
+@ON_BOTH_STORES
 def test_a_recording_through_a_blinded_trial_keeps_the_world_out_of_its_files(client, settings):
     """While a trial is blinded the recording's file holds no world values (they are
     sealed in a side file no route serves); the download after the reveal has them."""
@@ -237,6 +250,7 @@ def test_a_recording_through_a_blinded_trial_keeps_the_world_out_of_its_files(cl
     assert merged[0]["sealed"] == "0" and merged[0]["environment"] == "earth"
 
 
+@ON_BOTH_STORES
 def test_an_operator_blind_session_withholds_every_torque_and_angle_until_it_ends(client, settings):
     subject = make_subject(client)
     start_walking(client)

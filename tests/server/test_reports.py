@@ -19,7 +19,7 @@ from app.server.reports.csv import _write as write_csv
 from app.server.reports.text import NOT_RECORDED
 from exo_core.model.environments import PRESET_ORDER, PRESETS
 from exo_core.study.blind import make_schedule
-from tests.server.conftest import make_subject, start_walking, wait_for
+from tests.server.conftest import ON_BOTH_STORES, make_subject, start_walking, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SCREENSHOTS = ROOT / "artifacts" / "screenshots"
@@ -189,6 +189,7 @@ def _downloads(client, sid) -> dict[str, str]:
     }
 
 
+@ON_BOTH_STORES
 def test_a_finished_session_has_its_report_and_exports(client):
     subject = make_subject(client, "P-07")
     start_walking(client)
@@ -339,6 +340,7 @@ def _check_results_csv(response, results, *sessions):
     assert total["sessions"] == "; ".join(map(str, results["session_ids"]))
 
 
+@ON_BOTH_STORES
 def test_an_aborted_session_shows_its_interrupted_trial_and_pools(client):
     subject = make_subject(client, "-S_09")
     start_walking(client)

@@ -13,7 +13,7 @@ import pytest
 
 from app.server.runtime import Runtime
 from exo_core.rig.safety import SafetyTransitionError
-from tests.server.conftest import make_subject, start_walking
+from tests.server.conftest import ON_BOTH_STORES, make_subject, start_walking
 from tests.support import gone as _gone
 from tests.support import wait_for
 
@@ -107,6 +107,7 @@ def test_a_killed_rig_is_reported_at_once_refuses_motion_and_a_reset_starts_a_fr
     assert client.get("/api/state").json()["fresh"] is True
 
 
+@ON_BOTH_STORES
 def test_a_rig_that_dies_during_a_trial_interrupts_it(client):
     """The fresh rig a reset starts renders Earth: the trial's presentation is lost, so
     it is interrupted (left out of scoring), not left to end as if presented in full."""
