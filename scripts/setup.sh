@@ -9,7 +9,12 @@ if [ ! -x "$root/.venv/bin/python" ]; then
 fi
 spec="$root"
 [ -n "$extras" ] && spec="$root[$extras]"
-"$root/.venv/bin/python" -m pip install --quiet --disable-pip-version-check -e "$spec"
-# Compile the rig's tick kernel and the heartbeat into numba's cache now (15 s on a fresh machine),
-# so the first server start does not spend it.
+# uv resolves and downloads in parallel: the test extras install in about 20 s, where
+# pip took two minutes on this 2-core machine (the same versions either way).
+if [ ! -x "$root/.venv/bin/uv" ]; then
+  "$root/.venv/bin/python" -m pip install --quiet --disable-pip-version-check uv
+fi
+"$root/.venv/bin/uv" pip install --quiet --python "$root/.venv/bin/python" -e "$spec"
+# Compile the rig's tick kernel and the heartbeat into numba's cache now (a minute on this
+# 2-core machine), so the first server start does not spend it.
 "$root/.venv/bin/python" -c "from exo_core.rig.rig import Rig; Rig(); from app.server.rig_process.heartbeat import compile_loop; compile_loop()"
