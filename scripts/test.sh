@@ -20,12 +20,8 @@ if [ "$#" -gt 0 ]; then
   .venv/bin/python -m pytest "$@"
   exit
 fi
-# The whole suite in two runs. First, one at a time, the tests that compute hard or
-# measure the loop (the tick, simulations, benchmarks, the browser tests): beside each
-# other they would starve the rig's loop of this machine's two cores. Then the server's
-# tests, two at a time (pytest-xdist): they mostly wait on real time (walking, trials,
-# a restart) and share the cores without starving each other. Both always run.
-status=0
-.venv/bin/python -m pytest --ignore=tests/server || status=$?
-.venv/bin/python -m pytest -n 2 tests/server || status=$?
-exit "$status"
+# The whole suite, two tests at a time (pytest-xdist; the tests driving Chromium one at
+# a time beside the others, tests/conftest.py). The rig's loop runs at real-time priority
+# and a late tick is counted, not a stop (README, "Timing"), so a busy machine slows the
+# tests without failing them. The ten slowest are listed at the end.
+exec .venv/bin/python -m pytest -n 2 --dist loadgroup --durations=10
