@@ -58,6 +58,19 @@ def fresh_database_url(request, tmp_path) -> str:
     return default_url(data_dir)
 
 
+# Tests that drive Chromium run one at a time, on one pytest-xdist worker (--dist
+# loadgroup): two browsers rendering in software beside each other would each take
+# seconds per redraw on this machine's two cores. Everything else runs beside them.
+ONE_BROWSER_AT_A_TIME = ("tests/browser/", "tests/cli/test_bench.py")
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist's own reads the marks
+def pytest_collection_modifyitems(items) -> None:
+    for item in items:
+        if item.nodeid.startswith(ONE_BROWSER_AT_A_TIME):
+            item.add_marker(pytest.mark.xdist_group("browser"))
+
+
 BACKEND_IN_ID = re.compile(r"[\[-](sqlite|postgresql)[\]-]")
 
 

@@ -75,9 +75,10 @@ class ControlRecord:
 
 class Server:
     """``exoworlds serve`` on a free port of 127.0.0.1, with the viewer, in ``data_dir``;
-    ``args``: more of its flags (``--rig-id NAME``, say)."""
+    ``args``: more of its flags (``--rig-id NAME``, say); ``database_url``: its store
+    (default: SQLite in the data dir)."""
 
-    def __init__(self, data_dir: Path, args: tuple[str, ...] = ()):
+    def __init__(self, data_dir: Path, args: tuple[str, ...] = (), database_url: str | None = None):
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.log = data_dir.parent / f"server-{self.port}.log"
@@ -89,8 +90,13 @@ class Server:
             *args,
         ]  # fmt: skip
         data_dir.parent.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ)
+        if database_url is not None:
+            env["EXOWORLDS_DATABASE_URL"] = database_url
         with self.log.open("wb") as out:
-            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
+            self.process = subprocess.Popen(
+                command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env
+            )
         self.api = httpx.Client(base_url=self.base, headers=AUTH, timeout=10.0)
         try:
             wait_for(self._up, timeout_s=60.0, what=f"the server on port {self.port}")

@@ -3,15 +3,19 @@ trials (locked answers, keys 1-8, a fault mid-trial interrupted and re-queued), 
 session's PDF report opened and read, every invalid field of a form at once, and the
 subject display's stop."""
 
+import contextlib
 import re
+from collections.abc import Iterator
 
 import pypdfium2
+import pytest
 from playwright.sync_api import expect
 
 from exo_core.study.blind import make_schedule
 from tests.browser.support import (
     FAULT,
     SCREENSHOTS,
+    Server,
     open_console,
     reset_until_idle,
     safety_chip,
@@ -20,6 +24,22 @@ from tests.browser.support import (
     wait_for,
 )
 from tests.browser.test_blind import MARKER_PIXELS
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def server(request, tmp_path_factory) -> Iterator[Server]:
+    """This module's server, on each store in turn: a clinic's trials, their
+    interruption and the report live in it."""
+    data_dir = tmp_path_factory.mktemp("server") / "data"
+    with contextlib.ExitStack() as stack:
+        url = None
+        if request.param == "postgresql":
+            cluster = request.getfixturevalue("postgres_cluster")
+            url = stack.enter_context(cluster.new_database())
+        started = Server(data_dir, database_url=url)
+        yield started
+        started.stop()
+
 
 WORLDS = ["water", "moon"]
 SEED = 11
