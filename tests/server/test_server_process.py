@@ -132,7 +132,6 @@ def test_the_data_directory_and_everything_in_it_are_private(serve, tmp_path):
     files = {name: mode for name, mode in modes.items() if (data / name).is_file()}
     assert {"exoworlds.db", "recordings/1.csv"} <= set(files), files
     assert set(files.values()) == {0o600}, files
-    server = serve()
     url = f"ws://127.0.0.1:{server.port}/api/telemetry?token={TOKEN}"
     with connect(url) as ws:
         first = json.loads(ws.recv(timeout=5))
