@@ -23,7 +23,6 @@ from exo_core.model.gait import normal_gait
 from exo_core.rig.batch import BatchRig
 from exo_core.rig.rig import RigConfig
 from exo_core.rig.subject import PHASE_BINS
-from exo_core.study.campaign import loads_of, walk
 from exo_core.study.perception import Perceiver, felt_loads
 
 
@@ -153,5 +152,9 @@ def _warm_up(config: RigConfig) -> None:
 
 def _familiar_loads(config: RigConfig, worlds: list[Environment], seed: int) -> np.ndarray:
     """The heaviness and viscosity of one walk per world, (worlds, 2) Nm."""
+    # Here, in the worker: the campaign's EMG model imports scipy.signal, 1.7 s of every
+    # server's start were it imported with this module.
+    from exo_core.study.campaign import loads_of, walk
+
     legs = [config.leg] * len(worlds)
     return loads_of(walk(legs, worlds, config, seed), legs)
