@@ -5,8 +5,8 @@ manager's restart) no shutdown code of the server runs, and a worker blocked on 
 queue would wait forever. The kernel can signal a child when its parent dies
 (``prctl(PR_SET_PDEATHSIG)``). It fires when the parent *thread* that created the child
 ends, so a child must be started from a thread that lives as long as the server (the
-one that runs its start-up); and the parent may already have died before the child
-asked, which :func:`end_with_parent` checks too.
+virtual guesser's launcher thread); and the parent may already have died before the
+child asked, which :func:`end_with_parent` checks too.
 """
 
 import ctypes
