@@ -260,7 +260,10 @@ def test_a_server_killed_mid_walk_with_the_guesser_working_leaves_no_process(ser
         "guesser": "virtual",
     }
     sid = api.post("/api/blind-sessions", json=body).json()["id"]
-    assert api.post(f"/api/blind-sessions/{sid}/next").status_code == 200  # familiarized
+    # The first trial waits for the familiarization, in the guesser's worker started
+    # with the session: seconds, more on a busy machine.
+    familiarized = api.post(f"/api/blind-sessions/{sid}/next", timeout=60.0)
+    assert familiarized.status_code == 200, familiarized.text
     children = descendants(server.process.pid)
     commands = {pid: Path(f"/proc/{pid}/cmdline").read_bytes() for pid in children}
     assert any(b"spawn_main" in line for line in commands.values()), commands  # the worker
