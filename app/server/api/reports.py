@@ -21,8 +21,6 @@ from app.server.persistence import BlindSessionRecord, NotFoundError, Store
 from app.server.persistence.records import SESSION_FINISHED
 from app.server.reports.content import Results, SessionReport, gather, table_iii, world_names
 from app.server.reports.csv import results_csv, trials_csv
-from app.server.reports.html import CSP, render_html
-from app.server.reports.pdf import render_pdf
 from app.server.runtime import Runtime
 
 router = APIRouter(tags=["reports"])
@@ -101,6 +99,10 @@ def _report(runtime: Runtime, session: BlindSessionRecord, safety: bool = True) 
 def report_html(session_id: RecordId, runtime: RuntimeDep) -> HTMLResponse:
     """The session's report: settings, trials, Table III, the confusion heat map, the
     statistics, the safety and dose summaries."""
+    # The renderers draw with matplotlib (and the PDF with reportlab): a second of every
+    # server's start if imported with this module, so imported on the first report.
+    from app.server.reports.html import CSP, render_html
+
     report = _report(runtime, _finished(runtime.store, session_id))
     headers = {
         **_attachment(_filename(report.session_id, report.subject_code, "report.html")),
@@ -116,6 +118,8 @@ def report_html(session_id: RecordId, runtime: RuntimeDep) -> HTMLResponse:
 )
 def report_pdf(session_id: RecordId, runtime: RuntimeDep) -> PDFResponse:
     """The same report as a PDF."""
+    from app.server.reports.pdf import render_pdf  # (as above)
+
     report = _report(runtime, _finished(runtime.store, session_id))
     return PDFResponse(
         render_pdf(report),
