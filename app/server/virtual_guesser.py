@@ -84,7 +84,7 @@ class VirtualGuesser:
             self._launcher = None
         if self._pool is not None:
             # What Python 3.14's kill_workers() does: the pool's own record of its process.
-            workers = list(self._pool._processes.values())
+            workers = list((self._pool._processes or {}).values())  # None once shut down
             self._pool.shutdown(wait=False, cancel_futures=True)
             for worker in workers:
                 with contextlib.suppress(ProcessLookupError):
