@@ -11,7 +11,7 @@ import time
 import uuid
 from collections import Counter
 from collections.abc import Iterator
-from multiprocessing import resource_tracker
+from multiprocessing import forkserver, resource_tracker
 from pathlib import Path
 
 import pytest
@@ -133,8 +133,10 @@ def pytest_sessionfinish(session) -> None:
     if hasattr(session.config, "workerinput"):
         return  # the controller checks once every worker has ended
     run = os.environ[RUN_MARKER].split(":")[0]
-    # multiprocessing's resource tracker, which a spawning pool in this process started
-    # (a test's Dask cluster), would end only when this process does, after the check.
+    # This process's own multiprocessing helpers end only when it does, after the check:
+    # the fork server of the rigs its in-process apps started (in a run without xdist)
+    # and the resource tracker a spawning pool started (a test's Dask cluster).
+    forkserver._forkserver._stop()
     resource_tracker._resource_tracker._stop()
     deadline = time.monotonic() + LEFTOVER_GRACE_S
     while (left := _started_by(run)) and time.monotonic() < deadline:
